@@ -1,0 +1,115 @@
+"""Strict loading of frozen dataclasses from TOML tables (or any mapping).
+
+Unknown keys and wrong types are :class:`~drivers.errors.ConfigError` naming the key and the file.
+Shared by ``virtual_bench`` (scenario files) and ``hil`` (rig and run configuration).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, TypeVar
+
+from drivers.errors import ConfigError
+
+T = TypeVar("T")
+
+# type -> (Python types accepted from TOML, how the error describes them); bool is never a number.
+_PRIMITIVES = {
+    float: ((int, float), "a number"),
+    int: (int, "an integer"),
+    bool: (bool, "true or false"),
+    str: (str, "a string"),
+}
+
+
+def load_toml(path: str | Path) -> dict[str, Any]:
+    """Read a TOML file; a missing file or a syntax error is a ConfigError naming the file."""
+    path = Path(path)
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError("file not found", where=str(path)) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"not valid TOML: {exc}", where=str(path)) from None
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _convert(value: Any, tp: Any, where: str) -> Any:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        options = typing.get_args(tp)
+        if value is None and type(None) in options:
+            return None
+        errors = []
+        for option in options:
+            if option is type(None):
+                continue
+            try:
+                return _convert(value, option, where)
+            except ConfigError as exc:
+                errors.append(exc)
+        raise ConfigError(
+            f"wrong type {type(value).__name__}",
+            where=where,
+            accepted=" or ".join(_type_name(o) for o in options),
+        )
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"expected a table, got {type(value).__name__}", where=where)
+        return from_mapping(tp, value, where)
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"expected a list, got {type(value).__name__}", where=where)
+        args = typing.get_args(tp)
+        item_type = args[0] if args else Any
+        return tuple(_convert(v, item_type, f"{where}[{i}]") for i, v in enumerate(value))
+    if tp in _PRIMITIVES:
+        accepted_types, description = _PRIMITIVES[tp]
+        if isinstance(value, bool) is not (tp is bool) or not isinstance(value, accepted_types):
+            raise ConfigError(
+                f"wrong type {type(value).__name__}", where=where, accepted=description
+            )
+        return tp(value)
+    return value
+
+
+def from_mapping(cls: type[T], data: Mapping[str, Any], where: str = "<config>") -> T:
+    """Build dataclass ``cls`` from ``data``, strictly.
+
+    Parameters
+    ----------
+    cls
+        A (frozen) dataclass; nested dataclass fields are read from nested tables.
+    data
+        The mapping, e.g. one table of a TOML file. Missing keys take the field defaults.
+    where
+        Where the mapping came from (file path, optionally ``path:table``), used in errors.
+
+    Raises
+    ------
+    ConfigError
+        On an unknown key (naming it and the accepted keys) or a value of the wrong type.
+    """
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    hints = typing.get_type_hints(cls)
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(
+            f"unknown key {unknown[0]!r}",
+            where=where,
+            accepted=", ".join(sorted(fields)),
+        )
+    kwargs = {name: _convert(value, hints[name], f"{where}:{name}") for name, value in data.items()}
+    try:
+        return cls(**kwargs)
+    except TypeError as exc:  # a required field is missing
+        raise ConfigError(str(exc), where=where) from None

@@ -1,0 +1,1 @@
+"""Subcommands of ``hil``, each a module with register(subparsers)."""
