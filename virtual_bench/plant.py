@@ -1,0 +1,480 @@
+"""The simulated plant: blower, hose and filter, leak, ASL 5000-style lung and pilot-line sensor.
+
+One call of :meth:`SimulatedPlant.step` advances the whole chain by one sample (Ts = 2 ms by
+default). Call k receives the command u[k] and returns the measured airway pressure y[k+1].
+
+Model (defaults of :mod:`virtual_bench.scenarios` in brackets)
+--------------------------------------------------------------
+Blower
+    The set-point ``u`` (mbar) is clamped to [0, p_max] (it cannot push air out; p_max = 60 mbar),
+    delayed by ``dead_time_samples`` [1], then drives a first-order pressure lag
+    ``tau dp/dt = u - p`` [tau = 15 ms], discretised exactly under a zero-order hold
+    (``p[k+1] = p[k] + (1 - exp(-Ts/tau)) (u - p[k])``), optionally followed by a second lag in
+    cascade [none]. The per-sample change of the outlet pressure is limited to
+    ``slew_rate * Ts`` [2500 mbar/s, i.e. 5 mbar per sample: a 30 mbar rise in 50 ms needs
+    600 mbar/s], and the outlet pressure stays in [0, p_max].
+Hose and filter
+    The outlet pressure reaches the Y-piece after ``delay_samples`` [5] (pressure-wave
+    propagation); the hose flow obeys ``p_src - p_aw = Rh Q + Rh2 Q|Q|``
+    [Rh = 1.0 mbar*s/L, Rh2 = 1.5 mbar*s^2/L^2: about 2.5 mbar at 1 L/s].
+Leak (exhalation port, to ambient, at the Y-piece)
+    Orifice ``Q = k p / sqrt(|p| + p_laminar)`` [k = 0.1 L/s/sqrt(mbar), p_laminar = 0.5 mbar:
+    0.21 L/s at 5 mbar, 0.44 L/s at 20 mbar] or linear ``Q = k p``.
+Patient
+    ``p_aw - p_lung = R Q + R2 Q|Q|``, ``C dp_lung/dt = Q``; optionally a second compartment
+    (linear R_2, C_2) in parallel at the airway. Integrated with the trapezoidal rule (A-stable,
+    second order; the time constants of the shipped scenarios are >= 25 ms = 12 Ts).
+Y-piece node
+    Algebraic: hose flow = patient flow + leak flow, at every sample. With the trapezoidal lung
+    update folded in, this is one monotone scalar equation in p_aw, solved by Newton's method
+    warm-started from the previous sample (typically 2-3 iterations to 1e-9 mbar), with a
+    bisection fallback on the bracket that always contains the root.
+Pilot-line sensor
+    p_aw delayed by ``delay_samples`` [5], a first-order lag
+    ``y[k] = y[k-1] + (1 - exp(-Ts/tau_s)) (p_line[k] - y[k-1])`` [tau_s = 3 ms, no extra delay],
+    plus offset [0], white Gaussian noise [sigma = 0.02 mbar] and quantisation to the nearest step
+    [0.01 mbar].
+
+Total pure delay from command to measured pressure: blower dead time 1 + hose 5 + pilot line 5
++ the one sample of the blower's zero-order-hold update = 12 samples (24 ms), as the paper
+measured. :attr:`virtual_bench.scenarios.Scenario.total_delay_samples` gives it for any scenario.
+
+Determinism: the noise comes from ``numpy.random.default_rng(seed)``, drawn in blocks of
+4096; the same seed gives the same samples. ``reset(None)`` reuses the seed the plant was built
+with (0 by default), so two runs after ``reset()`` are identical.
+
+Ground truth (:meth:`SimulatedPlant.truth`) is the physical state at the time of the sample just
+returned: p_aw is the true Y-piece pressure *now*, which the measurement shows only about 6
+samples later. ``volume`` is the integral of the patient flow (0 at ambient pressure, i.e.
+C * p_lung); ``p_lung`` is the compliance-weighted mean of the compartments' pressures.
+
+Speed: :meth:`SimulatedPlant.step` is plain float arithmetic on preallocated lists (one shared
+ring-buffer index for all delay lines); ``hil benchmark speed`` measures it.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from drivers.errors import ConfigError
+from virtual_bench.protocol import Plant, PlantTruth
+from virtual_bench.scenarios import Scenario
+
+NOISE_BLOCK = 4096  # noise samples drawn from the Generator at a time
+NEWTON_TOL_MBAR = 1e-9  # Y-piece pressure step below which Newton has converged
+NEWTON_MAX_ITER = 12  # then bisection takes over (never needed on the shipped scenarios)
+
+
+def _inverse_parabola(dp: float, r1: float, r2: float) -> float:
+    """Flow Q solving ``r1 Q + r2 Q|Q| = dp`` (r1 > 0, r2 >= 0), the stable closed form."""
+    adp = dp if dp >= 0.0 else -dp
+    return 2.0 * dp / (r1 + math.sqrt(r1 * r1 + 4.0 * r2 * adp))
+
+
+class SimulatedPlant:
+    """The default plant model of a scenario; satisfies :class:`virtual_bench.protocol.Plant`.
+
+    Parameters
+    ----------
+    scenario
+        What to simulate (patient, hose, leak, blower, sensor, sample time).
+    seed
+        Noise seed used by :meth:`reset` when it is given none.
+
+    Attributes
+    ----------
+    ts
+        Sample time, s (the scenario's).
+    scenario
+        The scenario simulated.
+    """
+
+    __slots__ = (
+        "_a1",
+        "_a2",
+        "_alpha1",
+        "_alpha2",
+        "_b_sensor",
+        "_bisections",
+        "_buf_aw",
+        "_buf_cmd",
+        "_buf_out",
+        "_c1",
+        "_c2",
+        "_d_blower",
+        "_d_hose",
+        "_d_sensor",
+        "_g2",
+        "_i_noise",
+        "_k",
+        "_kl",
+        "_leak_orifice",
+        "_mask",
+        "_noise",
+        "_offset",
+        "_p_aw",
+        "_p_laminar",
+        "_p_max",
+        "_p_out",
+        "_p_stage1",
+        "_q1",
+        "_q2",
+        "_q_leak",
+        "_quant",
+        "_r1_eff",
+        "_r2_pat",
+        "_rh1",
+        "_rh2",
+        "_rng",
+        "_seed",
+        "_sigma",
+        "_slew_step",
+        "_x1",
+        "_x2",
+        "_y_filtered",
+        "scenario",
+        "ts",
+    )
+
+    def __init__(self, scenario: Scenario, seed: int = 0) -> None:
+        if not isinstance(scenario, Scenario):
+            raise ConfigError(
+                f"expected a Scenario, got {type(scenario).__name__}",
+                where="plant",
+                accepted="virtual_bench.scenarios.Scenario",
+            )
+        self.scenario = scenario
+        self.ts = ts = float(scenario.ts)
+        self._seed = seed
+        blower, hose, leak, patient, sensor = (
+            scenario.blower,
+            scenario.hose,
+            scenario.leak,
+            scenario.patient,
+            scenario.sensor,
+        )
+        # Blower: exact ZOH discretisation of each lag; a missing second lag passes through.
+        self._alpha1 = 1.0 - math.exp(-ts / blower.time_constant_s)
+        tau2 = blower.second_time_constant_s
+        self._alpha2 = 1.0 - math.exp(-ts / tau2) if tau2 > 0.0 else 1.0
+        self._p_max = float(blower.p_max_mbar)
+        self._slew_step = blower.slew_rate_mbar_per_s * ts
+        # Delay lines share one power-of-two ring and one moving index.
+        self._d_blower = blower.dead_time_samples
+        self._d_hose = hose.delay_samples
+        self._d_sensor = sensor.delay_samples
+        size = 1 << max(self._d_blower, self._d_hose, self._d_sensor).bit_length()
+        self._mask = size - 1
+        self._buf_cmd = [0.0] * size
+        self._buf_out = [0.0] * size
+        self._buf_aw = [0.0] * size
+        # Hose, leak.
+        self._rh1 = float(hose.resistance)
+        self._rh2 = float(hose.resistance_quadratic)
+        self._kl = float(leak.k)
+        self._leak_orifice = leak.kind == "orifice"
+        self._p_laminar = float(leak.p_laminar_mbar)
+        # Patient, trapezoidal rule: x_new = x + a (q_old + q_new), a = Ts / (2 C).
+        self._c1 = float(patient.compliance)
+        self._a1 = ts / (2.0 * self._c1)
+        self._r1_eff = patient.resistance + self._a1
+        self._r2_pat = float(patient.resistance_quadratic)
+        if patient.compliance_2 is not None:
+            self._c2 = float(patient.compliance_2)
+            self._a2 = ts / (2.0 * self._c2)
+            self._g2 = 1.0 / (patient.resistance_2 + self._a2)
+        else:
+            self._c2 = 0.0
+            self._a2 = 0.0
+            self._g2 = 0.0
+        # Sensor.
+        tau_s = sensor.time_constant_s
+        self._b_sensor = 1.0 - math.exp(-ts / tau_s) if tau_s > 0.0 else 1.0
+        self._sigma = float(sensor.noise_sigma_mbar)
+        self._quant = float(sensor.quantisation_mbar)
+        self._offset = float(sensor.offset_mbar)
+        self.reset(seed)
+
+    # -- Plant protocol --------------------------------------------------------------------
+
+    def reset(self, seed: int | None = None) -> float:
+        """Return to ambient pressure at rest and restart the noise from ``seed``.
+
+        Parameters
+        ----------
+        seed
+            Noise seed; None reuses the seed given at construction.
+
+        Returns
+        -------
+        float
+            Measured airway pressure of sample 0, mbar (offset + noise, quantised).
+        """
+        if seed is None:
+            seed = self._seed
+        self._rng = np.random.default_rng(seed)
+        self._refill_noise()
+        self._k = 0
+        for buf in (self._buf_cmd, self._buf_out, self._buf_aw):
+            buf[:] = [0.0] * len(buf)
+        self._p_stage1 = self._p_out = 0.0
+        self._p_aw = self._q_leak = 0.0
+        self._x1 = self._x2 = self._q1 = self._q2 = 0.0
+        self._y_filtered = 0.0
+        self._bisections = 0
+        return self._measure(0.0)
+
+    def step(self, command: float) -> float:
+        """Apply blower command ``command`` (mbar) for one sample; return the next measured
+        airway pressure, mbar.
+
+        Commands outside [0, p_max] saturate (the blower cannot push air out). A NaN command is
+        a ValueError: it is a controller bug, not something a blower can be asked.
+        """
+        if not command >= 0.0:
+            if command != command:
+                raise ValueError(f"blower command must be a number of mbar, got {command!r}")
+            command = 0.0
+        elif command > self._p_max:
+            command = self._p_max
+        k = self._k + 1
+        self._k = k
+        mask = self._mask
+        slot = k & mask
+
+        # Blower: dead time, lag(s), slew limit, [0, p_max].
+        buf = self._buf_cmd
+        buf[slot] = command
+        u = buf[(k - self._d_blower) & mask]
+        p1 = self._p_stage1
+        p1 += self._alpha1 * (u - p1)
+        self._p_stage1 = p1
+        p_out = self._p_out
+        dp = self._alpha2 * (p1 - p_out)
+        slew = self._slew_step
+        if dp > slew:
+            dp = slew
+        elif dp < -slew:
+            dp = -slew
+        p_out += dp
+        if p_out < 0.0:
+            p_out = 0.0
+        elif p_out > self._p_max:
+            p_out = self._p_max
+        self._p_out = p_out
+
+        # Hose propagation delay.
+        buf = self._buf_out
+        buf[slot] = p_out
+        p_src = buf[(k - self._d_hose) & mask]
+
+        # Y-piece node: hose flow - leak flow - patient flow = 0, Newton from the last p_aw.
+        a1 = self._a1
+        s1 = self._x1 + a1 * self._q1
+        a2 = self._a2
+        s2 = self._x2 + a2 * self._q2
+        g2 = self._g2
+        rh1 = self._rh1
+        rh2 = self._rh2
+        rh1sq = rh1 * rh1
+        r1 = self._r1_eff
+        r1sq = r1 * r1
+        r2 = self._r2_pat
+        kl = self._kl
+        orifice = self._leak_orifice
+        p_lam = self._p_laminar
+        sqrt = math.sqrt
+        p = self._p_aw
+        converged = False
+        for _ in range(NEWTON_MAX_ITER):
+            d = p_src - p
+            ad = d if d >= 0.0 else -d
+            q_hose = 2.0 * d / (rh1 + sqrt(rh1sq + 4.0 * rh2 * ad))
+            dq_hose = 1.0 / (rh1 + 2.0 * rh2 * (q_hose if q_hose >= 0.0 else -q_hose))
+            d = p - s1
+            ad = d if d >= 0.0 else -d
+            q1 = 2.0 * d / (r1 + sqrt(r1sq + 4.0 * r2 * ad))
+            dq1 = 1.0 / (r1 + 2.0 * r2 * (q1 if q1 >= 0.0 else -q1))
+            if orifice:
+                ap = p if p >= 0.0 else -p
+                root = sqrt(ap + p_lam)
+                q_leak = kl * p / root
+                dq_leak = kl * (0.5 * ap + p_lam) / (root * root * root)
+            else:
+                q_leak = kl * p
+                dq_leak = kl
+            residual = q_hose - q_leak - q1 - g2 * (p - s2)
+            delta = residual / (dq_hose + dq_leak + dq1 + g2)
+            p += delta
+            if -NEWTON_TOL_MBAR < delta < NEWTON_TOL_MBAR:
+                converged = True
+                break
+        if not converged:
+            p, q1, q_leak = self._solve_node_bisect(p_src, s1, s2)
+        q2 = g2 * (p - s2)
+        self._p_aw = p
+        self._q1 = q1
+        self._q2 = q2
+        self._q_leak = q_leak
+        self._x1 = s1 + a1 * q1
+        self._x2 = s2 + a2 * q2
+
+        # Pilot line: delay, lag, offset + noise, quantisation.
+        buf = self._buf_aw
+        buf[slot] = p
+        p_line = buf[(k - self._d_sensor) & mask]
+        y = self._y_filtered
+        y += self._b_sensor * (p_line - y)
+        self._y_filtered = y
+        return self._measure(y)
+
+    def truth(self) -> PlantTruth:
+        """Ground truth of the sample last returned by :meth:`step` (or :meth:`reset`)."""
+        c1, c2 = self._c1, self._c2
+        volume = c1 * self._x1 + c2 * self._x2
+        return PlantTruth(
+            p_aw=self._p_aw,
+            p_lung=volume / (c1 + c2),
+            q_patient=self._q1 + self._q2,
+            volume=volume,
+            q_leak=self._q_leak,
+            p_out=self._p_out,
+        )
+
+    # -- internals -------------------------------------------------------------------------
+
+    @property
+    def bisections(self) -> int:
+        """Samples since reset at which Newton did not converge and bisection solved the node."""
+        return self._bisections
+
+    def _refill_noise(self) -> None:
+        # Python floats, so the per-step arithmetic never touches numpy scalars.
+        self._noise = (self._rng.standard_normal(NOISE_BLOCK) * self._sigma).tolist()
+        self._i_noise = 0
+
+    def _measure(self, y: float) -> float:
+        i = self._i_noise
+        if i == NOISE_BLOCK:
+            self._refill_noise()
+            i = 0
+        self._i_noise = i + 1
+        y = y + self._offset + self._noise[i]
+        q = self._quant
+        if q > 0.0:
+            y = math.floor(y / q + 0.5) * q
+        return y
+
+    def _node_residual(
+        self, p: float, p_src: float, s1: float, s2: float
+    ) -> tuple[float, float, float]:
+        q_hose = _inverse_parabola(p_src - p, self._rh1, self._rh2)
+        q1 = _inverse_parabola(p - s1, self._r1_eff, self._r2_pat)
+        if self._leak_orifice:
+            q_leak = self._kl * p / math.sqrt(abs(p) + self._p_laminar)
+        else:
+            q_leak = self._kl * p
+        return q_hose - q_leak - q1 - self._g2 * (p - s2), q1, q_leak
+
+    def _solve_node_bisect(self, p_src: float, s1: float, s2: float) -> tuple[float, float, float]:
+        """Bisection on the bracket [min, max] of the node's driving pressures (residual is
+        monotone decreasing in p_aw, positive below every source, negative above)."""
+        self._bisections += 1
+        lo = min(p_src, s1, s2, 0.0)
+        hi = max(p_src, s1, s2, 0.0)
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            if self._node_residual(mid, p_src, s1, s2)[0] > 0.0:
+                lo = mid
+            else:
+                hi = mid
+            if hi - lo < NEWTON_TOL_MBAR:
+                break
+        p = 0.5 * (lo + hi)
+        _, q1, q_leak = self._node_residual(p, p_src, s1, s2)
+        return p, q1, q_leak
+
+
+def make_plant(scenario: Scenario) -> SimulatedPlant:
+    """The default plant factory: ``SimulatedPlant(scenario)``."""
+    return SimulatedPlant(scenario)
+
+
+PlantFactory = Callable[[Scenario], Plant]
+_SPEC_FORMAT = "package.module:factory, where factory(scenario) returns a Plant"
+
+
+def load_plant_factory(spec: str) -> PlantFactory:
+    """Import a user's plant factory named ``"package.module:factory"``.
+
+    Raises
+    ------
+    ConfigError
+        When the spec is malformed, the module does not import, the attribute is missing, or it
+        is not callable (naming the spec and what is accepted).
+    """
+    if not isinstance(spec, str):
+        raise ConfigError(
+            f"expected a string, got {type(spec).__name__}", where="--plant", accepted=_SPEC_FORMAT
+        )
+    module_name, sep, attr_path = spec.strip().partition(":")
+    if not sep or not module_name or not attr_path:
+        raise ConfigError(
+            f"cannot read plant spec {spec!r}", where="--plant", accepted=_SPEC_FORMAT
+        )
+    try:
+        module = importlib.import_module(module_name)
+    except Exception as exc:  # any failure while importing user code is a configuration error
+        raise ConfigError(
+            f"module {module_name!r} of plant spec {spec!r} does not import: "
+            f"{type(exc).__name__}: {exc}",
+            where="--plant",
+            accepted=_SPEC_FORMAT,
+        ) from exc
+    factory = module
+    for part in attr_path.split("."):
+        try:
+            factory = getattr(factory, part)
+        except AttributeError:
+            raise ConfigError(
+                f"module {module_name!r} has no attribute {attr_path!r} (plant spec {spec!r})",
+                where="--plant",
+                accepted=_SPEC_FORMAT,
+            ) from None
+    if not callable(factory):
+        raise ConfigError(
+            f"{spec!r} is a {type(factory).__name__}, not callable",
+            where="--plant",
+            accepted=_SPEC_FORMAT,
+        )
+    return factory
+
+
+def build_plant(scenario: Scenario, factory: PlantFactory = make_plant) -> Plant:
+    """Call ``factory(scenario)`` and check that the result is a Plant at the scenario's ``ts``.
+
+    Raises
+    ------
+    ConfigError
+        When the result lacks ``ts``/``reset``/``step``/``truth`` or runs at another sample time.
+    """
+    plant = factory(scenario)
+    name = getattr(factory, "__qualname__", repr(factory))
+    if not isinstance(plant, Plant):
+        missing = [m for m in ("ts", "reset", "step", "truth") if not hasattr(plant, m)]
+        raise ConfigError(
+            f"plant factory {name} returned a {type(plant).__name__} without {', '.join(missing)}",
+            where="--plant",
+            accepted="an object with ts, reset(seed), step(command), truth() (protocol.Plant)",
+        )
+    if not math.isclose(float(plant.ts), scenario.ts, rel_tol=1e-9):
+        raise ConfigError(
+            f"plant factory {name} returned a plant at ts = {plant.ts!r} s",
+            where="--plant",
+            accepted=f"ts = {scenario.ts:g} s, the scenario's sample time",
+        )
+    return plant

@@ -1,0 +1,778 @@
+"""Scenarios: a patient, the ventilator settings, and the hose, leak, blower and sensor around them.
+
+A :class:`Scenario` is a frozen value that fully describes one simulated bench set-up; the plant
+(:mod:`virtual_bench.plant`) and the target profile are built from it. Units throughout: pressure
+mbar, flow L/s, volume L, time s, resistance mbar*s/L (quadratic resistance mbar*s^2/L^2),
+compliance L/mbar. Every value is validated when the dataclass is built; a bad value is a
+:class:`drivers.errors.ConfigError` that names the field and the accepted range.
+
+Named scenarios (:func:`scenario_names`)
+----------------------------------------
+``adult``, ``pediatric``, ``baby``
+    The paper's Table 1 (Reinders et al., IFAC 2020), from the shipped ``paper_patients.csv``.
+``iso-1`` ... ``iso-21``
+    The 21 pressure-control cases of ISO 80601-2-12 from the shipped CSV, converted to bench units
+    (1 cmH2O = 0.980665 mbar; C [L/mbar] = C [mL/cmH2O] / 1000 / 0.980665), with PEEP and PIP as
+    the ventilator's PEEP and IPAP, Te = 60/rate - Ti. ISO gives no leak: these use the paper's
+    hose and leak like the three paper patients.
+
+All named scenarios share the default :class:`Hose`, :class:`Leak`, :class:`BlowerModel` and
+:class:`SensorModel` (the paper used one hose-filter-leak configuration for all patients) and a
+50 ms rise time.
+
+Variants (name suffixes, combinable, at most one hose and one leak variant)
+---------------------------------------------------------------------------
+``+long-hose``
+    3 m hose: 8 samples propagation delay, R = 1.6 mbar*s/L, R2 = 2.5 mbar*s^2/L^2.
+``+short-hose``
+    1 m hose: 3 samples delay, R = 0.6, R2 = 0.9.
+``+narrow-hose``
+    15 mm pediatric hose with filter: 5 samples delay, R = 3.0, R2 = 6.0.
+``+no-leak``
+    No leak (non-vented circuit).
+``+small-leak`` / ``+large-leak``
+    Exhalation-port orifice with half / twice the default coefficient (about 0.22 / 0.88 L/s at
+    20 mbar).
+``+linear-leak``
+    A linear leak with the default's flow at 20 mbar (0.022 L/s/mbar).
+
+e.g. ``pediatric+long-hose``, ``adult+large-leak``, ``baby+no-leak``, ``iso-7+narrow-hose+no-leak``.
+
+Custom scenarios
+----------------
+A TOML file (any name given to :func:`get_scenario` that ends in ``.toml`` or is an existing file)::
+
+    name = "my-patient"          # optional; defaults to the file's stem
+    base = "pediatric"           # optional; a named scenario (with variants) to start from
+    ts = 0.002                   # optional
+
+    [patient]                    # required without a base
+    resistance = 20.0
+    compliance = 0.02
+
+    [ventilation]                # required without a base
+    rate_per_min = 15
+    peep_mbar = 5
+    ipap_mbar = 20
+    inspiratory_time_s = 1.2
+
+    [leak]                       # any of hose, leak, blower, sensor: keys override the defaults
+    k = 0.0
+
+Unknown keys (at any level) are errors naming the key and the file. Single values are changed
+with :func:`with_overrides` (``{"patient.resistance": 20}``), e.g. from ``--set KEY=VALUE`` on the
+command line (:func:`parse_overrides`).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import functools
+import math
+import types
+import typing
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from drivers.config import from_mapping, load_toml
+from drivers.errors import ConfigError
+
+MBAR_PER_CMH2O = 0.980665
+DEFAULT_TS = 0.002
+
+
+# ---------------------------------------------------------------------------------------------
+# validation helpers
+
+
+def _check_range(
+    where: str,
+    value: float,
+    low: float,
+    high: float,
+    *,
+    low_open: bool = False,
+    high_open: bool = False,
+    unit: str = "",
+) -> None:
+    """Raise a ConfigError unless ``low <(=) value <(=) high`` (NaN always fails)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(f"must be a number, got {value!r}", where=where)
+    ok_low = value > low if low_open else value >= low
+    ok_high = value < high if high_open else value <= high
+    if not (ok_low and ok_high) or math.isnan(value):
+        lo = "<" if low_open else "<="
+        hi = "<" if high_open else "<="
+        unit = f" {unit}" if unit else ""
+        raise ConfigError(
+            f"{value!r} is out of range",
+            where=where,
+            accepted=f"{low:g} {lo} x {hi} {high:g}{unit}",
+        )
+
+
+def _check_int(where: str, value: int, low: int, high: int, unit: str = "") -> None:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ConfigError(f"must be an integer, got {value!r}", where=where)
+    _check_range(where, value, low, high, unit=unit)
+
+
+# ---------------------------------------------------------------------------------------------
+# the parts of a scenario
+
+
+@dataclass(frozen=True)
+class Patient:
+    """ASL 5000-style patient: resistance in series with a linear compliance.
+
+    ``p_aw - p_lung = resistance * Q + resistance_quadratic * Q * |Q|`` (Q flow into the lung) and
+    ``C dp_lung/dt = Q``. With ``resistance_2`` and ``compliance_2`` a second compartment (linear
+    resistance, linear compliance) is connected in parallel at the airway opening.
+
+    Attributes
+    ----------
+    resistance
+        Linear airway resistance R1, mbar*s/L; 0 < R1 <= 1000.
+    compliance
+        Lung compliance C, L/mbar; 0 < C <= 1.
+    resistance_quadratic
+        Parabolic (Rohrer) coefficient R2, mbar*s^2/L^2; 0 <= R2 <= 1000.
+    resistance_2, compliance_2
+        Second compartment (both or neither), same units and ranges.
+    """
+
+    resistance: float
+    compliance: float
+    resistance_quadratic: float = 0.0
+    resistance_2: float | None = None
+    compliance_2: float | None = None
+
+    def __post_init__(self) -> None:
+        _check_range("patient.resistance", self.resistance, 0, 1000, low_open=True, unit="mbar*s/L")
+        _check_range("patient.compliance", self.compliance, 0, 1, low_open=True, unit="L/mbar")
+        _check_range(
+            "patient.resistance_quadratic",
+            self.resistance_quadratic,
+            0,
+            1000,
+            unit="mbar*s^2/L^2",
+        )
+        if (self.resistance_2 is None) != (self.compliance_2 is None):
+            raise ConfigError(
+                "a second compartment needs both resistance_2 and compliance_2",
+                where="patient.resistance_2"
+                if self.resistance_2 is None
+                else "patient.compliance_2",
+                accepted="both set, or neither",
+            )
+        if self.resistance_2 is not None:
+            _check_range(
+                "patient.resistance_2", self.resistance_2, 0, 1000, low_open=True, unit="mbar*s/L"
+            )
+            _check_range(
+                "patient.compliance_2", self.compliance_2, 0, 1, low_open=True, unit="L/mbar"
+            )
+
+    @property
+    def total_compliance(self) -> float:
+        """Sum of the compartments' compliances, L/mbar."""
+        return self.compliance + (self.compliance_2 or 0.0)
+
+
+@dataclass(frozen=True)
+class Ventilation:
+    """Pressure-controlled ventilator settings (the target profile's parameters).
+
+    Attributes
+    ----------
+    rate_per_min
+        Respiratory rate, breaths/min; 0 < rate <= 150.
+    peep_mbar
+        Positive end-expiratory pressure, mbar; 0 <= PEEP <= 50.
+    ipap_mbar
+        Inspiratory pressure, mbar; PEEP < IPAP <= 80 (and at most the blower's p_max).
+    inspiratory_time_s
+        Ti, s; 0 < Ti < 60/rate. The expiratory time is Te = 60/rate - Ti.
+    rise_time_s
+        Duration of the pressure ramps of the target, s; 0 <= rise <= min(Ti, Te).
+    """
+
+    rate_per_min: float
+    peep_mbar: float
+    ipap_mbar: float
+    inspiratory_time_s: float
+    rise_time_s: float = 0.05
+
+    def __post_init__(self) -> None:
+        _check_range(
+            "ventilation.rate_per_min", self.rate_per_min, 0, 150, low_open=True, unit="1/min"
+        )
+        _check_range("ventilation.peep_mbar", self.peep_mbar, 0, 50, unit="mbar")
+        _check_range("ventilation.ipap_mbar", self.ipap_mbar, 0, 80, unit="mbar")
+        if not self.ipap_mbar > self.peep_mbar:
+            raise ConfigError(
+                f"IPAP {self.ipap_mbar:g} mbar is not above PEEP {self.peep_mbar:g} mbar",
+                where="ventilation.ipap_mbar",
+                accepted=f"{self.peep_mbar:g} < IPAP <= 80 mbar",
+            )
+        _check_range(
+            "ventilation.inspiratory_time_s",
+            self.inspiratory_time_s,
+            0,
+            self.period_s,
+            low_open=True,
+            high_open=True,
+            unit=f"s (shorter than the period 60/rate = {self.period_s:g} s)",
+        )
+        _check_range(
+            "ventilation.rise_time_s",
+            self.rise_time_s,
+            0,
+            min(self.inspiratory_time_s, self.expiratory_time_s),
+            unit="s (at most Ti and Te)",
+        )
+
+    @property
+    def period_s(self) -> float:
+        """Breath period 60/rate, s."""
+        return 60.0 / self.rate_per_min
+
+    @property
+    def expiratory_time_s(self) -> float:
+        """Te = 60/rate - Ti, s."""
+        return self.period_s - self.inspiratory_time_s
+
+
+@dataclass(frozen=True)
+class Hose:
+    """Hose and filter from the blower outlet to the Y-piece.
+
+    ``p_out(t - delay) - p_aw = resistance * Q + resistance_quadratic * Q * |Q|``.
+
+    Attributes
+    ----------
+    resistance
+        Linear resistance, mbar*s/L; 0.01 <= R <= 100 (it must be positive: it keeps the
+        Y-piece node well posed at zero flow).
+    resistance_quadratic
+        Quadratic (turbulent) coefficient, mbar*s^2/L^2; 0 <= R2 <= 100.
+    delay_samples
+        Pressure-wave propagation delay outlet -> Y-piece, samples; 0 <= delay <= 100.
+    """
+
+    resistance: float = 1.0
+    resistance_quadratic: float = 1.5
+    delay_samples: int = 5
+
+    def __post_init__(self) -> None:
+        _check_range("hose.resistance", self.resistance, 0.01, 100, unit="mbar*s/L")
+        _check_range(
+            "hose.resistance_quadratic", self.resistance_quadratic, 0, 100, unit="mbar*s^2/L^2"
+        )
+        _check_int("hose.delay_samples", self.delay_samples, 0, 100, unit="samples")
+
+
+LEAK_KINDS = ("orifice", "linear")
+
+
+@dataclass(frozen=True)
+class Leak:
+    """Intentional leak at the Y-piece (exhalation port that flushes CO2), to ambient.
+
+    ``orifice``: ``Q = k * p / sqrt(|p| + p_laminar)``, i.e. ``k*sqrt(p)`` for ``p >> p_laminar``
+    with a smooth linear region near 0 (slope ``k/sqrt(p_laminar)``) so the flow law is
+    differentiable through zero. ``linear``: ``Q = k * p``.
+
+    Attributes
+    ----------
+    kind
+        ``"orifice"`` or ``"linear"``.
+    k
+        Orifice: L/s/sqrt(mbar); linear: L/s/mbar; 0 <= k <= 2 (0 = no leak). The default 0.1
+        gives 0.44 L/s at 20 mbar and 0.21 L/s at 5 mbar.
+    p_laminar_mbar
+        Width of the orifice's linear region, mbar; 0.01 <= p <= 10.
+    """
+
+    kind: str = "orifice"
+    k: float = 0.1
+    p_laminar_mbar: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.kind not in LEAK_KINDS:
+            raise ConfigError(
+                f"unknown leak kind {self.kind!r}",
+                where="leak.kind",
+                accepted=", ".join(LEAK_KINDS),
+            )
+        unit = "L/s/sqrt(mbar)" if self.kind == "orifice" else "L/s/mbar"
+        _check_range("leak.k", self.k, 0, 2, unit=unit)
+        _check_range("leak.p_laminar_mbar", self.p_laminar_mbar, 0.01, 10, unit="mbar")
+
+    def flow(self, p_mbar: float) -> float:
+        """Leak flow at Y-piece pressure ``p_mbar``, L/s (reference; the plant inlines it)."""
+        if self.kind == "linear":
+            return self.k * p_mbar
+        return self.k * p_mbar / math.sqrt(abs(p_mbar) + self.p_laminar_mbar)
+
+
+@dataclass(frozen=True)
+class BlowerModel:
+    """Blower: set-point (mbar) -> dead time -> lag(s) -> slew limit -> outlet pressure.
+
+    Attributes
+    ----------
+    dead_time_samples
+        Pure delay of the command, samples; 0 <= d <= 50.
+    time_constant_s
+        Main pressure time constant, s; 0.001 <= tau <= 1 (default 15 ms).
+    second_time_constant_s
+        Optional second lag in cascade, s (0 = first order); 0 <= tau2 <= 1.
+    p_max_mbar
+        Highest outlet pressure; commands are clamped to [0, p_max]; 1 <= p_max <= 150.
+    slew_rate_mbar_per_s
+        Largest rate of change of the outlet pressure, mbar/s; 10 <= slew <= 1e6. The default
+        2500 mbar/s does not limit a 30 mbar rise in 50 ms.
+    """
+
+    dead_time_samples: int = 1
+    time_constant_s: float = 0.015
+    second_time_constant_s: float = 0.0
+    p_max_mbar: float = 60.0
+    slew_rate_mbar_per_s: float = 2500.0
+
+    def __post_init__(self) -> None:
+        _check_int("blower.dead_time_samples", self.dead_time_samples, 0, 50, unit="samples")
+        _check_range("blower.time_constant_s", self.time_constant_s, 0.001, 1, unit="s")
+        _check_range("blower.second_time_constant_s", self.second_time_constant_s, 0, 1, unit="s")
+        _check_range("blower.p_max_mbar", self.p_max_mbar, 1, 150, unit="mbar")
+        _check_range(
+            "blower.slew_rate_mbar_per_s", self.slew_rate_mbar_per_s, 10, 1e6, unit="mbar/s"
+        )
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """Pilot-line pressure sensor at the Y-piece.
+
+    measured = quantise(lag(p_aw(t - delay)) + offset + noise).
+
+    Attributes
+    ----------
+    delay_samples
+        Transport delay of the pilot line, samples; 0 <= d <= 100.
+    time_constant_s
+        First-order lag of line and transducer, s; 0 <= tau <= 0.5 (0 = none; default 3 ms).
+    noise_sigma_mbar
+        Standard deviation of white Gaussian noise, mbar; 0 <= sigma <= 5.
+    quantisation_mbar
+        Resolution (round to nearest), mbar; 0 <= q <= 1 (0 = none).
+    offset_mbar
+        Zero offset, mbar; -5 <= offset <= 5.
+    """
+
+    delay_samples: int = 5
+    time_constant_s: float = 0.003
+    noise_sigma_mbar: float = 0.02
+    quantisation_mbar: float = 0.01
+    offset_mbar: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check_int("sensor.delay_samples", self.delay_samples, 0, 100, unit="samples")
+        _check_range("sensor.time_constant_s", self.time_constant_s, 0, 0.5, unit="s")
+        _check_range("sensor.noise_sigma_mbar", self.noise_sigma_mbar, 0, 5, unit="mbar")
+        _check_range("sensor.quantisation_mbar", self.quantisation_mbar, 0, 1, unit="mbar")
+        _check_range("sensor.offset_mbar", self.offset_mbar, -5, 5, unit="mbar")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One complete simulated set-up.
+
+    Attributes
+    ----------
+    name
+        Scenario name (a named scenario with its variants, or a custom name).
+    patient, ventilation, hose, leak, blower, sensor
+        The parts, see their classes.
+    ts
+        Sample time, s; 1e-4 <= ts <= 0.1 (default 2 ms). The breath has
+        ``samples_per_breath = round(60/rate / ts)`` samples (at least 4 each in Ti and Te).
+    """
+
+    name: str
+    patient: Patient
+    ventilation: Ventilation
+    hose: Hose = field(default_factory=Hose)
+    leak: Leak = field(default_factory=Leak)
+    blower: BlowerModel = field(default_factory=BlowerModel)
+    sensor: SensorModel = field(default_factory=SensorModel)
+    ts: float = DEFAULT_TS
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise ConfigError("a scenario needs a non-empty name", where="name")
+        for attr, cls in _PART_CLASSES.items():
+            if not isinstance(getattr(self, attr), cls):
+                raise ConfigError(
+                    f"expected a {cls.__name__}, got {type(getattr(self, attr)).__name__}",
+                    where=attr,
+                )
+        _check_range("ts", self.ts, 1e-4, 0.1, unit="s")
+        vent = self.ventilation
+        if vent.ipap_mbar > self.blower.p_max_mbar:
+            raise ConfigError(
+                f"IPAP {vent.ipap_mbar:g} mbar is above the blower's p_max "
+                f"{self.blower.p_max_mbar:g} mbar",
+                where="ventilation.ipap_mbar",
+                accepted=f"{vent.peep_mbar:g} < IPAP <= {self.blower.p_max_mbar:g} mbar",
+            )
+        for where, duration in (
+            ("ventilation.inspiratory_time_s", vent.inspiratory_time_s),
+            ("ventilation.expiratory_time_s (60/rate - Ti)", vent.expiratory_time_s),
+        ):
+            if duration < 4 * self.ts:
+                raise ConfigError(
+                    f"{duration:g} s is shorter than 4 samples of {self.ts:g} s",
+                    where=where,
+                    accepted=f">= {4 * self.ts:g} s",
+                )
+
+    @property
+    def samples_per_breath(self) -> int:
+        """N, the breath period in samples (60/rate / ts, rounded)."""
+        return round(self.ventilation.period_s / self.ts)
+
+    @property
+    def total_delay_samples(self) -> int:
+        """Pure delay command -> measured pressure, samples, counting the step's own sample."""
+        return (
+            self.blower.dead_time_samples + self.hose.delay_samples + self.sensor.delay_samples + 1
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """All fields as nested plain dicts (JSON/TOML-friendly)."""
+        return dataclasses.asdict(self)
+
+
+_PART_CLASSES: dict[str, type] = {
+    "patient": Patient,
+    "ventilation": Ventilation,
+    "hose": Hose,
+    "leak": Leak,
+    "blower": BlowerModel,
+    "sensor": SensorModel,
+}
+
+
+# ---------------------------------------------------------------------------------------------
+# named scenarios and variants
+
+HOSE_VARIANTS: dict[str, Hose] = {
+    "long-hose": Hose(resistance=1.6, resistance_quadratic=2.5, delay_samples=8),
+    "short-hose": Hose(resistance=0.6, resistance_quadratic=0.9, delay_samples=3),
+    "narrow-hose": Hose(resistance=3.0, resistance_quadratic=6.0, delay_samples=5),
+}
+LEAK_VARIANTS: dict[str, Leak] = {
+    "no-leak": Leak(k=0.0),
+    "small-leak": Leak(k=0.05),
+    "large-leak": Leak(k=0.2),
+    "linear-leak": Leak(kind="linear", k=0.022),
+}
+
+
+def variant_names() -> tuple[str, ...]:
+    """The accepted ``+suffix`` variants, hose variants first."""
+    return (*HOSE_VARIANTS, *LEAK_VARIANTS)
+
+
+def _read_csv(filename: str) -> list[dict[str, str]]:
+    text = resources.files("virtual_bench.data").joinpath(filename).read_text(encoding="utf-8")
+    return list(csv.DictReader(text.splitlines()))
+
+
+def _paper_scenarios() -> dict[str, Scenario]:
+    out = {}
+    for row in _read_csv("paper_patients.csv"):
+        ventilation = Ventilation(
+            rate_per_min=float(row["rate_per_min"]),
+            peep_mbar=float(row["peep_mbar"]),
+            ipap_mbar=float(row["ipap_mbar"]),
+            inspiratory_time_s=float(row["inspiratory_time_s"]),
+        )
+        # The CSV also lists Te; it must agree with the rate (it does for the paper's three).
+        te = float(row["expiratory_time_s"])
+        if abs(te - ventilation.expiratory_time_s) > 1e-9:
+            raise ConfigError(
+                f"Te {te:g} s disagrees with 60/rate - Ti = {ventilation.expiratory_time_s:g} s",
+                where=f"paper_patients.csv:{row['name']}",
+            )
+        patient = Patient(
+            resistance=float(row["resistance_mbar_s_per_l"]),
+            compliance=float(row["compliance_l_per_mbar"]),
+        )
+        out[row["name"]] = Scenario(row["name"], patient, ventilation)
+    return out
+
+
+def _iso_scenarios() -> dict[str, Scenario]:
+    out = {}
+    for row in _read_csv("iso_80601_2_12_pressure_control.csv"):
+        name = f"iso-{int(row['case'])}"
+        patient = Patient(
+            resistance=float(row["resistance_cmh2o_s_per_l"]) * MBAR_PER_CMH2O,
+            compliance=float(row["compliance_ml_per_cmh2o"]) / 1000.0 / MBAR_PER_CMH2O,
+        )
+        ventilation = Ventilation(
+            rate_per_min=float(row["rate_per_min"]),
+            peep_mbar=float(row["peep_cmh2o"]) * MBAR_PER_CMH2O,
+            ipap_mbar=float(row["pip_cmh2o"]) * MBAR_PER_CMH2O,
+            inspiratory_time_s=float(row["inspiratory_time_s"]),
+        )
+        out[name] = Scenario(name, patient, ventilation)
+    return out
+
+
+def iso_expected_tidal_volume_l(name: str) -> float:
+    """The ISO listing's expected tidal volume of case ``iso-N``, L (as listed, for reference)."""
+    for row in _read_csv("iso_80601_2_12_pressure_control.csv"):
+        if f"iso-{int(row['case'])}" == name:
+            return float(row["expected_tidal_volume_ml"]) / 1000.0
+    raise ConfigError(f"unknown ISO case {name!r}", where="scenario", accepted="iso-1 ... iso-21")
+
+
+@functools.cache  # the CSVs are read once; scenarios are frozen values
+def _named_scenarios() -> dict[str, Scenario]:
+    return {**_paper_scenarios(), **_iso_scenarios()}
+
+
+def scenario_names() -> tuple[str, ...]:
+    """Names of the shipped scenarios: adult, pediatric, baby, iso-1 ... iso-21 (in that order)."""
+    return tuple(_named_scenarios())
+
+
+def _accepted_names() -> str:
+    return (
+        ", ".join(scenario_names())
+        + "; optionally followed by +variant (one hose, one leak) from: "
+        + ", ".join(variant_names())
+        + "; or a .toml file"
+    )
+
+
+def named_scenario(name: str) -> Scenario:
+    """A shipped scenario by name, with ``+variant`` suffixes applied.
+
+    Raises
+    ------
+    ConfigError
+        For an unknown base name or variant (listing the accepted names) or two variants of the
+        same kind.
+    """
+    base_name, *variants = name.strip().split("+")
+    named = _named_scenarios()
+    if base_name not in named:
+        raise ConfigError(
+            f"unknown scenario {base_name!r}", where="scenario", accepted=_accepted_names()
+        )
+    scenario = named[base_name]
+    hose_set = leak_set = None
+    for variant in variants:
+        if variant in HOSE_VARIANTS:
+            if hose_set:
+                raise ConfigError(
+                    f"two hose variants {hose_set!r} and {variant!r}",
+                    where=f"scenario {name!r}",
+                    accepted="at most one of " + ", ".join(HOSE_VARIANTS),
+                )
+            hose_set = variant
+            scenario = dataclasses.replace(scenario, hose=HOSE_VARIANTS[variant])
+        elif variant in LEAK_VARIANTS:
+            if leak_set:
+                raise ConfigError(
+                    f"two leak variants {leak_set!r} and {variant!r}",
+                    where=f"scenario {name!r}",
+                    accepted="at most one of " + ", ".join(LEAK_VARIANTS),
+                )
+            leak_set = variant
+            scenario = dataclasses.replace(scenario, leak=LEAK_VARIANTS[variant])
+        else:
+            raise ConfigError(
+                f"unknown scenario variant {variant!r}",
+                where=f"scenario {name!r}",
+                accepted=", ".join(variant_names()),
+            )
+    canonical = "+".join([base_name, *variants])
+    return dataclasses.replace(scenario, name=canonical)
+
+
+# ---------------------------------------------------------------------------------------------
+# custom scenarios: TOML files and overrides
+
+_TOP_KEYS = ("name", "base", "ts", *_PART_CLASSES)
+
+
+def _relocated(exc: ConfigError, prefix: str) -> ConfigError:
+    """The same error with ``prefix`` (a file) in front of its ``where``, unless already there."""
+    where = exc.where or ""
+    if not where.startswith(prefix):
+        where = f"{prefix}:{where}" if where else prefix
+    return ConfigError(exc.message, where=where, accepted=exc.accepted)
+
+
+def scenario_from_mapping(
+    data: Mapping[str, Any], where: str = "<scenario>", default_name: str = "custom"
+) -> Scenario:
+    """Build a scenario from a mapping shaped like the TOML file (see the module docstring).
+
+    Raises
+    ------
+    ConfigError
+        Unknown keys (naming key and ``where``), wrong types, missing patient/ventilation without a
+        base, or any out-of-range value (naming ``where`` and the field).
+    """
+    unknown = sorted(set(data) - set(_TOP_KEYS))
+    if unknown:
+        raise ConfigError(f"unknown key {unknown[0]!r}", where=where, accepted=", ".join(_TOP_KEYS))
+    try:
+        base_name = data.get("base")
+        if base_name is not None and not isinstance(base_name, str):
+            raise ConfigError("must be a scenario name", where=f"{where}:base")
+        base = named_scenario(base_name) if base_name is not None else None
+        name = data.get("name", default_name if base is None else base.name)
+        if not isinstance(name, str):
+            raise ConfigError("must be a string", where=f"{where}:name")
+        parts: dict[str, Any] = {}
+        for attr, cls in _PART_CLASSES.items():
+            table = data.get(attr)
+            if table is not None and not isinstance(table, Mapping):
+                raise ConfigError(f"expected a table [{attr}]", where=f"{where}:{attr}")
+            if table is None and base is None and attr in ("patient", "ventilation"):
+                raise ConfigError(
+                    f"missing table [{attr}]",
+                    where=where,
+                    accepted=f"a [{attr}] table, or base = a scenario name",
+                )
+            merged = dataclasses.asdict(getattr(base, attr)) if base is not None else {}
+            # from_mapping checks unknown keys of the user's table, then builds the merged one
+            unknown = sorted(set(table or {}) - {f.name for f in dataclasses.fields(cls)})
+            if unknown:
+                raise ConfigError(
+                    f"unknown key {unknown[0]!r}",
+                    where=f"{where}:{attr}",
+                    accepted=", ".join(f.name for f in dataclasses.fields(cls)),
+                )
+            merged.update(table or {})
+            if table is None and base is None:
+                parts[attr] = cls()
+            else:
+                parts[attr] = from_mapping(cls, merged, f"{where}:{attr}")
+        ts = data.get("ts", base.ts if base is not None else DEFAULT_TS)
+        if isinstance(ts, bool) or not isinstance(ts, int | float):
+            raise ConfigError(
+                f"wrong type {type(ts).__name__}", where=f"{where}:ts", accepted="a number"
+            )
+        return Scenario(name=name, ts=float(ts), **parts)
+    except ConfigError as exc:
+        raise _relocated(exc, where) from None
+
+
+def load_scenario_file(path: str | Path) -> Scenario:
+    """Read a custom scenario from a TOML file (see the module docstring for the format)."""
+    path = Path(path)
+    return scenario_from_mapping(load_toml(path), where=str(path), default_name=path.stem)
+
+
+def get_scenario(name_or_path: str | Path) -> Scenario:
+    """A named scenario (with ``+variant`` suffixes) or a custom one from a TOML file.
+
+    Raises
+    ------
+    ConfigError
+        Unknown name (listing the accepted names), or a bad file.
+    """
+    text = str(name_or_path)
+    if isinstance(name_or_path, Path) or text.endswith(".toml") or Path(text).is_file():
+        return load_scenario_file(text)
+    return named_scenario(text)
+
+
+def _override_value(key: str, raw: Any, tp: Any) -> Any:
+    """Convert ``raw`` (a string from the command line, or a value) to field type ``tp``."""
+    options = (
+        typing.get_args(tp) if typing.get_origin(tp) in (typing.Union, types.UnionType) else (tp,)
+    )
+    if isinstance(raw, str):
+        if raw.strip().lower() in ("none", "") and type(None) in options:
+            return None
+        for option in options:
+            try:
+                if option is int:
+                    return int(raw)
+                if option is float:
+                    return float(raw)
+                if option is str:
+                    return raw
+            except ValueError:
+                continue
+        raise ConfigError(
+            f"cannot read {raw!r}",
+            where=key,
+            accepted=" or ".join(getattr(o, "__name__", str(o)) for o in options),
+        )
+    return raw
+
+
+def with_overrides(scenario: Scenario, overrides: Mapping[str, Any]) -> Scenario:
+    """A copy of ``scenario`` with single values replaced, e.g. ``{"patient.resistance": 20}``.
+
+    Keys are ``part.field`` (``patient``, ``ventilation``, ``hose``, ``leak``, ``blower``,
+    ``sensor``) or ``ts`` / ``name``; values may be strings (from the command line), converted to
+    the field's type. The result is validated as a whole.
+
+    Raises
+    ------
+    ConfigError
+        Unknown key (naming it and the accepted keys), unreadable or out-of-range value.
+    """
+    changes: dict[str, dict[str, Any]] = {}
+    top: dict[str, Any] = {}
+    for key, raw in overrides.items():
+        if key in ("ts", "name"):
+            top[key] = _override_value(key, raw, float if key == "ts" else str)
+            continue
+        part, _, fname = key.partition(".")
+        cls = _PART_CLASSES.get(part)
+        hints = typing.get_type_hints(cls) if cls else {}
+        if cls is None or fname not in hints:
+            accepted = ["ts", "name"] + [
+                f"{p}.{f.name}" for p, c in _PART_CLASSES.items() for f in dataclasses.fields(c)
+            ]
+            raise ConfigError(
+                f"unknown scenario key {key!r}", where="override", accepted=", ".join(accepted)
+            )
+        changes.setdefault(part, {})[fname] = _override_value(key, raw, hints[fname])
+    parts = {
+        part: dataclasses.replace(getattr(scenario, part), **values)
+        for part, values in changes.items()
+    }
+    return dataclasses.replace(scenario, **parts, **top)
+
+
+def parse_overrides(items: Iterable[str]) -> dict[str, str]:
+    """``["patient.resistance=20"]`` -> ``{"patient.resistance": "20"}`` (see with_overrides)."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(
+                f"cannot read override {item!r}",
+                where="override",
+                accepted="KEY=VALUE, e.g. patient.resistance=20",
+            )
+        out[key.strip()] = value.strip()
+    return out
