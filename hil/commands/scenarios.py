@@ -1,0 +1,109 @@
+"""``hil scenarios [NAME] [--json]``: the shipped scenarios as a table, or one scenario in full."""
+
+from __future__ import annotations
+
+import json
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "scenarios",
+        help="list the named patient scenarios, or show one in full",
+        description=(
+            "Without NAME: a table of every named scenario (adult, pediatric, baby, iso-1 ... "
+            "iso-21). With NAME (a name with +variant suffixes, e.g. pediatric+long-hose, or a "
+            ".toml file): every value of that scenario."
+        ),
+    )
+    parser.add_argument("name", nargs="?", metavar="NAME", help="scenario name or .toml file")
+    parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    parser.set_defaults(handler=handler)
+
+
+def _summary(scenario) -> dict:
+    vent, patient = scenario.ventilation, scenario.patient
+    return {
+        "name": scenario.name,
+        "resistance_mbar_s_per_l": patient.resistance,
+        "compliance_l_per_mbar": patient.total_compliance,
+        "rate_per_min": vent.rate_per_min,
+        "peep_mbar": vent.peep_mbar,
+        "ipap_mbar": vent.ipap_mbar,
+        "inspiratory_time_s": vent.inspiratory_time_s,
+        "expiratory_time_s": vent.expiratory_time_s,
+        "samples_per_breath": scenario.samples_per_breath,
+    }
+
+
+def _full(scenario) -> dict:
+    out = scenario.to_dict()
+    out["derived"] = {
+        "period_s": scenario.ventilation.period_s,
+        "expiratory_time_s": scenario.ventilation.expiratory_time_s,
+        "samples_per_breath": scenario.samples_per_breath,
+        "total_delay_samples": scenario.total_delay_samples,
+        "time_constant_s": (scenario.patient.resistance + scenario.hose.resistance)
+        * scenario.patient.total_compliance,
+    }
+    return out
+
+
+def handler(args) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from virtual_bench.scenarios import get_scenario, scenario_names, variant_names
+
+    console = Console()
+    if args.name:
+        scenario = get_scenario(args.name)
+        data = _full(scenario)
+        if args.json:
+            print(json.dumps(data, indent=2))
+            return 0
+        table = Table(title=f"scenario {scenario.name}", show_header=True)
+        table.add_column("part")
+        table.add_column("field")
+        table.add_column("value", justify="right")
+        for part, values in data.items():
+            if not isinstance(values, dict):
+                table.add_row(part, "", f"{values}")
+                continue
+            for key, value in values.items():
+                text = f"{value:.6g}" if isinstance(value, float) else f"{value}"
+                table.add_row(part, key, text)
+                part = ""
+        console.print(table)
+        return 0
+
+    rows = [_summary(get_scenario(name)) for name in scenario_names()]
+    if args.json:
+        print(json.dumps({"scenarios": rows, "variants": list(variant_names())}, indent=2))
+        return 0
+    table = Table(
+        title="named scenarios",
+        caption=(
+            "R mbar*s/L, C mL/mbar, rate 1/min, PEEP/IPAP mbar, Ti/Te s, N samples per breath; "
+            "hose, leak, blower and sensor: the paper's defaults"
+        ),
+    )
+    table.add_column("name", no_wrap=True)
+    for header in ("R", "C", "rate", "PEEP", "IPAP", "Ti", "Te", "N"):
+        table.add_column(header, justify="right", no_wrap=True)
+    for row in rows:
+        table.add_row(
+            row["name"],
+            f"{row['resistance_mbar_s_per_l']:.4g}",
+            f"{row['compliance_l_per_mbar'] * 1000:.4g}",
+            f"{row['rate_per_min']:g}",
+            f"{row['peep_mbar']:.4g}",
+            f"{row['ipap_mbar']:.4g}",
+            f"{row['inspiratory_time_s']:g}",
+            f"{row['expiratory_time_s']:.4g}",
+            f"{row['samples_per_breath']}",
+        )
+    console.print(table)
+    console.print(
+        "variants (append to a name, e.g. pediatric+long-hose): " + ", ".join(variant_names())
+    )
+    return 0
