@@ -1,0 +1,1020 @@
+"""Record a run to MCAP off the control thread, and read a recording (whole or truncated) back.
+
+Layout of a recording (every message JSON, every schema a Foxglove-compatible JSON Schema with
+``jsonschema`` encoding, so Foxglove, ``mcap info`` and any MCAP reader open it):
+
+=============================  =====================================================================
+Topic                          One message per ...
+=============================  =====================================================================
+``/<controller>/pressure``     sample: t, breath, target, measured, error, command, rc_output,
+                               saturated, learning (what the controller saw and did)
+``/<controller>/blower``       sample: t, command (mbar, after saturation), saturated
+``/<controller>/timing``       sample: t, latency_s (tick latency past its deadline)
+``/<controller>/truth``        sample, only where the ground truth exists (virtual rig): p_aw,
+                               p_lung, q_patient, volume, q_leak, p_out
+``/<controller>/breath``       breath: the metrics of :func:`hil.metrics.breath_metrics`
+``/events``                    event: t, kind, severity, message, controller, detail
+``/log``                       event again, as ``foxglove.Log`` so Foxglove's Log panel lists it
+=============================  =====================================================================
+
+The controller is the first topic level (``/rc/pressure``, ``/integral/pressure``): a run that
+holds the integral controller and then the RC keeps them apart without a field per message, and
+a plot of one topic shows one controller. Each controller's run time ``t`` starts at 0; the log
+time of a sample is the run's start (wall clock, ns) plus ``t``; the message ``sequence`` is the
+sample's index within its controller's run, which is how :func:`read_run` lines the topics up.
+
+The run's configuration, design and software versions go in as metadata records (``run``,
+``recorder`` and one per nested table of the metadata) and, losslessly, as the attachment
+``metadata.json``; whole files (design JSON, config TOML) as attachments under their own names.
+The design's plot data (FRFs, fit, stability condition; see :func:`design_plots_json`) is the
+attachment :data:`DESIGN_PLOTS_ATTACHMENT`, which ``hil view`` and ``hil report`` draw.
+
+Durability: the logger thread closes the open chunk and flushes (and fsyncs) the file at least
+every ``flush_interval_s`` (0.5 s), so a crash or SIGKILL loses at most about that, plus what is
+still queued (the loop hands over a block every 0.5 s). :func:`read_run` reads such a file (no
+footer, maybe a partial last chunk) up to its last whole chunk.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import platform
+import queue
+import re
+import struct
+import sys
+import threading
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.errors import BenchError, ConfigError
+from hil.records import CHANNEL_INDEX, SAMPLE_CHANNELS, RunEvent, SampleBlock
+
+# Bumped when the layout above changes in a way a reader must know about.
+RECORDING_FORMAT_VERSION = 1
+MCAP_PROFILE = ""  # no ROS profile: plain JSON messages
+METADATA_ATTACHMENT = "metadata.json"
+DESIGN_PLOTS_ATTACHMENT = "design_plots.json"
+
+PRESSURE_FIELDS = (
+    "t",
+    "breath",
+    "target",
+    "measured",
+    "error",
+    "command",
+    "rc_output",
+    "saturated",
+    "learning",
+)
+BLOWER_FIELDS = ("t", "command", "saturated")
+TIMING_FIELDS = ("t", "latency_s")
+TRUTH_FIELDS = ("t", "p_aw", "p_lung", "q_patient", "volume", "q_leak", "p_out")
+SAMPLE_TOPICS = {
+    "pressure": PRESSURE_FIELDS,
+    "blower": BLOWER_FIELDS,
+    "timing": TIMING_FIELDS,
+    "truth": TRUTH_FIELDS,
+}
+
+_DESCRIPTIONS = {
+    "t": "run time of the sample, s (k * Ts, from 0 for each controller)",
+    "breath": "breath index, 0-based",
+    "target": "target airway pressure, mbar",
+    "measured": "measured (pilot-line) airway pressure, mbar",
+    "error": "target - measured, mbar",
+    "command": "blower command sent, after saturation, mbar",
+    "rc_output": "repetitive-controller memory output added to the error, mbar",
+    "saturated": "1 while the blower command is saturated, else 0",
+    "learning": "1 while the RC memory learns, 0 while frozen or absent",
+    "latency_s": "tick latency past its deadline, s (0 in lockstep and direct runs)",
+    "p_aw": "true airway pressure at the patient, mbar",
+    "p_lung": "lung pressure, mbar",
+    "q_patient": "patient flow, L/s (positive into the lung)",
+    "volume": "lung volume above rest, L",
+    "q_leak": "leak flow, L/s",
+    "p_out": "blower outlet pressure, mbar",
+}
+
+
+def _sample_schema(title: str, fields: tuple[str, ...], required: tuple[str, ...]) -> dict:
+    props = {
+        name: {
+            "type": "integer" if name == "breath" else "number",
+            "description": _DESCRIPTIONS[name],
+        }
+        for name in fields
+    }
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": title,
+        "type": "object",
+        "properties": props,
+        "required": list(required),
+    }
+
+
+SCHEMAS: dict[str, dict] = {
+    "hil.Pressure": _sample_schema("hil.Pressure", PRESSURE_FIELDS, PRESSURE_FIELDS),
+    "hil.Blower": _sample_schema("hil.Blower", BLOWER_FIELDS, BLOWER_FIELDS),
+    "hil.Timing": _sample_schema("hil.Timing", TIMING_FIELDS, TIMING_FIELDS),
+    # A truth field that is not finite is left out of its message.
+    "hil.Truth": _sample_schema("hil.Truth", TRUTH_FIELDS, ("t",)),
+    "hil.Breath": {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": "hil.Breath",
+        "type": "object",
+        "description": "Metrics of one breath (hil.metrics.breath_metrics); null where undefined",
+        "properties": {
+            "t": {"type": "number", "description": "run time when the breath was recorded, s"},
+            "controller": {"type": "string"},
+        },
+        "additionalProperties": {"type": ["number", "null"]},
+    },
+    "hil.Event": {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": "hil.Event",
+        "type": "object",
+        "properties": {
+            "t": {"type": "number", "description": "run time, s"},
+            "kind": {"type": "string"},
+            "severity": {"type": "string", "enum": ["info", "warning", "fault"]},
+            "message": {"type": "string"},
+            "controller": {"type": "string"},
+            "detail": {"type": "object"},
+        },
+        "required": ["t", "kind", "severity", "message"],
+    },
+    # Foxglove's well-known log schema, so its Log panel shows the events.
+    "foxglove.Log": {
+        "title": "foxglove.Log",
+        "type": "object",
+        "properties": {
+            "timestamp": {
+                "type": "object",
+                "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+            },
+            "level": {"type": "integer", "description": "1 debug, 2 info, 3 warning, 4 error"},
+            "message": {"type": "string"},
+            "name": {"type": "string"},
+            "file": {"type": "string"},
+            "line": {"type": "integer"},
+        },
+    },
+}
+_TOPIC_SCHEMA = {
+    "pressure": "hil.Pressure",
+    "blower": "hil.Blower",
+    "timing": "hil.Timing",
+    "truth": "hil.Truth",
+    "breath": "hil.Breath",
+}
+_LOG_LEVEL = {"info": 2, "warning": 3, "fault": 4}
+_CONTROLLER_NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
+
+
+def sample_templates(significant_digits: int | None) -> dict[str, str]:
+    """%-format templates producing one JSON object per sample, per sample topic.
+
+    ``significant_digits=None`` writes every float as its shortest exact repr (lossless, ~2.4x
+    slower to format, ~1.5x larger); an integer ``g`` writes ``%.<g>g`` (t always to 1 us).
+    """
+    value = "%r" if significant_digits is None else f"%.{int(significant_digits)}g"
+    templates = {}
+    for kind, fields in SAMPLE_TOPICS.items():
+        parts = []
+        for name in fields:
+            if name == "breath":
+                parts.append(f'"{name}":%d')
+            elif name == "t" and significant_digits is not None:
+                parts.append(f'"{name}":%.6f')
+            else:
+                parts.append(f'"{name}":{value}')
+        templates[kind] = "{" + ",".join(parts) + "}"
+    return templates
+
+
+_ROWS = {topic: [CHANNEL_INDEX[name] for name in fields] for topic, fields in SAMPLE_TOPICS.items()}
+
+
+def topic(controller: str, kind: str) -> str:
+    """The topic of ``kind`` (``pressure``, ``blower``, ``timing``, ``truth``, ``breath``)."""
+    return f"/{controller}/{kind}"
+
+
+def software_versions() -> dict[str, str]:
+    """Versions of Python, the bench and the libraries a recording depends on."""
+    versions = {"python": platform.python_version(), "platform": platform.platform()}
+    for dist in ("ventilator-rc-bench", "numpy", "scipy", "mcap", "rerun-sdk", "python-can"):
+        try:
+            versions[dist] = importlib_metadata.version(dist)
+        except importlib_metadata.PackageNotFoundError:
+            versions[dist] = "not installed"
+    return versions
+
+
+def default_recording_path(directory: str | Path = "runs", prefix: str = "run") -> Path:
+    """A timestamped path ``<directory>/<prefix>-YYYYmmdd-HHMMSS.mcap`` (the run prints it)."""
+    stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
+    return Path(directory) / f"{prefix}-{stamp}.mcap"
+
+
+def _json_safe(value: Any) -> Any:
+    """Replace non-finite floats (not JSON) by None, numpy scalars and arrays by Python values."""
+    if isinstance(value, float | np.floating):
+        value = float(value)
+        return value if math.isfinite(value) else None
+    if isinstance(value, np.integer | np.bool_):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return _json_safe(value.tolist())
+    if isinstance(value, Mapping):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, complex | np.complexfloating):
+        return [_json_safe(value.real), _json_safe(value.imag)]
+    if value is None or isinstance(value, bool | int | str):
+        return value
+    return str(value)
+
+
+def _metadata_records(metadata: Mapping[str, Any]) -> dict[str, dict[str, str]]:
+    """MCAP metadata is str -> str maps: one record per nested table, scalars in ``run``."""
+    records: dict[str, dict[str, str]] = {"run": {}}
+    for key, value in metadata.items():
+        if isinstance(value, Mapping):
+            records[str(key)] = {
+                str(k): v if isinstance(v, str) else json.dumps(_json_safe(v))
+                for k, v in value.items()
+            }
+        else:
+            records["run"][str(key)] = (
+                value if isinstance(value, str) else json.dumps(_json_safe(value))
+            )
+    return records
+
+
+def _media_type(name: str) -> str:
+    suffix = Path(name).suffix.lower()
+    return {
+        ".json": "application/json",
+        ".toml": "application/toml",
+        ".txt": "text/plain",
+        ".csv": "text/csv",
+        ".dbc": "text/plain",
+        ".png": "image/png",
+    }.get(suffix, "application/octet-stream")
+
+
+def encode_sample_messages(
+    kind: str, data: np.ndarray, first_sequence: int, start_ns: int, template: str
+) -> list[tuple[int, int, bytes]]:
+    """Encode one topic's messages for a block: ``[(log_time_ns, sequence, json_bytes), ...]``.
+
+    Rows with a non-finite value go through :func:`json.dumps` with the value left out (truth) or
+    ``null``; all other rows through ``template`` (from :func:`sample_templates`), which is
+    about 1.5x faster than ``json.dumps``.
+    """
+    rows = _ROWS[kind]
+    sub = data[rows]
+    n = sub.shape[1]
+    log_times = (start_ns + np.rint(sub[0] * 1e9)).astype(np.int64).tolist()
+    finite = np.isfinite(sub)
+    all_finite = finite.all(axis=0)
+    cols = sub.tolist()
+    fields = SAMPLE_TOPICS[kind]
+    out: list[tuple[int, int, bytes]] = []
+    if all_finite.all():
+        for i, row in enumerate(zip(*cols, strict=True)):
+            out.append((log_times[i], first_sequence + i, (template % row).encode()))
+        return out
+    truth = kind == "truth"
+    for i in range(n):
+        if all_finite[i]:
+            payload = template % tuple(c[i] for c in cols)
+        else:
+            if truth and not finite[1:, i].any():
+                continue  # no ground truth for this sample (hardware)
+            if not finite[0, i]:
+                continue  # no time, no message
+            msg = {}
+            for j, name in enumerate(fields):
+                v = cols[j][i]
+                if finite[j, i]:
+                    msg[name] = int(v) if name == "breath" else v
+                elif not truth:
+                    msg[name] = None
+            payload = json.dumps(msg)
+        out.append((log_times[i], first_sequence + i, payload.encode()))
+    return out
+
+
+# Items on the logger queue: (kind, payload).
+_START, _SAMPLES, _BREATH, _EVENT, _STOP = range(5)
+
+
+class McapRecorder:
+    """A :class:`hil.records.RecordSink` that writes the run to an MCAP file from its own thread.
+
+    Every ``write_*`` only enqueues (a few microseconds, no I/O, no encoding). If the bounded
+    queue is full the item is dropped, counted, and recorded as a ``record_dropped`` event as soon
+    as there is room: the control thread never waits on the disk.
+
+    Parameters
+    ----------
+    path
+        The ``.mcap`` file to create (its directory must exist; an existing file is replaced).
+    queue_items
+        Capacity of the queue, in items (a block of 250 samples is one item: 0.5 s of a 500 Hz
+        run). The default holds 64 s of blocks.
+    flush_interval_s
+        Longest time between a closed chunk reaching the file, s. Also the chunk's age bound.
+    chunk_size
+        Uncompressed bytes after which a chunk is closed early (a large backlog, a fast run).
+    compression
+        ``"zstd"`` (default), ``"lz4"`` or ``"none"``.
+    fsync
+        ``os.fsync`` after every flush, so the data survives a power loss, not only a crash.
+    block_when_full
+        For runs with no deadline (lockstep, direct): wait for room instead of dropping.
+    significant_digits
+        Sample values are written to this many significant digits (7: 1e-5 mbar at 20 mbar, far
+        below any sensor's resolution; t to 1 us), which formats 2.4x faster than exact floats.
+        None writes exact shortest reprs (lossless).
+    wall_clock_ns
+        Source of the run's start time, ns since the Unix epoch (a parameter for tests).
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        queue_items: int = 128,
+        flush_interval_s: float = 0.5,
+        chunk_size: int = 1 << 20,
+        compression: str = "zstd",
+        fsync: bool = True,
+        block_when_full: bool = False,
+        significant_digits: int | None = 7,
+        wall_clock_ns=time.time_ns,
+    ):
+        from mcap.writer import CompressionType, Writer
+
+        compressions = {
+            "zstd": CompressionType.ZSTD,
+            "lz4": CompressionType.LZ4,
+            "none": CompressionType.NONE,
+        }
+        if compression not in compressions:
+            raise ConfigError(
+                f"unknown MCAP compression {compression!r}", accepted=", ".join(compressions)
+            )
+        if flush_interval_s <= 0:
+            raise ConfigError("flush_interval_s must be > 0", accepted="a time in seconds > 0")
+        self.path = Path(path)
+        try:
+            self._file = open(self.path, "wb")
+        except OSError as exc:
+            raise ConfigError(
+                f"cannot create the recording: {exc.strerror}", where=str(path)
+            ) from None
+        self._writer = Writer(
+            self._file, chunk_size=chunk_size, compression=compressions[compression]
+        )
+        self._queue: queue.Queue = queue.Queue(maxsize=queue_items)
+        self._flush_interval_s = flush_interval_s
+        self._fsync = fsync
+        self._block_when_full = block_when_full
+        if significant_digits is not None and not 3 <= significant_digits <= 17:
+            raise ConfigError(
+                f"significant_digits {significant_digits} out of range", accepted="3..17 or None"
+            )
+        self._templates = sample_templates(significant_digits)
+        self._wall_clock_ns = wall_clock_ns
+        self._started = False
+        self._closed = False
+        self._dropped_items = 0  # written by the control thread only
+        self._dropped_samples = 0
+        self._reported_drops = 0  # read/written by the logger thread only
+        self.error: BaseException | None = None
+        # Logger-thread state.
+        self._start_ns = 0
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        self._sequence: dict[str, int] = {}
+        self._last_t: dict[str, float] = {}
+        self._event_seq = 0
+        self.counts: dict[str, int] = {}
+        self.samples_written = 0
+        self.encode_seconds = 0.0
+        self._thread = threading.Thread(
+            target=self._run, name=f"mcap:{self.path.name}", daemon=True
+        )
+        self._thread.start()
+
+    # ----- control thread: enqueue only ---------------------------------------------------------
+    def _put(self, item: tuple, samples: int = 0) -> None:
+        if self._closed:
+            raise BenchError("the recorder is closed", where=str(self.path))
+        try:
+            if self._block_when_full:
+                self._queue.put(item)
+            else:
+                self._queue.put_nowait(item)
+        except queue.Full:
+            self._dropped_items += 1
+            self._dropped_samples += samples
+
+    def start(self, metadata: dict[str, Any], attachments: dict[str, bytes]) -> None:
+        if self._started:
+            raise BenchError("start() called twice", where=str(self.path))
+        self._started = True
+        # Not droppable: the file must say what it is. The queue is empty at start.
+        self._queue.put((_START, (dict(metadata), dict(attachments))))
+
+    def write_samples(self, block: SampleBlock) -> None:
+        # The loop hands over a copy it no longer touches (hil.loop.RunLog.flush_block).
+        self._put((_SAMPLES, block), block.data.shape[1])
+
+    def write_breath(self, controller: str, metrics: dict[str, float]) -> None:
+        self._put((_BREATH, (controller, dict(metrics))))
+
+    def write_event(self, event: RunEvent) -> None:
+        self._put((_EVENT, event))
+
+    @property
+    def dropped_samples(self) -> int:
+        """Samples dropped because the queue was full (0 in a healthy run)."""
+        return self._dropped_samples
+
+    def close(self) -> None:
+        """Drain the queue, write the summary and footer, close the file.
+
+        Raises
+        ------
+        BenchError
+            If the logger thread failed (disk full, file removed); the file holds what was
+            written before that.
+        """
+        if self._closed:
+            return
+        self._closed = True
+        self._queue.put((_STOP, None))
+        self._thread.join()
+        if self.error is not None:
+            raise BenchError(
+                f"recording failed: {self.error}", where=str(self.path)
+            ) from self.error
+
+    # ----- logger thread ------------------------------------------------------------------------
+    def _run(self) -> None:
+        try:
+            self._writer.start(
+                profile=MCAP_PROFILE, library=f"hil-recorder/{RECORDING_FORMAT_VERSION}"
+            )
+            for name, schema in SCHEMAS.items():
+                self._schemas[name] = self._writer.register_schema(
+                    name=name, encoding="jsonschema", data=json.dumps(schema).encode()
+                )
+            last_flush = time.monotonic()
+            dirty = False
+            while True:
+                timeout = max(0.0, self._flush_interval_s - (time.monotonic() - last_flush))
+                try:
+                    kind, payload = self._queue.get(timeout=timeout)
+                except queue.Empty:
+                    kind, payload = None, None
+                if kind == _STOP:
+                    break
+                if kind is not None:
+                    self._handle(kind, payload)
+                    dirty = True
+                if self._dropped_samples + self._dropped_items > self._reported_drops:
+                    self._report_drops()
+                if dirty and time.monotonic() - last_flush >= self._flush_interval_s:
+                    self._flush()
+                    dirty = False
+                    last_flush = time.monotonic()
+                elif not dirty:
+                    last_flush = time.monotonic()
+            self._report_drops()
+            self._writer.add_metadata("recording_summary", self._summary())
+            self._writer.finish()
+            self._file.flush()
+            if self._fsync:
+                os.fsync(self._file.fileno())
+        except BaseException as exc:  # surfaced by close(); the control thread must not die of it
+            self.error = exc
+            # Keep draining so a blocking put() never waits on a dead thread.
+            with contextlib.suppress(Exception):
+                while True:
+                    if self._queue.get(timeout=0.1)[0] == _STOP:
+                        break
+        finally:
+            with contextlib.suppress(OSError):
+                self._file.close()
+
+    def _flush(self) -> None:
+        self._writer.flush()  # closes the open chunk (mcap >= 1.2) and flushes the stream
+        if self._fsync:
+            os.fsync(self._file.fileno())
+
+    def _channel(self, topic_name: str, schema: str) -> int:
+        channel = self._channels.get(topic_name)
+        if channel is None:
+            channel = self._writer.register_channel(
+                topic=topic_name, message_encoding="json", schema_id=self._schemas[schema]
+            )
+            self._channels[topic_name] = channel
+            self.counts[topic_name] = 0
+        return channel
+
+    def _handle(self, kind: int, payload: Any) -> None:
+        if kind == _SAMPLES:
+            self._write_block(payload)
+        elif kind == _BREATH:
+            self._write_breath(*payload)
+        elif kind == _EVENT:
+            self._write_event(payload)
+        elif kind == _START:
+            self._write_start(*payload)
+
+    def _write_start(self, metadata: dict[str, Any], attachments: dict[str, bytes]) -> None:
+        self._start_ns = int(self._wall_clock_ns())
+        recorder = {
+            "format_version": str(RECORDING_FORMAT_VERSION),
+            "start_time_ns": str(self._start_ns),
+            "start_time_utc": datetime.fromtimestamp(self._start_ns / 1e9, UTC).isoformat(),
+            "topics": "/<controller>/{pressure,blower,timing,truth,breath}, /events, /log",
+            "sample_channels": ",".join(SAMPLE_CHANNELS),
+            "command_line": " ".join(sys.argv),
+            **{f"version.{k}": v for k, v in software_versions().items()},
+        }
+        self._writer.add_metadata("recorder", recorder)
+        for name, record in _metadata_records(metadata).items():
+            self._writer.add_metadata(name, record)
+        full = json.dumps(_json_safe(metadata), indent=1, sort_keys=True).encode()
+        self._writer.add_attachment(
+            self._start_ns, self._start_ns, METADATA_ATTACHMENT, "application/json", full
+        )
+        for name, data in attachments.items():
+            if isinstance(data, str):
+                data = data.encode()
+            self._writer.add_attachment(
+                self._start_ns, self._start_ns, name, _media_type(name), bytes(data)
+            )
+        self._flush()  # the file explains itself from its first second
+
+    def _write_block(self, block: SampleBlock) -> None:
+        t0 = time.perf_counter()
+        controller = _controller_name(block.controller)
+        data = block.data
+        n = data.shape[1]
+        first = self._sequence.get(controller, 0)
+        add = self._writer.add_message
+        templates = self._templates
+        # Encode and write in slices so the GIL goes back to the control thread every ~0.5 ms
+        # (a whole 250-sample block is ~5 ms of Python: longer than the 2 ms tick).
+        for lo in range(0, n, 24):
+            part = data[:, lo : lo + 24]
+            for kind in SAMPLE_TOPICS:
+                channel = self._channel(topic(controller, kind), _TOPIC_SCHEMA[kind])
+                messages = encode_sample_messages(
+                    kind, part, first + lo, self._start_ns, templates[kind]
+                )
+                for log_time, seq, payload in messages:
+                    add(channel, log_time, payload, log_time, seq)
+                self.counts[topic(controller, kind)] += len(messages)
+            time.sleep(0)  # yield the GIL
+        self._sequence[controller] = first + n
+        t_last = data[CHANNEL_INDEX["t"], -1] if n else math.nan
+        if math.isfinite(t_last):
+            self._last_t[controller] = float(t_last)
+        self.samples_written += n
+        self.encode_seconds += time.perf_counter() - t0
+
+    def _log_time(self, t: float) -> int:
+        return self._start_ns + (round(t * 1e9) if math.isfinite(t) else 0)
+
+    def _write_breath(self, controller: str, metrics: dict[str, float]) -> None:
+        controller = _controller_name(controller)
+        name = topic(controller, "breath")
+        channel = self._channel(name, "hil.Breath")
+        t = self._last_t.get(controller, 0.0)
+        message = {"t": t, "controller": controller, **_json_safe(metrics)}
+        log_time = self._log_time(t)
+        breath = metrics.get("breath", self.counts[name])
+        seq = int(breath) if isinstance(breath, int | float) and math.isfinite(breath) else 0
+        self._writer.add_message(channel, log_time, json.dumps(message).encode(), log_time, seq)
+        self.counts[name] += 1
+
+    def _write_event(self, event: RunEvent) -> None:
+        log_time = self._log_time(event.t)
+        message = {
+            "t": _json_safe(event.t),
+            "kind": event.kind,
+            "severity": event.severity,
+            "message": event.message,
+            "controller": event.controller,
+            "detail": _json_safe(event.detail),
+        }
+        channel = self._channel("/events", "hil.Event")
+        self._writer.add_message(
+            channel, log_time, json.dumps(message).encode(), log_time, self._event_seq
+        )
+        self.counts["/events"] += 1
+        log = {
+            "timestamp": {"sec": log_time // 1_000_000_000, "nsec": log_time % 1_000_000_000},
+            "level": _LOG_LEVEL.get(event.severity, 2),
+            "message": f"{event.kind}: {event.message}",
+            "name": event.controller or "hil",
+            "file": "",
+            "line": 0,
+        }
+        channel = self._channel("/log", "foxglove.Log")
+        self._writer.add_message(
+            channel, log_time, json.dumps(log).encode(), log_time, self._event_seq
+        )
+        self.counts["/log"] += 1
+        self._event_seq += 1
+
+    def _report_drops(self) -> None:
+        dropped = self._dropped_samples + self._dropped_items
+        if dropped == self._reported_drops:
+            return
+        self._reported_drops = dropped
+        t = max(self._last_t.values(), default=0.0)
+        self._write_event(
+            RunEvent(
+                t=t,
+                kind="record_dropped",
+                severity="warning",
+                message=(
+                    f"recorder queue full: {self._dropped_items} items dropped so far, "
+                    f"{self._dropped_samples} samples among them; the disk is slower than the run"
+                ),
+                detail={"items": self._dropped_items, "samples": self._dropped_samples},
+            )
+        )
+
+    def _summary(self) -> dict[str, str]:
+        rate = self.samples_written / self.encode_seconds if self.encode_seconds > 0 else math.nan
+        return {
+            "samples_written": str(self.samples_written),
+            "dropped_items": str(self._dropped_items),
+            "dropped_samples": str(self._dropped_samples),
+            "encode_seconds": f"{self.encode_seconds:.3f}",
+            "samples_per_second": f"{rate:.0f}",
+            "message_counts": json.dumps(self.counts, sort_keys=True),
+        }
+
+
+def _controller_name(name: str) -> str:
+    """Controller names become topic levels: keep them to [A-Za-z0-9_.-]."""
+    if _CONTROLLER_NAME.match(name):
+        return name
+    cleaned = re.sub(r"[^A-Za-z0-9_.-]", "_", name)
+    return cleaned or "controller"
+
+
+# ================================================================================================
+# Reading
+# ================================================================================================
+
+
+@dataclass
+class RunRecording:
+    """A recording read back by :func:`read_run`.
+
+    Attributes
+    ----------
+    path
+        The file read.
+    samples
+        ``samples[controller][channel]``: float64 arrays, one entry per sample, for every channel
+        of :data:`hil.records.SAMPLE_CHANNELS` (NaN where not recorded, e.g. truth on hardware).
+    breaths
+        ``breaths[controller]``: per-breath metric dicts in breath order (None -> NaN).
+    events
+        The run's events in time order.
+    metadata
+        The metadata given to ``start`` (from ``metadata.json``), plus ``"recorder"`` (format
+        version, start time, software versions) and ``"recording_summary"`` if the file is whole.
+    attachments
+        Attachment name -> bytes (``metadata.json``, the design, config files).
+    message_counts
+        Messages read per topic.
+    truncated
+        True if the file ends without a footer (a crash); ``damage`` says where and why.
+    """
+
+    path: Path
+    samples: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+    breaths: dict[str, list[dict[str, float]]] = field(default_factory=dict)
+    events: list[RunEvent] = field(default_factory=list)
+    metadata: dict[str, Any] = field(default_factory=dict)
+    attachments: dict[str, bytes] = field(default_factory=dict)
+    message_counts: dict[str, int] = field(default_factory=dict)
+    truncated: bool = False
+    damage: str = ""
+
+    @property
+    def controllers(self) -> list[str]:
+        """Controllers in the order they were recorded."""
+        return list(self.samples)
+
+    def block(self, controller: str) -> SampleBlock:
+        """The controller's samples as one :class:`SampleBlock` (``SAMPLE_CHANNELS`` rows)."""
+        columns = self.samples[controller]
+        return SampleBlock(controller, np.vstack([columns[name] for name in SAMPLE_CHANNELS]))
+
+    def design_plots(self) -> dict[str, Any] | None:
+        """The design's plot data (see :func:`design_plots_json`), or None if not recorded."""
+        raw = self.attachments.get(DESIGN_PLOTS_ATTACHMENT)
+        if raw is None:
+            return None
+        try:
+            return parse_design_plots(json.loads(raw))
+        except (ValueError, KeyError, TypeError) as exc:
+            raise ConfigError(
+                f"attachment {DESIGN_PLOTS_ATTACHMENT} is not valid design plot data: {exc}",
+                where=str(self.path),
+            ) from None
+
+
+class _SampleAccumulator:
+    """Collects one controller's sample messages, indexed by their sequence (sample index)."""
+
+    def __init__(self):
+        self.columns: dict[str, dict[int, float]] = {}
+        self.pressure_sequences: set[int] = set()
+
+    def add(self, kind: str, sequence: int, message: dict[str, Any]) -> None:
+        if kind == "pressure":
+            self.pressure_sequences.add(sequence)
+        for name, value in message.items():
+            if name in CHANNEL_INDEX:
+                self.columns.setdefault(name, {})[sequence] = (
+                    math.nan if value is None else float(value)
+                )
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        # The pressure topic defines the samples: a truncated file may end mid-way through a
+        # block, with some topics of the last samples lost.
+        n = max(self.pressure_sequences) + 1 if self.pressure_sequences else 0
+        out = {}
+        for name in SAMPLE_CHANNELS:
+            arr = np.full(n, np.nan)
+            values = self.columns.get(name, {})
+            if values:
+                idx = np.fromiter(values.keys(), dtype=np.int64, count=len(values))
+                val = np.fromiter(values.values(), dtype=float, count=len(values))
+                keep = idx < n
+                arr[idx[keep]] = val[keep]
+            out[name] = arr
+        return out
+
+
+def read_run(path: str | Path) -> RunRecording:
+    """Read a recording written by :class:`McapRecorder`, complete or truncated by a crash.
+
+    A file without footer (the writer was killed) is read up to its last whole record; a partial
+    last chunk is skipped. ``truncated`` and ``damage`` on the result say so.
+
+    Raises
+    ------
+    ConfigError
+        If the file does not exist, is not MCAP, or is damaged before its first record.
+    """
+    from mcap.exceptions import McapError
+    from mcap.records import Attachment, Channel, Chunk, Footer, Message, Metadata
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        fh = open(path, "rb")
+    except FileNotFoundError:
+        raise ConfigError("no such recording", where=str(path), accepted="an .mcap file") from None
+    except OSError as exc:
+        raise ConfigError(f"cannot read the recording: {exc.strerror}", where=str(path)) from None
+    result = RunRecording(path=path)
+    channels: dict[int, str] = {}
+    accumulators: dict[str, _SampleAccumulator] = {}
+    breaths: dict[str, list[tuple[int, dict]]] = {}
+    events: list[tuple[int, RunEvent]] = []
+    records_metadata: dict[str, dict[str, str]] = {}
+    footer_seen = False
+    records_read = 0
+
+    def handle(record) -> None:
+        if isinstance(record, Channel):
+            channels[record.id] = record.topic
+        elif isinstance(record, Message):
+            name = channels.get(record.channel_id)
+            if name is None:
+                return
+            result.message_counts[name] = result.message_counts.get(name, 0) + 1
+            parts = name.strip("/").split("/")
+            if len(parts) == 2 and parts[1] in SAMPLE_TOPICS:
+                acc = accumulators.setdefault(parts[0], _SampleAccumulator())
+                acc.add(parts[1], record.sequence, json.loads(record.data))
+            elif len(parts) == 2 and parts[1] == "breath":
+                metrics = json.loads(record.data)
+                metrics.pop("controller", None)
+                metrics.pop("t", None)
+                clean = {k: math.nan if v is None else v for k, v in metrics.items()}
+                breaths.setdefault(parts[0], []).append((record.sequence, clean))
+            elif name == "/events":
+                ev = json.loads(record.data)
+                event = RunEvent(
+                    t=math.nan if ev.get("t") is None else float(ev["t"]),
+                    kind=ev.get("kind", ""),
+                    severity=ev.get("severity", "info"),
+                    message=ev.get("message", ""),
+                    controller=ev.get("controller", ""),
+                    detail=ev.get("detail") or {},
+                )
+                events.append((record.log_time, event))
+        elif isinstance(record, Attachment):
+            result.attachments[record.name] = bytes(record.data)
+        elif isinstance(record, Metadata):
+            records_metadata[record.name] = dict(record.metadata)
+
+    with fh:
+        reader = StreamReader(fh, emit_chunks=True, record_size_limit=max(size, 1))
+        records = reader.records
+        while True:
+            try:
+                record = next(records)
+            except StopIteration:
+                break
+            except (McapError, struct.error, ValueError, EOFError, MemoryError) as exc:
+                if records_read == 0:
+                    raise ConfigError(
+                        f"not an MCAP recording ({_describe(exc)})",
+                        where=str(path),
+                        accepted="an .mcap file written by hil",
+                    ) from None
+                result.truncated = True
+                result.damage = f"ends without a footer after byte {fh.tell()}: {_describe(exc)}"
+                break
+            records_read += 1
+            if isinstance(record, Footer):
+                footer_seen = True
+                break
+            if isinstance(record, Chunk):
+                try:
+                    inner = breakup_chunk(record, validate_crc=True)
+                except Exception as exc:  # a torn or corrupt chunk: keep what came before
+                    result.truncated = True
+                    result.damage = f"a damaged chunk at the end: {_describe(exc)}"
+                    break
+                for r in inner:
+                    handle(r)
+            else:
+                handle(record)
+    if not footer_seen and not result.truncated:
+        result.truncated = True
+        result.damage = "ends without a footer (the writer did not close it)"
+    if records_read == 0:
+        raise ConfigError(
+            "empty recording", where=str(path), accepted="an .mcap file written by hil"
+        )
+
+    for controller, acc in accumulators.items():
+        result.samples[controller] = acc.arrays()
+    for controller, items in breaths.items():
+        result.breaths[controller] = [m for _, m in sorted(items, key=lambda x: x[0])]
+    result.events = [e for _, e in sorted(events, key=lambda x: x[0])]
+    if METADATA_ATTACHMENT in result.attachments:
+        try:
+            result.metadata = json.loads(result.attachments[METADATA_ATTACHMENT])
+        except ValueError:
+            result.metadata = {}
+    else:
+        result.metadata = {k: v for k, v in records_metadata.items() if k != "recorder"}
+    for name in ("recorder", "recording_summary"):
+        if name in records_metadata:
+            result.metadata[name] = records_metadata[name]
+    return result
+
+
+def _describe(exc: BaseException) -> str:
+    text = str(exc)
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+# ================================================================================================
+# Design plot data (FRFs, fit, stability) -- what hil view and hil report draw from a design
+# ================================================================================================
+
+
+def _complex_to_json(values: Any) -> dict[str, list]:
+    arr = np.asarray(values, dtype=complex)
+    return {"re": _json_safe(arr.real), "im": _json_safe(arr.imag)}
+
+
+def _complex_from_json(obj: Any) -> np.ndarray:
+    if isinstance(obj, Mapping):
+        return np.asarray(obj["re"], dtype=float) + 1j * np.asarray(obj["im"], dtype=float)
+    return np.asarray(obj, dtype=complex)
+
+
+def design_plots_json(plots: Mapping[str, Any]) -> bytes:
+    """Serialise the design's plot data for the :data:`DESIGN_PLOTS_ATTACHMENT` attachment.
+
+    Parameters
+    ----------
+    plots
+        A plain dict (so this does not depend on the design class)::
+
+            {
+              "frfs": [{"name": str, "freq_hz": (m,), "response": complex (m,)}, ...],
+              "fit": {"freq_hz": (m,), "response": complex (m,)},         # optional
+              "stability": [                                              # optional
+                  {"name": str, "freq_hz": (m,),
+                   "without_q": |1 - T_i L| (m,), "with_q": |Q (1 - T_i L)| (m,)}, ...],
+              "q_cutoff_hz": float, "margin": float, "name": str          # optional
+            }
+
+        FRF responses are of T (target to measured pressure), Ts = 2 ms.
+    """
+    out: dict[str, Any] = {"version": 1}
+    out["frfs"] = [
+        {
+            "name": str(f.get("name", f"FRF {i + 1}")),
+            "freq_hz": _json_safe(np.asarray(f["freq_hz"], dtype=float)),
+            "response": _complex_to_json(f["response"]),
+        }
+        for i, f in enumerate(plots.get("frfs", []))
+    ]
+    if plots.get("fit") is not None:
+        fit = plots["fit"]
+        out["fit"] = {
+            "name": str(fit.get("name", "fit")),
+            "freq_hz": _json_safe(np.asarray(fit["freq_hz"], dtype=float)),
+            "response": _complex_to_json(fit["response"]),
+        }
+    out["stability"] = [
+        {
+            "name": str(s.get("name", f"FRF {i + 1}")),
+            "freq_hz": _json_safe(np.asarray(s["freq_hz"], dtype=float)),
+            "without_q": _json_safe(np.abs(np.asarray(s["without_q"]))),
+            "with_q": _json_safe(np.abs(np.asarray(s["with_q"]))),
+        }
+        for i, s in enumerate(plots.get("stability", []))
+    ]
+    for key in ("q_cutoff_hz", "margin", "name"):
+        if key in plots:
+            out[key] = _json_safe(plots[key])
+    return json.dumps(out).encode()
+
+
+def parse_design_plots(obj: Mapping[str, Any]) -> dict[str, Any]:
+    """The inverse of :func:`design_plots_json`: numpy arrays (complex responses) again."""
+
+    def floats(v):
+        return np.asarray([math.nan if x is None else x for x in v], dtype=float)
+
+    out: dict[str, Any] = {
+        "frfs": [
+            {
+                "name": f["name"],
+                "freq_hz": floats(f["freq_hz"]),
+                "response": _complex_from_json(f["response"]),
+            }
+            for f in obj.get("frfs", [])
+        ],
+        "stability": [
+            {
+                "name": s["name"],
+                "freq_hz": floats(s["freq_hz"]),
+                "without_q": floats(s["without_q"]),
+                "with_q": floats(s["with_q"]),
+            }
+            for s in obj.get("stability", [])
+        ],
+    }
+    if obj.get("fit") is not None:
+        fit = obj["fit"]
+        out["fit"] = {
+            "name": fit.get("name", "fit"),
+            "freq_hz": floats(fit["freq_hz"]),
+            "response": _complex_from_json(fit["response"]),
+        }
+    for key in ("q_cutoff_hz", "margin", "name"):
+        if key in obj:
+            out[key] = obj[key]
+    return out
