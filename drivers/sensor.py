@@ -1,0 +1,224 @@
+"""The pilot-line pressure sensor on a serial line: :class:`SerialPressureSensor`, a
+:class:`drivers.protocols.PressureSensor` over any pyserial port, e.g. one opened with
+``serial.serial_for_url`` (a tty, a pty, ``socket://host:port``, ``loop://``).
+
+The driver reads whole frames (the frame is in :mod:`drivers.sensor_codec`): it asks the port for
+as many bytes as complete the frame at hand (or all it already holds), never relying on pyserial's
+coarse inter-byte timeout. It resynchronises after garbage and keeps count of what went wrong
+(:class:`SensorLinkStats`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import asdict, dataclass
+
+import serial
+
+from drivers.errors import BenchTimeoutError, DriverIOError
+from drivers.protocols import PressureSample
+from drivers.sensor_codec import (
+    TIMESTAMP_MODULO,
+    Frame,
+    FrameParser,
+    SensorStatus,
+    sequence_delta,
+)
+
+
+@dataclass
+class SensorLinkStats:
+    """Counters of the serial link, since the driver was created (or last :meth:`reset_stats`).
+
+    Attributes
+    ----------
+    samples
+        Valid samples returned.
+    crc_errors
+        Candidate frames with a wrong CRC or version.
+    garbage_bytes
+        Bytes skipped while resynchronising.
+    resyncs
+        Times the parser searched past unusable bytes.
+    lost
+        Samples missing from the sequence (gaps).
+    duplicates
+        Frames repeating the previous sequence number (dropped).
+    out_of_order
+        Frames older than the previous one (dropped).
+    stale
+        Samples flagged STALE by the sensor or whose timestamp did not advance.
+    faults
+        Samples flagged SENSOR_FAULT.
+    timeouts
+        Reads that ended in ``BenchTimeoutError``.
+    """
+
+    samples: int = 0
+    crc_errors: int = 0
+    garbage_bytes: int = 0
+    resyncs: int = 0
+    lost: int = 0
+    duplicates: int = 0
+    out_of_order: int = 0
+    stale: int = 0
+    faults: int = 0
+    timeouts: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return asdict(self)
+
+
+class SerialPressureSensor:
+    """Pilot-line pressure sensor streaming frames on a serial port.
+
+    Parameters
+    ----------
+    port
+        An open pyserial port (``serial.Serial`` or what ``serial.serial_for_url`` returns). The
+        driver sets its read timeout to ``poll_s`` once and otherwise leaves it to the caller.
+    gain, offset
+        Calibration applied to every sample: ``pressure = gain * raw + offset``, mbar.
+    poll_s
+        Longest single blocking read, s; bounds how late a timeout is noticed.
+    name
+        Used in error messages (defaults to the port's name).
+    """
+
+    def __init__(
+        self,
+        port: serial.SerialBase,
+        *,
+        gain: float = 1.0,
+        offset: float = 0.0,
+        poll_s: float = 0.005,
+        name: str | None = None,
+    ) -> None:
+        self.port = port
+        self.name = name or str(getattr(port, "name", None) or getattr(port, "port", "sensor"))
+        self.gain = float(gain)
+        self.offset = float(offset)
+        if port.timeout != poll_s:
+            port.timeout = poll_s  # once: changing it reconfigures a tty
+        self.stats = SensorLinkStats()
+        self._parser = FrameParser()
+        self._frames: deque[Frame] = deque()
+        self._last: Frame | None = None
+        self._closed = False
+
+    # -- reading -------------------------------------------------------------------------------
+    def _fill(self) -> None:
+        """One blocking read of at most ``poll_s``: as many bytes as are waiting, or as complete
+        the frame at the head of the buffer."""
+        port = self.port
+        try:
+            waiting = port.in_waiting
+            data = port.read(max(waiting, self._parser.bytes_needed()))
+        except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
+            # TypeError/AttributeError: pyserial's own failure modes on a port closed under it.
+            raise DriverIOError(f"serial port failed: {exc}", where=self.name) from exc
+        if data:
+            self._frames.extend(self._parser.feed(data))
+
+    def _accept(self, frame: Frame) -> PressureSample | None:
+        """Sequence bookkeeping; None if the frame must be dropped (duplicate, out of order)."""
+        stats = self.stats
+        last = self._last
+        if last is not None:
+            delta = sequence_delta(last.sequence, frame.sequence)
+            if delta == 0:
+                stats.duplicates += 1
+                return None
+            if delta < 0:
+                stats.out_of_order += 1
+                return None
+            if delta > 1:
+                stats.lost += delta - 1
+            if frame.status & SensorStatus.STALE or (
+                (frame.timestamp_us - last.timestamp_us) % TIMESTAMP_MODULO == 0
+            ):
+                stats.stale += 1
+        elif frame.status & SensorStatus.STALE:
+            stats.stale += 1
+        if frame.status & SensorStatus.SENSOR_FAULT:
+            stats.faults += 1
+        self._last = frame
+        stats.samples += 1
+        return PressureSample(
+            self.gain * frame.pressure + self.offset,
+            frame.sequence,
+            frame.timestamp_us * 1e-6,
+            frame.status,
+        )
+
+    def _sync_parser_stats(self) -> None:
+        p, s = self._parser, self.stats
+        s.crc_errors, s.garbage_bytes, s.resyncs = p.crc_errors, p.garbage_bytes, p.resyncs
+
+    def read_sample(self, timeout_s: float) -> PressureSample:
+        """The next sample in sequence order (duplicates and older frames are dropped).
+
+        Raises
+        ------
+        BenchTimeoutError
+            No valid sample within ``timeout_s`` (the message says what did arrive instead).
+        DriverIOError
+            The port failed or vanished.
+        """
+        if self._closed:
+            raise DriverIOError("sensor driver is closed", where=self.name)
+        deadline = time.monotonic() + timeout_s
+        frames = self._frames
+        while True:
+            while frames:
+                sample = self._accept(frames.popleft())
+                if sample is not None:
+                    self._sync_parser_stats()
+                    return sample
+            if time.monotonic() >= deadline:
+                self._sync_parser_stats()
+                self.stats.timeouts += 1
+                s = self.stats
+                raise BenchTimeoutError(
+                    f"no pressure sample within {timeout_s * 1e3:.0f} ms (so far: "
+                    f"{s.crc_errors} CRC errors, {s.garbage_bytes} garbage bytes, "
+                    f"{s.duplicates} duplicates, {s.out_of_order} out of order)",
+                    where=self.name,
+                )
+            self._fill()
+
+    def read_latest(self, timeout_s: float) -> tuple[PressureSample, int]:
+        """The newest sample available (waiting up to ``timeout_s`` if there is none), and how
+        many older in-sequence samples were skipped to get it."""
+        sample = self.read_sample(timeout_s)
+        skipped = 0
+        while True:
+            if not self._frames:
+                try:
+                    waiting = self.port.in_waiting
+                except (serial.SerialException, OSError) as exc:
+                    raise DriverIOError(f"serial port failed: {exc}", where=self.name) from exc
+                if not waiting:
+                    return sample, skipped
+                self._fill()
+            while self._frames:
+                newer = self._accept(self._frames.popleft())
+                if newer is not None:
+                    sample, skipped = newer, skipped + 1
+            self._sync_parser_stats()
+
+    def flush(self) -> None:
+        """Discard everything received so far (port input buffer and partial frames) and forget
+        the sequence, so the next sample starts a fresh stream."""
+        try:
+            self.port.reset_input_buffer()
+        except (serial.SerialException, OSError) as exc:
+            raise DriverIOError(f"serial port failed: {exc}", where=self.name) from exc
+        self._parser.clear()
+        self._frames.clear()
+        self._last = None
+
+    def close(self) -> None:
+        """Stop using the port (it stays open: it is the caller's)."""
+        self._closed = True
