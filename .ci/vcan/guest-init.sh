@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Runs as root inside the virtme-ng guest (started by run-in-guest.sh): make vcan0, then run the
+# command with the project's venv first on PATH; leave its exit status in $out/guest-exit-status.
+#   guest-init.sh REPO OUT PYTHON TIMEOUT_S CMD [ARG...]
+set -uo pipefail
+repo=$1 out=$2 python_bin=$3 timeout_s=$4
+shift 4
+
+# The guest console drops stderr: send everything to stdout, and keep a copy for the host.
+exec > >(tee -a "$out/guest.log") 2>&1
+
+echo "guest: kernel $(uname -r), $(nproc) CPUs, $(awk '/MemTotal/ {print int($2/1024)}' /proc/meminfo) MiB"
+if ! { modprobe vcan && ip link add dev vcan0 type vcan && ip link set up vcan0; }; then
+    echo "guest: FAILED to create vcan0"
+    exit 125  # no status file: the host reports a setup failure
+fi
+ip -brief link show vcan0
+
+export VCAN_PYTHON=$python_bin VCAN_OUT=$out
+export PATH=$(dirname "$python_bin"):$PATH
+export PYTHONDONTWRITEBYTECODE=1 # the repository is read-only in the guest
+cd "$repo"
+timeout --kill-after=10 "$timeout_s" "$@"
+status=$?
+((status == 124)) && echo "guest: command timed out after ${timeout_s} s"
+echo "$status" >"$out/guest-exit-status"
+sync
+exit "$status"
