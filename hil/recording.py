@@ -289,7 +289,7 @@ def encode_sample_messages(
     rows = _ROWS[kind]
     sub = data[rows]
     n = sub.shape[1]
-    log_times = (start_ns + np.rint(sub[0] * 1e9)).astype(np.int64).tolist()
+    log_times = (np.rint(sub[0] * 1e9).astype(np.int64) + start_ns).tolist()  # int: exact ns
     finite = np.isfinite(sub)
     all_finite = finite.all(axis=0)
     cols = sub.tolist()
