@@ -55,8 +55,11 @@ out=$(cd "$out" && pwd)
 status_file=$out/guest-exit-status
 rm -f "$status_file" "$out/guest.log"
 
+# The command's own limit inside the guest, leaving time to boot and to shut down cleanly.
+if ((timeout_s > 180)); then inner_timeout_s=$((timeout_s - 90)); else inner_timeout_s=$((timeout_s / 2)); fi
+
 # One shell-quoted string for vng --exec: the guest init script, then CMD... verbatim.
-guest_cmd=$(printf '%q ' bash "$here/guest-init.sh" "$repo" "$out" "$python_bin" "$((timeout_s - 30))" "$@")
+guest_cmd=$(printf '%q ' bash "$here/guest-init.sh" "$repo" "$out" "$python_bin" "$inner_timeout_s" "$@")
 
 echo "run-in-guest: booting $kernel (TCG, $cpus CPUs, $memory), hard timeout ${timeout_s} s"
 start=$SECONDS
