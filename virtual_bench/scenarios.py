@@ -101,7 +101,9 @@ def _check_range(
 ) -> None:
     """Raise a ConfigError unless ``low <(=) value <(=) high`` (NaN always fails)."""
     if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ConfigError(f"must be a number, got {value!r}", where=where)
+        raise ConfigError(
+            f"must be a number, got {value!r}", where=where, accepted=f"a number {low:g}..{high:g}"
+        )
     ok_low = value > low if low_open else value >= low
     ok_high = value < high if high_open else value <= high
     if not (ok_low and ok_high) or math.isnan(value):
@@ -117,7 +119,12 @@ def _check_range(
 
 def _check_int(where: str, value: int, low: int, high: int, unit: str = "") -> None:
     if isinstance(value, bool) or not isinstance(value, int):
-        raise ConfigError(f"must be an integer, got {value!r}", where=where)
+        unit_text = f" {unit}" if unit else ""
+        raise ConfigError(
+            f"must be an integer, got {value!r}",
+            where=where,
+            accepted=f"an integer {low} <= x <= {high}{unit_text}",
+        )
     _check_range(where, value, low, high, unit=unit)
 
 
@@ -415,12 +422,15 @@ class Scenario:
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
-            raise ConfigError("a scenario needs a non-empty name", where="name")
+            raise ConfigError(
+                "a scenario needs a non-empty name", where="name", accepted="a non-empty string"
+            )
         for attr, cls in _PART_CLASSES.items():
             if not isinstance(getattr(self, attr), cls):
                 raise ConfigError(
                     f"expected a {cls.__name__}, got {type(getattr(self, attr)).__name__}",
                     where=attr,
+                    accepted=f"a {cls.__name__}",
                 )
         _check_range("ts", self.ts, 1e-4, 0.1, unit="s")
         vent = self.ventilation
