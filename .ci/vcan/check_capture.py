@@ -1,0 +1,158 @@
+"""Check a ``candump -L`` capture of the bench's CAN traffic against the project's DBC.
+
+    python check_capture.py CAPTURE.log [--dbc drivers/blower.dbc] [--min-frames N]
+
+Each line of a ``candump -L`` log is ``(SECONDS.MICROS) IFACE ID#DATA``. The check decodes every
+frame whose id the DBC knows, verifies each frame's CRC-8/SAE-J1850 byte (bitwise here, independent
+of ``drivers.blower_codec``) and that each message's alive counter steps by one (mod 16), and fails
+unless at least ``--min-frames`` BlowerCommand and BlowerStatus frames were seen and every one of
+them decoded cleanly. Prints a one-screen summary; exit status 0 ok, 1 check failed, 2 bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cantools
+
+LINE = re.compile(
+    r"^\((?P<t>\d+\.\d+)\)\s+(?P<iface>\S+)\s+(?P<id>[0-9A-Fa-f]+)#(?P<data>[0-9A-Fa-f]*)$"
+)
+REQUIRED = ("BlowerCommand", "BlowerStatus")
+CHECKSUMMED = {"BlowerCommand", "BlowerStatus"}
+
+
+def crc8_sae_j1850(data: bytes) -> int:
+    """CRC-8/SAE-J1850 (poly 0x1D, init 0xFF, xorout 0xFF), bit by bit."""
+    crc = 0xFF
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc ^ 0xFF
+
+
+@dataclass
+class MessageStats:
+    frames: int = 0
+    checksum_errors: int = 0
+    counter_gaps: int = 0
+    decode_errors: int = 0
+    first_t: float | None = None
+    last_t: float | None = None
+    last_counter: int | None = None
+    ranges: dict[str, tuple[float, float]] = field(default_factory=dict)
+
+
+@dataclass
+class CaptureReport:
+    lines: int = 0
+    unparsed: int = 0
+    unknown_ids: Counter = field(default_factory=Counter)
+    messages: dict[str, MessageStats] = field(default_factory=dict)
+
+    def problems(self, min_frames: int) -> list[str]:
+        out = []
+        if self.unparsed:
+            out.append(f"{self.unparsed} line(s) are not candump -L frames")
+        for name in REQUIRED:
+            stats = self.messages.get(name, MessageStats())
+            if stats.frames < min_frames:
+                out.append(f"{name}: {stats.frames} frame(s), expected at least {min_frames}")
+        for name, stats in self.messages.items():
+            if stats.decode_errors:
+                out.append(f"{name}: {stats.decode_errors} frame(s) failed to decode")
+            if stats.checksum_errors:
+                out.append(f"{name}: {stats.checksum_errors} frame(s) with a wrong checksum")
+            if stats.counter_gaps:
+                out.append(f"{name}: {stats.counter_gaps} alive-counter gap(s)")
+        return out
+
+
+def check_capture(lines: list[str], db: cantools.database.Database) -> CaptureReport:
+    """Decode the frames of a ``candump -L`` log and count what is wrong with them."""
+    report = CaptureReport()
+    # candump -L writes standard ids as 3 hex digits, extended ones as 8.
+    by_id = {(m.frame_id, m.is_extended_frame): m for m in db.messages}
+    for raw_line in lines:
+        line = raw_line.strip()
+        if not line:
+            continue
+        report.lines += 1
+        match = LINE.match(line)
+        if match is None:
+            report.unparsed += 1
+            continue
+        frame_id = int(match["id"], 16)
+        data = bytes.fromhex(match["data"])
+        t = float(match["t"])
+        message = by_id.get((frame_id, len(match["id"]) == 8))
+        if message is None:
+            report.unknown_ids[match["id"]] += 1
+            continue
+        stats = report.messages.setdefault(message.name, MessageStats())
+        stats.frames += 1
+        stats.first_t = t if stats.first_t is None else stats.first_t
+        stats.last_t = t
+        try:
+            values = message.decode(data, decode_choices=False)
+        except Exception:  # cantools raises several types for short or malformed frames
+            stats.decode_errors += 1
+            continue
+        for name, value in values.items():
+            lo, hi = stats.ranges.get(name, (value, value))
+            stats.ranges[name] = (min(lo, value), max(hi, value))
+        if message.name in CHECKSUMMED:
+            if len(data) != 8 or data[7] != crc8_sae_j1850(data[:7]):
+                stats.checksum_errors += 1
+            counter = int(values["AliveCounter"])
+            if stats.last_counter is not None and counter != (stats.last_counter + 1) % 16:
+                stats.counter_gaps += 1
+            stats.last_counter = counter
+    return report
+
+
+def main(argv: list[str] | None = None) -> int:
+    repo = Path(__file__).resolve().parents[2]
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("capture", type=Path, help="candump -L log")
+    parser.add_argument("--dbc", type=Path, default=repo / "drivers" / "blower.dbc")
+    parser.add_argument(
+        "--min-frames", type=int, default=100, help="command and status frames each (default 100)"
+    )
+    args = parser.parse_args(argv)
+    try:
+        lines = args.capture.read_text().splitlines()
+        db = cantools.database.load_file(args.dbc)
+    except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
+        print(f"check_capture: error: {exc}", file=sys.stderr)
+        return 2
+
+    report = check_capture(lines, db)
+    print(f"check_capture: {args.capture}: {report.lines} frame line(s)")
+    for name, stats in sorted(report.messages.items()):
+        span = (stats.last_t or 0.0) - (stats.first_t or 0.0)
+        rate = (stats.frames - 1) / span if span > 0 else float("nan")
+        shown = {k: v for k, v in stats.ranges.items() if k not in ("Checksum", "AliveCounter")}
+        ranges = ", ".join(f"{k} {lo:g}..{hi:g}" for k, (lo, hi) in shown.items())
+        print(
+            f"  {name:14s} {stats.frames:7d} frames over {span:7.2f} s ({rate:7.1f}/s); "
+            f"crc errors {stats.checksum_errors}, counter gaps {stats.counter_gaps}; {ranges}"
+        )
+    for frame_id, count in sorted(report.unknown_ids.items()):
+        print(f"  id {frame_id} not in the DBC: {count} frame(s)")
+    problems = report.problems(args.min_frames)
+    for problem in problems:
+        print(f"check_capture: FAILED: {problem}")
+    if not problems:
+        print("check_capture: ok")
+    return 1 if problems else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

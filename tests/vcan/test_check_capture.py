@@ -1,0 +1,127 @@
+"""The candump capture check (``.ci/vcan/check_capture.py``) on logs built here.
+
+Needs no vcan (it reads a text log), so it runs on the host too: the check the guest relies on is
+itself shown to catch a wrong checksum, a lost frame, a missing message and a garbled line.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import cantools
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+DBC_PATH = REPO / "drivers" / "blower.dbc"
+
+
+def _load_checker():
+    spec = importlib.util.spec_from_file_location(
+        "check_capture", REPO / ".ci" / "vcan" / "check_capture.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault(spec.name, module)  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+checker = _load_checker()
+
+
+@pytest.fixture(scope="module")
+def db():
+    if not DBC_PATH.exists():
+        pytest.skip(f"{DBC_PATH} not in the tree")
+    return cantools.database.load_file(DBC_PATH)
+
+
+def _frame(db, name: str, values: dict, t: float) -> str:
+    message = db.get_message_by_name(name)
+    raw = bytearray(message.encode({**values, "Checksum": 0}))
+    raw[7] = checker.crc8_sae_j1850(bytes(raw[:7]))
+    return f"({t:.6f}) vcan0 {message.frame_id:03X}#{raw.hex().upper()}"
+
+
+def _lockstep_log(db, n: int) -> list[str]:
+    lines = []
+    for k in range(n):
+        t = 1000.0 + 0.002 * k
+        lines.append(
+            _frame(
+                db,
+                "BlowerCommand",
+                {"PressureSetpoint": 5.0 + 0.01 * k, "Mode": 1, "AliveCounter": k % 16},
+                t,
+            )
+        )
+        lines.append(
+            _frame(
+                db,
+                "BlowerStatus",
+                {
+                    "OutletPressure": 4.9 + 0.01 * k,
+                    "Speed": 20000,
+                    "FaultBits": 0,
+                    "Mode": 1,
+                    "AliveCounter": k % 16,
+                },
+                t + 0.0005,
+            )
+        )
+    return lines
+
+
+def test_crc_check_value() -> None:
+    assert checker.crc8_sae_j1850(b"123456789") == 0x4B
+
+
+def test_clean_capture_passes_and_ranges_are_the_encoded_values(db) -> None:
+    report = checker.check_capture(_lockstep_log(db, 40), db)
+    assert report.problems(min_frames=40) == []
+    command = report.messages["BlowerCommand"]
+    assert command.frames == 40
+    lo, hi = command.ranges["PressureSetpoint"]
+    assert lo == pytest.approx(5.0, abs=1e-4) and hi == pytest.approx(5.39, abs=1e-4)
+    assert report.messages["BlowerStatus"].frames == 40
+
+
+def test_wrong_checksum_lost_frame_and_garbage_are_each_reported(db) -> None:
+    lines = _lockstep_log(db, 40)
+    # Flip a data bit of command frame 3 (line 6), keeping its checksum byte.
+    stamp, iface, frame = lines[6].split()
+    frame_id, data = frame.split("#")
+    corrupt = bytearray.fromhex(data)
+    corrupt[0] ^= 0x01
+    lines[6] = f"{stamp} {iface} {frame_id}#{corrupt.hex().upper()}"
+    del lines[21]  # status frame 10: a counter gap
+    lines.insert(0, "this is not a frame")
+    # An extended frame whose id value equals BlowerCommand's is not a BlowerCommand.
+    lines.append("(1001.000000) vcan0 00000100#0000000000000000")
+    report = checker.check_capture(lines, db)
+    assert report.unknown_ids == {"00000100": 1}
+    problems = report.problems(min_frames=30)
+    assert problems == [
+        "1 line(s) are not candump -L frames",
+        "BlowerCommand: 1 frame(s) with a wrong checksum",
+        "BlowerStatus: 1 alive-counter gap(s)",
+    ]
+
+
+def test_missing_status_and_too_few_frames_fail(db) -> None:
+    commands_only = [line for line in _lockstep_log(db, 20) if " 100#" in line]
+    problems = checker.check_capture(commands_only, db).problems(min_frames=50)
+    assert problems == [
+        "BlowerCommand: 20 frame(s), expected at least 50",
+        "BlowerStatus: 0 frame(s), expected at least 50",
+    ]
+
+
+def test_cli_exit_status(db, tmp_path, capsys) -> None:
+    log = tmp_path / "capture.log"
+    log.write_text("\n".join(_lockstep_log(db, 10)) + "\n")
+    assert checker.main([str(log), "--min-frames", "10"]) == 0
+    assert checker.main([str(log), "--min-frames", "11"]) == 1
+    assert checker.main([str(tmp_path / "missing.log")]) == 2
+    assert "check_capture: ok" in capsys.readouterr().out
