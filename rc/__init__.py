@@ -1,0 +1,87 @@
+"""Repetitive control for pressure-controlled ventilation: pure numerics (numpy, scipy).
+
+Profile generation, FRF identification from periodic closed-loop experiments, a parametric fit with
+a delay, ZPETC inversion, the zero-phase FIR robustness filter Q, the stability condition
+``|Q (1 - T L)| < 1``, the two-step design with a versioned design file, and the run-time
+controllers (integral feedback, plus the add-on memory loop). Sample time 2 ms, pressures in mbar.
+No I/O besides the design file, no clocks, no threads: usable from a notebook.
+"""
+
+from rc.controllers import (
+    DEFAULT_U_MAX,
+    INTEGRAL_GAIN,
+    TS,
+    Controller,
+    IntegralController,
+    RepetitiveController,
+)
+from rc.design import (
+    FORMAT_VERSION,
+    RCDesign,
+    design_rc,
+    load_design,
+    save_design,
+    software_versions,
+    with_filters,
+)
+from rc.errors import DesignFileError, RCParameterError
+from rc.fit import (
+    FitResult,
+    ParametricModel,
+    band_errors,
+    delay_scan,
+    estimate_delay,
+    fit_error,
+    fit_frf,
+    phase_slope_delay,
+)
+from rc.frf import FRF, Multisine, estimate_frf, mean_frf, multisine
+from rc.profile import DEFAULT_RISE_TIME_S, BreathProfile
+from rc.qfilter import QFilter, design_q
+from rc.stability import StabilityMargin, auto_cutoff, condition_values, stability_margin
+from rc.zpetc import LearningFilter, split_zeros, zero_damping, zpetc
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "DEFAULT_RISE_TIME_S",
+    "DEFAULT_U_MAX",
+    "FORMAT_VERSION",
+    "FRF",
+    "INTEGRAL_GAIN",
+    "TS",
+    "BreathProfile",
+    "Controller",
+    "DesignFileError",
+    "FitResult",
+    "IntegralController",
+    "LearningFilter",
+    "Multisine",
+    "ParametricModel",
+    "QFilter",
+    "RCDesign",
+    "RCParameterError",
+    "RepetitiveController",
+    "StabilityMargin",
+    "auto_cutoff",
+    "band_errors",
+    "condition_values",
+    "delay_scan",
+    "design_q",
+    "design_rc",
+    "estimate_delay",
+    "estimate_frf",
+    "fit_error",
+    "fit_frf",
+    "load_design",
+    "mean_frf",
+    "multisine",
+    "phase_slope_delay",
+    "save_design",
+    "software_versions",
+    "split_zeros",
+    "stability_margin",
+    "with_filters",
+    "zero_damping",
+    "zpetc",
+]

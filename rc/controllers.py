@@ -1,0 +1,368 @@
+"""Run-time pressure controllers: the benchmark integral controller and the repetitive controller.
+
+Timing convention (Ts = 2 ms). At tick ``k`` the loop holds the measured airway pressure ``y[k]``
+and the target ``r[k]``; ``u[k] = controller.step(r[k], y[k])`` is the blower command for the
+next sample (``y[k+1] = plant.step(u[k])``). The integral controller
+``C(z) = 0.01257 / (z - 1)`` is exactly ``u[k] = u[k-1] + g * e_c[k-1]``.
+
+Repetitive controller (Reinders et al. 2020, plug-in RC, their Fig. 3)::
+
+    e[k]   = r[k] - y[k]
+    w      = R e,     R = L z^-N Q (1 - z^-N Q)^-1         (memory loop, add-on)
+    e_c[k] = e[k] + w[k]
+    u      = C e_c                                          (integral feedback)
+
+with the learning filter ``L = z^P L_c`` (``L_c`` causal, ``P = p + d`` its preview, from ZPETC)
+and the robustness filter ``Q = z^p_q Q_c`` (``Q_c`` a causal symmetric FIR of order ``2 p_q``).
+``w = z^-N Q (w + L e)`` is run causally with ring buffers::
+
+    x[k]     = (L_c e)[k]                          causal IIR, python floats
+    s[k - P] = w[k - P] + x[k]                     = (w + L e)[k - P], known at tick k
+    w[k]     = sum_j qc[j] * s[k - N + p_q - j]    one np.dot on a contiguous view
+
+which needs ``s`` no later than ``k - P``: ``P + p_q <= N``.
+
+Nothing is allocated per step: the memory ``s`` lives in a preallocated doubled ring buffer (every
+value written twice, ``M`` apart) so the FIR window is always one contiguous slice.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal, Protocol, runtime_checkable
+
+import numpy as np
+
+from rc._checks import finite_number, integer
+from rc.errors import RCParameterError
+
+INTEGRAL_GAIN = 0.01257
+"""Gain g of the paper's integral controller ``C(z) = g / (z - 1)``, per sample (mbar command per
+mbar error per sample)."""
+
+TS = 0.002
+"""Sample time of the paper's controllers, s."""
+
+DEFAULT_U_MAX = 60.0
+"""Default upper command limit, mbar (the blower cannot push air out: the lower limit is 0)."""
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """What the loop runner calls once per sample.
+
+    Attributes (valid after each :meth:`step`)
+    ------------------------------------------
+    saturated
+        True if the command of this step was clamped to ``[u_min, u_max]``.
+    rc_output
+        Memory-loop output ``w[k]`` added to the error, mbar (0.0 for the integral controller).
+    learning
+        True while the memory learns from new errors (False when frozen, saturated or absent).
+    """
+
+    saturated: bool
+    rc_output: float
+    learning: bool
+
+    def step(self, target: float, measured: float) -> float:
+        """Return the blower command ``u[k]``, mbar, already clamped to ``[u_min, u_max]``."""
+
+    def reset(self) -> None:
+        """Back to the initial state (command 0, memory empty)."""
+
+
+def _limits(u_min: float, u_max: float) -> tuple[float, float]:
+    lo = float(u_min)
+    hi = float(u_max)
+    if math.isnan(lo) or math.isnan(hi) or not lo < hi:
+        raise RCParameterError("u_max", u_max, f"a number > u_min = {u_min}")
+    return lo, hi
+
+
+class IntegralController:
+    """The paper's benchmark: ``C(z) = gain / (z - 1)`` at Ts = 2 ms, with anti-windup.
+
+    Parameters
+    ----------
+    gain
+        Integral gain per sample (default 0.01257).
+    u_min, u_max
+        Command limits, mbar (default 0 and 60: the blower cannot push air out).
+    initial_command
+        ``u[-1]``, mbar (default 0).
+
+    Notes
+    -----
+    Anti-windup by conditional integration: when ``u[k-1] + g e[k-1]`` leaves the limits the
+    command is clamped *and so is the integrator state* (the integrator is the command), so it never
+    winds up beyond the limit and comes off it as soon as the error changes sign.
+    """
+
+    def __init__(
+        self,
+        gain: float = INTEGRAL_GAIN,
+        u_min: float = 0.0,
+        u_max: float = DEFAULT_U_MAX,
+        initial_command: float = 0.0,
+    ):
+        self.gain = finite_number("gain", gain)
+        if self.gain <= 0:
+            raise RCParameterError("gain", gain, "a finite number > 0")
+        self.u_min, self.u_max = _limits(u_min, u_max)
+        self.initial_command = min(
+            max(finite_number("initial_command", initial_command), self.u_min), self.u_max
+        )
+        self.rc_output = 0.0
+        self.learning = False
+        self.reset()
+
+    def reset(self) -> None:
+        self._u = self.initial_command
+        self._ec_prev = 0.0
+        self.saturated = False
+
+    def step(self, target: float, measured: float) -> float:
+        u = self._u + self.gain * self._ec_prev
+        if u > self.u_max:
+            u = self.u_max
+            self.saturated = True
+        elif u < self.u_min:
+            u = self.u_min
+            self.saturated = True
+        else:
+            self.saturated = False
+        self._u = u
+        self._ec_prev = target - measured
+        return u
+
+
+class RepetitiveController:
+    """Integral feedback plus the add-on memory loop ``R = L z^-N Q (1 - z^-N Q)^-1``.
+
+    Parameters
+    ----------
+    design
+        Anything with ``learning_b``, ``learning_a`` (``L_c`` in powers of ``z^-1``), ``preview``
+        (``P = p + d`` samples, so ``L = z^P L_c``) and ``q_taps`` (``Q_c``, odd length
+        ``2 p_q + 1``): an :class:`rc.design.RCDesign`.
+    period_samples
+        N, samples per breath. Must satisfy ``P + p_q <= N``.
+    gain
+        Integral gain per sample (default 0.01257).
+    u_min, u_max
+        Command limits, mbar (default 0 and 60).
+    initial_command
+        ``u[-1]``, mbar (default 0).
+
+    Notes
+    -----
+    - Anti-windup: the integrator is clamped as in :class:`IntegralController`. The memory does
+      not learn through saturation: the entry ``s[i]`` whose correction reaches the blower through
+      the command ``u[i+1]`` is, if that command was saturated, not updated from the error but
+      replayed from one period before (``s[i] = s[i-N]``), so the memory output repeats its last
+      period there instead of winding up.
+    - :meth:`freeze` stops learning the same way for every sample: no new error enters the memory,
+      ``s`` is replayed period by period, and ``w`` is exactly N-periodic from
+      ``max(0, p_q - P)`` samples after the freeze (the last errors seen before the freeze are
+      still used). :meth:`resume` learns again, without a jump.
+    - :meth:`set_period` changes N (the clinician changed the rate) without a transient: the
+      integrator is kept; the memory is cleared (default, safe: the loop falls back to integral
+      control and relearns within a few breaths) or time-warped onto the new period.
+    - No allocation per step: preallocated buffers, python floats for the IIR, one ``np.dot``.
+    """
+
+    def __init__(
+        self,
+        design,
+        period_samples: int,
+        gain: float = INTEGRAL_GAIN,
+        u_min: float = 0.0,
+        u_max: float = DEFAULT_U_MAX,
+        initial_command: float = 0.0,
+    ):
+        self.gain = finite_number("gain", gain)
+        if self.gain <= 0:
+            raise RCParameterError("gain", gain, "a finite number > 0")
+        self.u_min, self.u_max = _limits(u_min, u_max)
+        self.initial_command = min(
+            max(finite_number("initial_command", initial_command), self.u_min), self.u_max
+        )
+        b = np.asarray(design.learning_b, dtype=float)
+        a = np.asarray(design.learning_a, dtype=float)
+        if a.ndim != 1 or b.ndim != 1 or a.size < 1 or b.size < 1 or a[0] == 0.0:
+            raise RCParameterError("learning_a", a.tolist(), "1-D coefficients with a[0] != 0")
+        q = np.asarray(design.q_taps, dtype=float)
+        if q.ndim != 1 or q.size % 2 != 1:
+            raise RCParameterError(
+                "q_taps", f"{q.size} taps", "an odd number of FIR taps (order 2 p_q)"
+            )
+        self.preview = integer("preview", design.preview, minimum=0)
+        self.p_q = (q.size - 1) // 2
+        # Normalised direct-form-II-transposed coefficients as python floats (fast scalar IIR).
+        self._b = [float(v) / float(a[0]) for v in b]
+        self._a = [float(v) / float(a[0]) for v in a]
+        n_state = max(len(self._b), len(self._a)) - 1
+        self._b += [0.0] * (n_state + 1 - len(self._b))
+        self._a += [0.0] * (n_state + 1 - len(self._a))
+        self._n_state = n_state
+        self._q_rev = np.ascontiguousarray(q[::-1])
+        self._w_len = self.preview + 1
+        self._sat_len = self.preview + 2
+        self._learning_enabled = True
+        self.rc_output = 0.0
+        self.learning = True
+        self._allocate(integer("period_samples", period_samples, minimum=1))
+        self.reset()
+
+    # -- configuration ---------------------------------------------------------------------------
+    def _check_period(self, n: int) -> None:
+        # N >= P + p_q: the FIR window needs s no later than k - P. N >= p_q + 1: the memory loop
+        # z^-N Q must keep at least one sample of delay (no algebraic loop).
+        if self.preview + self.p_q > n or self.p_q + 1 > n:
+            raise RCParameterError(
+                "period_samples",
+                n,
+                f"N >= preview + p_q = {self.preview} + {self.p_q} = {self.preview + self.p_q}"
+                f" (and N > p_q)",
+                "the period is too short for the preview of L plus the forward shift of Q",
+            )
+
+    def _allocate(self, n: int) -> None:
+        self._check_period(n)
+        self.period_samples = n
+        self._m = n + self.p_q + 1  # ring length: oldest s needed is k-N-p_q, newest k-P
+        self._s = np.zeros(2 * self._m)
+
+    @property
+    def period(self) -> int:
+        """N, samples per breath."""
+        return self.period_samples
+
+    def reset(self) -> None:
+        """Initial state: command ``initial_command``, memory and filter states zero, learning."""
+        self._u = self.initial_command
+        self._ec_prev = 0.0
+        self._state = [0.0] * self._n_state
+        self._s[:] = 0.0
+        self._w_hist = [0.0] * self._w_len
+        self._sat_hist = [False] * self._sat_len
+        self._k = 0
+        self._learning_enabled = True
+        self.saturated = False
+        self.rc_output = 0.0
+        self.learning = True
+
+    def freeze(self) -> None:
+        """Stop learning: the memory replays its last period, never updated with new errors."""
+        self._learning_enabled = False
+
+    def resume(self) -> None:
+        """Learn from new errors again."""
+        self._learning_enabled = True
+
+    @property
+    def frozen(self) -> bool:
+        return not self._learning_enabled
+
+    def set_period(self, period_samples: int, policy: Literal["clear", "warp"] = "clear") -> None:
+        """Change the period N (the clinician changed the rate), without a transient blow-up.
+
+        Parameters
+        ----------
+        period_samples
+            New N, samples; ``preview + p_q <= N`` else :class:`~rc.errors.RCParameterError`.
+        policy
+            ``"clear"`` (default): keep the integrator and the learning filter's state, empty the
+            memory. The command stays continuous (the memory output only drops to 0 inside the
+            integrator's input) and the RC relearns the new breath within a few breaths.
+            ``"warp"``: keep the memory, stretched linearly from the old to the new period. Call
+            it at a breath boundary (just before the step whose target is sample 0 of the new
+            breath); it helps when the breath scales uniformly and is otherwise no better than
+            ``"clear"``.
+
+        Notes
+        -----
+        Reallocates the memory (this is not a per-step operation).
+        """
+        n_new = integer("period_samples", period_samples, minimum=1)
+        if policy not in ("clear", "warp"):
+            raise RCParameterError("policy", policy, "'clear' or 'warp'")
+        self._check_period(n_new)
+        n_old, m_old, s_old, k = self.period_samples, self._m, self._s.copy(), self._k
+        self._allocate(n_new)
+        if policy == "clear":
+            self._w_hist = [0.0] * self._w_len
+            return
+        newest = k - self.preview - 1  # newest s index written so far
+        idx = np.arange(newest - self._m + 1, newest + 1)  # absolute indices of the new ring
+        phase_new = (idx - k) % n_new
+        phase_old = phase_new * (n_old / n_new)
+        lo = np.floor(phase_old).astype(int)
+        frac = phase_old - lo
+
+        def old_value(phase: np.ndarray) -> np.ndarray:
+            # latest already-written old index with this phase (old phase 0 at k - n_old)
+            absolute = newest - ((newest - (k - n_old + phase)) % n_old)
+            return s_old[absolute % m_old]
+
+        values = (1.0 - frac) * old_value(lo % n_old) + frac * old_value((lo + 1) % n_old)
+        pos = idx % self._m
+        self._s[pos] = values
+        self._s[pos + self._m] = values
+
+    # -- the control step ------------------------------------------------------------------------
+    def step(self, target: float, measured: float) -> float:
+        """One control tick: return the blower command ``u[k]``, mbar, clamped to the limits."""
+        e = target - measured
+        # Integral feedback with conditional integration (clamped state).
+        u = self._u + self.gain * self._ec_prev
+        if u > self.u_max:
+            u = self.u_max
+            sat = True
+        elif u < self.u_min:
+            u = self.u_min
+            sat = True
+        else:
+            sat = False
+        self._u = u
+        self.saturated = sat
+
+        # x[k] = (L_c e)[k], direct form II transposed.
+        b, a, z = self._b, self._a, self._state
+        x = b[0] * e + (z[0] if self._n_state else 0.0)
+        for j in range(self._n_state - 1):
+            z[j] = b[j + 1] * e + z[j + 1] - a[j + 1] * x
+        if self._n_state:
+            z[-1] = b[-1] * e - a[-1] * x
+
+        k = self._k
+        preview = self.preview
+        m = self._m
+        n = self.period_samples
+        sat_hist = self._sat_hist
+        sat_hist[k % self._sat_len] = sat
+        # s[i] with i = k - P. Its correction reaches the blower through u[i+1]: learn only if
+        # that command was not saturated (u[i+1] is known here when P >= 1).
+        i = k - preview
+        gate = sat_hist[(i + 1) % self._sat_len] if preview >= 1 else sat
+        learn = self._learning_enabled and not gate
+        s = self._s
+        start = (k - n - self.p_q) % m
+        if preview == 0:
+            # s[k] needs w[k]: compute w first (it needs s up to k - N + p_q <= k - 1 only).
+            w = float(np.dot(self._q_rev, s[start : start + 2 * self.p_q + 1]))
+            self._w_hist[0] = w
+        s_i = self._w_hist[i % self._w_len] + x if learn else s[(i - n) % m]
+        pos = i % m
+        s[pos] = s_i
+        s[pos + m] = s_i
+        if preview != 0:
+            # w[k] = sum_j qc[j] s[k - N + p_q - j]: window s[k-N-p_q .. k-N+p_q], contiguous.
+            w = float(np.dot(self._q_rev, s[start : start + 2 * self.p_q + 1]))
+            self._w_hist[k % self._w_len] = w
+        self._ec_prev = e + w
+        self._k = k + 1
+        self.rc_output = w
+        self.learning = learn
+        return u
