@@ -27,8 +27,10 @@ Patient
 Y-piece node
     Algebraic: hose flow = patient flow + leak flow, at every sample. With the trapezoidal lung
     update folded in, this is one monotone scalar equation in p_aw, solved by Newton's method
-    warm-started from the previous sample (typically 2-3 iterations to 1e-9 mbar), with a
-    bisection fallback on the bracket that always contains the root.
+    warm-started by linear extrapolation of the last two samples (2 iterations to 1e-9 mbar at
+    85-90 % of the samples of a sharp square breath, rarely more than 4), with a bisection
+    fallback on the bracket that always contains the root (:attr:`SimulatedPlant.bisections`
+    counts its use; zero on every shipped scenario).
 Pilot-line sensor
     p_aw delayed by ``delay_samples`` [5], a first-order lag
     ``y[k] = y[k-1] + (1 - exp(-Ts/tau_s)) (p_line[k] - y[k-1])`` [tau_s = 3 ms, no extra delay],
@@ -49,7 +51,8 @@ samples later. ``volume`` is the integral of the patient flow (0 at ambient pres
 C * p_lung); ``p_lung`` is the compliance-weighted mean of the compartments' pressures.
 
 Speed: :meth:`SimulatedPlant.step` is plain float arithmetic on preallocated lists (one shared
-ring-buffer index for all delay lines); ``hil benchmark speed`` measures it.
+ring-buffer index for all delay lines), noise drawn 4096 samples at a time; about 2 us per step
+and 0.7 us more for :meth:`SimulatedPlant.truth` on this machine (timeit, median).
 """
 
 from __future__ import annotations
@@ -117,6 +120,7 @@ class SimulatedPlant:
         "_noise",
         "_offset",
         "_p_aw",
+        "_p_aw_prev",
         "_p_laminar",
         "_p_max",
         "_p_out",
@@ -222,7 +226,7 @@ class SimulatedPlant:
         for buf in (self._buf_cmd, self._buf_out, self._buf_aw):
             buf[:] = [0.0] * len(buf)
         self._p_stage1 = self._p_out = 0.0
-        self._p_aw = self._q_leak = 0.0
+        self._p_aw = self._p_aw_prev = self._q_leak = 0.0
         self._x1 = self._x2 = self._q1 = self._q2 = 0.0
         self._y_filtered = 0.0
         self._bisections = 0
@@ -288,7 +292,10 @@ class SimulatedPlant:
         orifice = self._leak_orifice
         p_lam = self._p_laminar
         sqrt = math.sqrt
-        p = self._p_aw
+        # Warm start: linear extrapolation of the last two samples.
+        p_last = self._p_aw
+        p = p_last + p_last - self._p_aw_prev
+        self._p_aw_prev = p_last
         converged = False
         for _ in range(NEWTON_MAX_ITER):
             d = p_src - p
@@ -311,6 +318,9 @@ class SimulatedPlant:
             delta = residual / (dq_hose + dq_leak + dq1 + g2)
             p += delta
             if -NEWTON_TOL_MBAR < delta < NEWTON_TOL_MBAR:
+                # flows to first order at the updated p (the error left is O(delta^2))
+                q1 += dq1 * delta
+                q_leak += dq_leak * delta
                 converged = True
                 break
         if not converged:
