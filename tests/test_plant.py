@@ -266,6 +266,48 @@ def test_two_equal_parallel_compartments_equal_one_compartment():
         np.testing.assert_allclose(column(t2, name), column(t1, name), atol=1e-9)
 
 
+def test_two_compartment_lung_matches_the_linear_network_solved_by_lsim():
+    """Hose Rh to the airway, then (R1, C1) || (R2, C2), no leak, linear: the state-space model
+    of that network (built here from the circuit equations) simulated by scipy's lsim on the
+    same sampled hose input. Tolerance 1e-3 mbar on a 20 mbar step (trapezoidal rule)."""
+    from scipy import signal
+
+    scenario = quiet(
+        "adult+no-leak",
+        **{
+            "hose.resistance_quadratic": 0.0,
+            "patient.resistance": 4.0,
+            "patient.compliance": 0.03,
+            "patient.resistance_2": 15.0,
+            "patient.compliance_2": 0.02,
+        },
+    )
+    rh, ts = scenario.hose.resistance, scenario.ts
+    r = np.array([4.0, 15.0])
+    cap = np.array([0.03, 0.02])
+    # p = (ps/Rh + sum x_i/R_i) / (1/Rh + sum 1/R_i);  C_i dx_i/dt = (p - x_i)/R_i
+    g = 1.0 / rh + np.sum(1.0 / r)
+    a = np.empty((2, 2))
+    for i in range(2):
+        for j in range(2):
+            a[i, j] = (1.0 / (r[j] * g) - (1.0 if i == j else 0.0)) / (r[i] * cap[i])
+    b = (1.0 / (rh * g) / (r * cap)).reshape(2, 1)
+    c_out = np.array([cap])  # volume = sum C_i x_i
+    plant = SimulatedPlant(scenario)
+    commands = [20.0] * 600 + [5.0] * 600
+    _, truths = run(plant, commands)
+    p_out = np.concatenate([[0.0], column(truths, "p_out")])
+    d = scenario.hose.delay_samples
+    p_src = np.concatenate([np.zeros(d), p_out[:-d]])
+    t = ts * np.arange(len(p_src))
+    _, volume_ref, _ = signal.lsim((a, b, c_out, np.zeros((1, 1))), p_src, t)
+    volume = np.concatenate([[0.0], column(truths, "volume")])
+    assert np.max(np.abs(volume - volume_ref)) < 1e-3 * cap.sum()
+    # the volume is the (trapezoidal) integral of the total patient flow
+    q = np.concatenate([[0.0], column(truths, "q_patient")])
+    assert np.allclose(np.diff(volume) / ts, 0.5 * (q[1:] + q[:-1]), atol=1e-9)
+
+
 @pytest.mark.parametrize("name", [n for n in scenario_names() if n.startswith("iso-")])
 def test_iso_tidal_volume_under_a_slow_square_approaches_c_times_the_pressure_swing(name):
     """No leak, square command PEEP/PIP with half periods of 10 time constants: the volume swing

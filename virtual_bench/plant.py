@@ -28,7 +28,7 @@ Y-piece node
     Algebraic: hose flow = patient flow + leak flow, at every sample. With the trapezoidal lung
     update folded in, this is one monotone scalar equation in p_aw, solved by Newton's method
     warm-started by linear extrapolation of the last two samples (2 iterations to 1e-9 mbar at
-    85-90 % of the samples of a sharp square breath, rarely more than 4), with a bisection
+    70-90 % of the samples of a sharp square breath, rarely more than 4), with a bisection
     fallback on the bracket that always contains the root (:attr:`SimulatedPlant.bisections`
     counts its use; zero on every shipped scenario).
 Pilot-line sensor
