@@ -353,6 +353,8 @@ def test_overrides_from_the_command_line_are_typed_and_validated():
     assert s.ts == 0.001 and s.samples_per_breath == 4000
     assert with_overrides(s, {"patient.resistance_2": "10", "patient.compliance_2": "0.01"})
     assert get_scenario("adult").patient.resistance == 5  # the original is untouched
+    typed = with_overrides(get_scenario("adult"), {"leak.k": 0, "hose.delay_samples": 4})
+    assert isinstance(typed.leak.k, float) and isinstance(typed.hose.delay_samples, int)
 
 
 @pytest.mark.parametrize(

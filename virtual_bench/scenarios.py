@@ -734,6 +734,8 @@ def _override_value(key: str, raw: Any, tp: Any) -> Any:
             where=key,
             accepted=" or ".join(getattr(o, "__name__", str(o)) for o in options),
         )
+    if float in options and isinstance(raw, int) and not isinstance(raw, bool):
+        return float(raw)  # 20 -> 20.0, as a TOML file would give
     return raw
 
 
