@@ -19,6 +19,8 @@ COMMAND_MODULES = (
     "hil.commands.design",
     "hil.commands.scenarios",
     "hil.commands.benchmark",
+    "hil.commands.view",
+    "hil.commands.report",
 )
 
 

@@ -1,0 +1,48 @@
+"""``hil report RUN.mcap [--out DIR]``: the paper's figures (PNG) and a summary page."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "report",
+        help="write the paper's figures (PNG) and a summary page from a recorded run",
+        description=(
+            "FRFs with their mean and the fit, the stability condition with Q = 1 and the "
+            "designed Q, airway pressure and patient flow of breath 20, error 2-norm per breath "
+            "(integral against RC), and summary.md / summary.html with the key numbers."
+        ),
+    )
+    parser.add_argument("recording", help="the .mcap file of a run (a truncated one is fine)")
+    parser.add_argument("--out", metavar="DIR", help="output directory (default: RUN-report/)")
+    parser.add_argument("--json", action="store_true", help="print the key numbers as JSON")
+    parser.set_defaults(handler=_handle)
+
+
+def _handle(args) -> int:
+    from hil.recording import read_run
+    from hil.report import write_report
+
+    recording = read_run(args.recording)
+    out = (
+        Path(args.out)
+        if args.out
+        else Path(args.recording).with_suffix("").with_name(Path(args.recording).stem + "-report")
+    )
+    report = write_report(recording, out)
+    if args.json:
+        numbers = {k: v for k, v in report.numbers.items()}
+        numbers["figures"] = {k: str(p) for k, p in report.figures.items()}
+        numbers["summary"] = str(report.summary_md)
+        numbers["notes"] = report.notes
+        print(json.dumps(numbers, indent=2))
+        return 0
+    for note in report.notes:
+        print(f"note: {note}")
+    for name, path in report.figures.items():
+        print(f"{name:>12}: {path}")
+    print(f"{'summary':>12}: {report.summary_md} (and {report.summary_html.name})")
+    return 0

@@ -1,0 +1,454 @@
+"""Watch a run live in Rerun (or save it as ``.rrd``), from a thread of its own.
+
+Entities (one per signal group and controller; each entity carries several series, logged with one
+``send_columns`` call per block -- about a tenth of the cost of a ``log`` call per series and
+sample):
+
+=======================  ===========================================================================
+``pressure/<ctrl>``      target, measured and (virtual rig) true pressure at the patient, mbar
+``error/<ctrl>``         target - measured (sensor) and target - p_aw (patient), mbar
+``command/<ctrl>``       blower command and RC memory output, mbar
+``flow/<ctrl>``          patient and leak flow, L/s (virtual rig)
+``volume/<ctrl>``        lung volume above rest, L (virtual rig)
+``timing/<ctrl>``        tick latency past the deadline, ms
+``breath_e2/<ctrl>``     error 2-norm per breath at the sensor and at the patient, mbar
+``events``               alarms, faults, freezes (text log)
+``design/...``           FRFs with their mean and the fit, and |Q(1 - T_i L)| (images), summary
+``run/metadata``         the run's configuration (markdown)
+=======================  ===========================================================================
+
+All samples are on the ``time`` timeline (run time, s, from 0 for each controller, so the integral
+and the RC overlay), per-breath metrics also on ``breath``.
+
+Where the viewer is: ``spawn=True`` starts a native viewer bound to 127.0.0.1 (or connects to one
+already listening on the port), ``connect_url`` connects to a running viewer or server, ``rrd_path``
+saves to a file. The SDK's own ``serve_grpc`` binds every interface and cannot be told otherwise,
+so it is not offered: run ``rerun --serve-web --bind 127.0.0.1`` and connect to it instead.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import math
+import queue
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.errors import BenchError, ConfigError
+from hil.records import CHANNEL_INDEX, RunEvent, SampleBlock
+
+DEFAULT_PORT = 9876
+LOOPBACK = "127.0.0.1"
+
+# entity group -> (series label, channel or derived name), in plotting order.
+_SERIES = {
+    "pressure": (("target", "target"), ("measured", "measured"), ("patient p_aw", "p_aw")),
+    "error": (("sensor", "error"), ("patient", "error_patient")),
+    "command": (("blower command", "command"), ("RC output", "rc_output")),
+    "flow": (("patient flow", "q_patient"), ("leak flow", "q_leak")),
+    "volume": (("volume", "volume"),),
+    "timing": (("latency ms", "latency_ms"),),
+}
+_TRUTH_ONLY = {"p_aw", "error_patient", "q_patient", "q_leak", "volume"}
+_COLORS = {
+    "target": (150, 150, 150),
+    "measured": (31, 119, 180),
+    "p_aw": (255, 127, 14),
+    "error": (31, 119, 180),
+    "error_patient": (255, 127, 14),
+    "command": (44, 160, 44),
+    "rc_output": (214, 39, 40),
+    "q_patient": (148, 103, 189),
+    "q_leak": (140, 86, 75),
+    "volume": (23, 190, 207),
+    "latency_ms": (127, 127, 127),
+}
+_CONTROLLER_SHADE = {"integral": 0.55, "rc": 1.0}
+_LEVELS = {"info": "INFO", "warning": "WARN", "fault": "ERROR"}
+
+
+def blueprint():
+    """Layout: tracking left, flow/volume/learning in the middle, design and log right."""
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="/pressure", name="Airway pressure, mbar"),
+                rrb.TimeSeriesView(origin="/error", name="Tracking error, mbar"),
+                rrb.TimeSeriesView(origin="/command", name="Blower command and RC output, mbar"),
+            ),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="/flow", name="Flow, L/s"),
+                rrb.TimeSeriesView(origin="/volume", name="Volume, L"),
+                rrb.TimeSeriesView(origin="/breath_e2", name="Error 2-norm per breath, mbar"),
+            ),
+            rrb.Tabs(
+                rrb.Spatial2DView(origin="/design/frf", name="FRFs and fit"),
+                rrb.Spatial2DView(origin="/design/stability", name="|Q(1 - T_i L)|"),
+                rrb.TextDocumentView(origin="/design/summary", name="Design"),
+                rrb.TextLogView(origin="/events", name="Events"),
+                rrb.TextDocumentView(origin="/run", name="Run"),
+                rrb.TimeSeriesView(origin="/timing", name="Tick latency, ms"),
+            ),
+            column_shares=[2, 2, 1.5],
+        ),
+        collapse_panels=False,
+    )
+
+
+def _shade(rgb: tuple[int, int, int], controller: str) -> list[int]:
+    f = _CONTROLLER_SHADE.get(controller, 0.8)
+    return [int(255 - (255 - c) * f) for c in rgb]
+
+
+def _metadata_markdown(metadata: Mapping[str, Any]) -> str:
+    lines = ["# Run", ""]
+    for key, value in metadata.items():
+        if isinstance(value, Mapping):
+            lines.append(f"## {key}")
+            lines += [f"- **{k}**: `{v}`" for k, v in value.items()]
+            lines.append("")
+        else:
+            lines.append(f"- **{key}**: `{value}`")
+    return "\n".join(lines)
+
+
+def _figure_png(figure) -> bytes:
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=90)
+    import matplotlib.pyplot as plt
+
+    plt.close(figure)
+    return buffer.getvalue()
+
+
+class RerunLogger:
+    """Logs a run's records to a Rerun recording stream, synchronously (the sink's thread, or
+    ``hil view`` replaying a file, call it)."""
+
+    def __init__(self, recording):
+        import rerun as rr
+
+        self._rr = rr
+        self.rec = recording
+        self._truth: dict[str, bool] = {}
+
+    def _static(self, entity: str, archetype) -> None:
+        self.rec.log(entity, archetype, static=True)
+
+    def log_start(
+        self, metadata: Mapping[str, Any], design_plots: Mapping[str, Any] | None
+    ) -> None:
+        rr = self._rr
+        text = _metadata_markdown(metadata)
+        self._static("run/metadata", rr.TextDocument(text, media_type="text/markdown"))
+        if design_plots:
+            self.log_design(design_plots)
+
+    def log_design(self, plots: Mapping[str, Any]) -> None:
+        """The design's FRFs with their mean and fit, and the stability condition, as images."""
+        from hil import report
+
+        rr = self._rr
+        if plots.get("frfs"):
+            png = _figure_png(report.figure_frfs(plots))
+            self._static("design/frf", rr.EncodedImage(contents=png, media_type="image/png"))
+        if plots.get("stability"):
+            png = _figure_png(report.figure_stability(plots))
+            self._static("design/stability", rr.EncodedImage(contents=png, media_type="image/png"))
+        text = report.design_summary_markdown(plots)
+        self._static("design/summary", rr.TextDocument(text, media_type="text/markdown"))
+
+    def _series_for(self, controller: str, has_truth: bool):
+        groups = {}
+        for group, series in _SERIES.items():
+            chosen = [
+                (label, name) for label, name in series if has_truth or name not in _TRUTH_ONLY
+            ]
+            if chosen:
+                groups[group] = chosen
+        return groups
+
+    def _log_styles(self, controller: str, groups) -> None:
+        rr = self._rr
+        for group, series in groups.items():
+            self.rec.log(
+                f"{group}/{controller}",
+                rr.SeriesLines(
+                    names=[f"{controller} {label}" for label, _ in series],
+                    colors=[_shade(_COLORS[name], controller) for _, name in series],
+                    widths=[1.5] * len(series),
+                ),
+                static=True,
+            )
+        k = 2 if self._truth[controller] else 1
+        points = rr.SeriesPoints(
+            names=[f"{controller} e2 sensor", f"{controller} e2 patient"][:k],
+            colors=[_shade((31, 119, 180), controller), _shade((255, 127, 14), controller)][:k],
+            marker_sizes=[4.0, 4.0][:k],
+        )
+        self._static(f"breath_e2/{controller}", points)
+
+    def log_block(self, block: SampleBlock) -> None:
+        rr = self._rr
+        controller = block.controller
+        data = block.data
+        if data.shape[1] == 0:
+            return
+        if controller not in self._truth:
+            self._truth[controller] = bool(np.isfinite(data[CHANNEL_INDEX["p_aw"]]).any())
+            self._log_styles(controller, self._series_for(controller, self._truth[controller]))
+        columns = {name: data[i] for name, i in CHANNEL_INDEX.items()}
+        columns["error_patient"] = columns["target"] - columns["p_aw"]
+        columns["latency_ms"] = columns["latency_s"] * 1e3
+        times = rr.TimeColumn("time", duration=columns["t"])
+        for group, series in self._series_for(controller, self._truth[controller]).items():
+            values = np.column_stack([columns[name] for _, name in series])
+            self.rec.send_columns(
+                f"{group}/{controller}",
+                indexes=[times],
+                columns=rr.Scalars.columns(scalars=values),
+            )
+
+    def log_breath(self, controller: str, metrics: Mapping[str, float], t: float) -> None:
+        rr = self._rr
+        if controller not in self._truth:
+            return  # no samples yet: styles unknown
+        breath = int(metrics.get("breath", 0))
+        values = [metrics.get("e2_sensor", math.nan)]
+        if self._truth[controller]:
+            values.append(metrics.get("e2_patient", math.nan))
+        self.rec.set_time("time", duration=t)
+        self.rec.set_time("breath", sequence=breath)
+        self.rec.log(f"breath_e2/{controller}", rr.Scalars(np.asarray(values, dtype=float)))
+        self.rec.reset_time()
+
+    def log_event(self, event: RunEvent) -> None:
+        rr = self._rr
+        self.rec.set_time("time", duration=event.t if math.isfinite(event.t) else 0.0)
+        who = f"[{event.controller}] " if event.controller else ""
+        self.rec.log(
+            "events",
+            rr.TextLog(
+                f"{who}{event.kind}: {event.message}", level=_LEVELS.get(event.severity, "INFO")
+            ),
+        )
+        self.rec.reset_time()
+
+
+def _port_open(port: int, host: str = LOOPBACK) -> bool:
+    with contextlib.closing(socket.socket(socket.AF_INET, socket.SOCK_STREAM)) as s:
+        s.settimeout(0.2)
+        return s.connect_ex((host, port)) == 0
+
+
+def _rerun_executable() -> str:
+    beside = Path(sys.executable).with_name("rerun")
+    if beside.exists():
+        return str(beside)
+    found = shutil.which("rerun")
+    if found is None:
+        raise ConfigError(
+            "the Rerun viewer executable 'rerun' is not installed",
+            accepted="pip install rerun-sdk, or --rrd FILE to save instead",
+        )
+    return found
+
+
+def spawn_viewer(port: int = DEFAULT_PORT, *, timeout_s: float = 20.0) -> None:
+    """Start a native Rerun viewer listening on 127.0.0.1:``port`` unless one already listens.
+
+    The viewer outlives the run (its own session); ``rerun`` binds 0.0.0.0 by default, hence
+    ``--bind``.
+    """
+    if _port_open(port):
+        return
+    viewer = subprocess.Popen(
+        [_rerun_executable(), "--bind", LOOPBACK, "--port", str(port)],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    deadline = time.monotonic() + timeout_s
+    while not _port_open(port):
+        code = viewer.poll()
+        if code is not None:
+            raise BenchError(
+                f"the Rerun viewer exited at start (exit code {code}): no display or GPU?",
+                where=f"{LOOPBACK}:{port}",
+                accepted="a desktop session for the viewer, or --rrd FILE to save instead",
+            )
+        if time.monotonic() > deadline:
+            raise BenchError(
+                f"the Rerun viewer did not start listening within {timeout_s:.0f} s",
+                where=f"{LOOPBACK}:{port}",
+                accepted="a desktop session for the viewer, or --rrd FILE to save instead",
+            )
+        time.sleep(0.1)
+
+
+def open_recording(
+    *,
+    spawn: bool = False,
+    connect_url: str | None = None,
+    rrd_path: str | Path | None = None,
+    port: int = DEFAULT_PORT,
+    application_id: str = "hil",
+    recording_id: str | None = None,
+):
+    """A Rerun recording stream sending to a viewer (spawned or given) and/or an .rrd file."""
+    import rerun as rr
+
+    if not (spawn or connect_url or rrd_path):
+        raise ConfigError(
+            "no Rerun destination", accepted="spawn a viewer, a viewer URL, or an .rrd file"
+        )
+    rec = rr.RecordingStream(application_id, recording_id=recording_id)
+    sinks = []
+    if spawn:
+        spawn_viewer(port)
+        connect_url = connect_url or f"rerun+http://{LOOPBACK}:{port}/proxy"
+    if connect_url:
+        sinks.append(rr.GrpcSink(connect_url))
+    if rrd_path is not None:
+        rrd_path = Path(rrd_path)
+        if not rrd_path.parent.exists():
+            raise ConfigError("directory does not exist", where=str(rrd_path))
+        sinks.append(rr.FileSink(str(rrd_path)))
+    rec.set_sinks(*sinks, default_blueprint=blueprint())
+    return rec
+
+
+_START, _SAMPLES, _BREATH, _EVENT, _STOP = range(5)
+
+
+class RerunSink:
+    """A :class:`hil.records.RecordSink` that shows the run in Rerun, from its own thread.
+
+    ``write_*`` only enqueue (a full queue drops and counts, like the MCAP recorder); the thread
+    converts blocks to Rerun columns and the SDK's own thread sends them.
+
+    Parameters
+    ----------
+    spawn
+        Start (or reuse) a native viewer on 127.0.0.1:``port``.
+    connect_url
+        A viewer or server to connect to, e.g. ``rerun+http://127.0.0.1:9876/proxy``.
+    rrd_path
+        Save the recording to this ``.rrd`` file.
+    design_plots
+        Plot data of the design (see :func:`hil.recording.design_plots_json` for the layout);
+        also taken from a ``design_plots.json`` attachment given to ``start``.
+    """
+
+    def __init__(
+        self,
+        *,
+        spawn: bool = False,
+        connect_url: str | None = None,
+        rrd_path: str | Path | None = None,
+        port: int = DEFAULT_PORT,
+        design_plots: Mapping[str, Any] | None = None,
+        queue_items: int = 128,
+        block_when_full: bool = False,
+        recording_id: str | None = None,
+    ):
+        self.rec = open_recording(
+            spawn=spawn,
+            connect_url=connect_url,
+            rrd_path=rrd_path,
+            port=port,
+            recording_id=recording_id,
+        )
+        self._logger = RerunLogger(self.rec)
+        self._design_plots = design_plots
+        self._queue: queue.Queue = queue.Queue(maxsize=queue_items)
+        self._block_when_full = block_when_full
+        self._last_t: dict[str, float] = {}
+        self._closed = False
+        self.dropped_items = 0
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="rerun-sink", daemon=True)
+        self._thread.start()
+
+    def _put(self, item) -> None:
+        if self._closed:
+            raise BenchError("the Rerun sink is closed")
+        try:
+            if self._block_when_full:
+                self._queue.put(item)
+            else:
+                self._queue.put_nowait(item)
+        except queue.Full:
+            self.dropped_items += 1
+
+    def start(self, metadata: dict[str, Any], attachments: dict[str, bytes]) -> None:
+        self._queue.put((_START, (dict(metadata), dict(attachments))))
+
+    def write_samples(self, block: SampleBlock) -> None:
+        self._put((_SAMPLES, block))
+
+    def write_breath(self, controller: str, metrics: dict[str, float]) -> None:
+        self._put((_BREATH, (controller, dict(metrics))))
+
+    def write_event(self, event: RunEvent) -> None:
+        self._put((_EVENT, event))
+
+    def close(self) -> None:
+        """Drain the queue, flush to the viewer or file, and disconnect."""
+        if self._closed:
+            return
+        self._closed = True
+        self._queue.put((_STOP, None))
+        self._thread.join()
+        with contextlib.suppress(Exception):
+            self.rec.flush()
+        self.rec.disconnect()
+        if self.error is not None:
+            raise BenchError(f"Rerun logging failed: {self.error}") from self.error
+
+    def _run(self) -> None:
+        while True:
+            kind, payload = self._queue.get()
+            if kind == _STOP:
+                return
+            if self.error is not None:
+                continue  # keep draining so producers never block on a dead thread
+            try:
+                self._handle(kind, payload)
+            except Exception as exc:  # surfaced by close(); the run goes on
+                self.error = exc
+
+    def _handle(self, kind: int, payload) -> None:
+        if kind == _SAMPLES:
+            self._logger.log_block(payload)
+            t = payload.data[CHANNEL_INDEX["t"]]
+            if t.size:
+                self._last_t[payload.controller] = float(t[-1])
+        elif kind == _BREATH:
+            controller, metrics = payload
+            self._logger.log_breath(controller, metrics, self._last_t.get(controller, 0.0))
+        elif kind == _EVENT:
+            self._logger.log_event(payload)
+        elif kind == _START:
+            metadata, attachments = payload
+            plots = self._design_plots
+            if plots is None and "design_plots.json" in attachments:
+                import json
+
+                from hil.recording import parse_design_plots
+
+                plots = parse_design_plots(json.loads(attachments["design_plots.json"]))
+            self._logger.log_start(metadata, plots)

@@ -1,0 +1,70 @@
+"""Replay a recorded run (MCAP) into Rerun: Rerun reads MCAP only through its protobuf decoders,
+not the bench's JSON messages, so the bench converts it itself, with the live sink's layout."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from hil.recording import read_run
+from hil.records import SampleBlock
+from hil.rerun_sink import RerunLogger, open_recording
+
+# Samples per send_columns call when replaying (larger than the live 250: nothing is waiting).
+REPLAY_BLOCK = 5000
+
+
+def replay(
+    path: str | Path,
+    *,
+    rrd_path: str | Path | None = None,
+    spawn: bool = False,
+    connect_url: str | None = None,
+    port: int = 9876,
+) -> dict:
+    """Send the recording at ``path`` to a viewer and/or an ``.rrd`` file.
+
+    Returns
+    -------
+    dict
+        What was replayed: controllers, samples per controller, breaths, events, truncated.
+
+    Raises
+    ------
+    ConfigError
+        If ``path`` is not a readable recording (see :func:`hil.recording.read_run`).
+    """
+    recording = read_run(path)
+    rec = open_recording(
+        spawn=spawn, connect_url=connect_url, rrd_path=rrd_path, port=port,
+        recording_id=f"replay:{Path(path).name}",
+    )  # fmt: skip
+    logger = RerunLogger(rec)
+    metadata = dict(recording.metadata)
+    metadata["replayed_from"] = str(path)
+    if recording.truncated:
+        metadata["truncated"] = recording.damage
+    logger.log_start(metadata, recording.design_plots())
+    summary = {"controllers": recording.controllers, "samples": {}, "breaths": {}}
+    for controller in recording.controllers:
+        block = recording.block(controller)
+        n = block.data.shape[1]
+        for lo in range(0, n, REPLAY_BLOCK):
+            logger.log_block(SampleBlock(controller, block.data[:, lo : lo + REPLAY_BLOCK]))
+        summary["samples"][controller] = n
+        columns = recording.samples[controller]
+        breaths = recording.breaths.get(controller, [])
+        for metrics in breaths:
+            # A breath's metrics are shown at the time of its last sample.
+            idx = np.flatnonzero(columns["breath"] == metrics.get("breath", -1))
+            t = float(columns["t"][idx[-1]]) if idx.size else 0.0
+            logger.log_breath(controller, metrics, t)
+        summary["breaths"][controller] = len(breaths)
+    for event in recording.events:
+        logger.log_event(event)
+    summary["events"] = len(recording.events)
+    summary["truncated"] = recording.truncated
+    rec.flush()
+    rec.disconnect()
+    return summary
