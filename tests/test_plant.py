@@ -9,6 +9,8 @@ import textwrap
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
@@ -335,6 +337,55 @@ def test_iso_tidal_volume_under_a_slow_square_approaches_c_times_the_pressure_sw
     _, truths = run(SimulatedPlant(scenario), commands)
     volume = column(truths, "volume")[2 * half :]  # the second period
     assert volume.max() - volume.min() == pytest.approx(expected_l, rel=2e-3)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    resistance=st.floats(1.0, 300.0),
+    time_constant=st.floats(0.002, 3.0),
+    resistance_quadratic=st.floats(0.0, 50.0),
+    hose_resistance=st.floats(0.05, 10.0),
+    hose_quadratic=st.floats(0.0, 20.0),
+    leak_k=st.floats(0.0, 0.5),
+    orifice=st.booleans(),
+    levels=st.lists(st.floats(-20.0, 90.0), min_size=2, max_size=6),
+)
+def test_any_valid_plant_stays_between_ambient_and_p_max_with_balanced_flows(
+    resistance,
+    time_constant,
+    resistance_quadratic,
+    hose_resistance,
+    hose_quadratic,
+    leak_k,
+    orifice,
+    levels,
+):
+    scenario = quiet(
+        "adult",
+        **{
+            "patient.resistance": resistance,
+            "patient.compliance": min(time_constant / resistance, 0.1),
+            "patient.resistance_quadratic": resistance_quadratic,
+            "hose.resistance": hose_resistance,
+            "hose.resistance_quadratic": hose_quadratic,
+            "leak.k": leak_k if orifice else leak_k / 5,
+            "leak.kind": "orifice" if orifice else "linear",
+        },
+    )
+    hose, p_max = scenario.hose, scenario.blower.p_max_mbar
+    plant = SimulatedPlant(scenario)
+    commands = [level for level in levels for _ in range(150)]
+    ys, truths = run(plant, commands)
+    assert np.all(np.isfinite(ys))
+    p_out = column(truths, "p_out")
+    for name in ("p_out", "p_aw", "p_lung"):
+        values = column(truths, name)
+        assert values.min() >= -1e-9 and values.max() <= p_max + 1e-9, name
+    d = hose.delay_samples
+    for n in range(d, len(truths), 7):
+        t = truths[n]
+        q_hose = parabola_inverse(p_out[n - d] - t.p_aw, hose.resistance, hose.resistance_quadratic)
+        assert q_hose == pytest.approx(t.q_patient + t.q_leak, abs=1e-8)
 
 
 # -- actuator limits ---------------------------------------------------------------------------

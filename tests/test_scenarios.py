@@ -204,6 +204,16 @@ PED = get_scenario("pediatric")
             "ts",
         ),
         (
+            lambda: dataclasses.replace(PED, patient=Patient(resistance=1.0, compliance=0.001)),
+            "patient.compliance",
+        ),
+        (
+            lambda: dataclasses.replace(
+                PED, patient=Patient(5.0, 0.01, resistance_2=2.0, compliance_2=0.0005)
+            ),
+            "patient.compliance_2",
+        ),
+        (
             lambda: dataclasses.replace(
                 PED, ventilation=Ventilation(20, 5, 20, 2.995, rise_time_s=0.0)
             ),

@@ -408,7 +408,8 @@ class Scenario:
         The parts, see their classes.
     ts
         Sample time, s; 1e-4 <= ts <= 0.1 (default 2 ms). The breath has
-        ``samples_per_breath = round(60/rate / ts)`` samples (at least 4 each in Ti and Te).
+        ``samples_per_breath = round(60/rate / ts)`` samples (at least 4 each in Ti and Te), and
+        every lung compartment's R*C must be at least one sample (the shipped ones are >= 25 ms).
     """
 
     name: str
@@ -450,6 +451,22 @@ class Scenario:
                     f"{duration:g} s is shorter than 4 samples of {self.ts:g} s",
                     where=where,
                     accepted=f">= {4 * self.ts:g} s",
+                )
+        # The lung is integrated with the trapezoidal rule, which rings (negative pole) when a
+        # compartment's time constant is under half a sample; keep every one above a sample.
+        patient = self.patient
+        compartments = [("patient.compliance", patient.resistance, patient.compliance)]
+        if patient.compliance_2 is not None:
+            compartments.append(
+                ("patient.compliance_2", patient.resistance_2, patient.compliance_2)
+            )
+        for where, resistance, compliance in compartments:
+            if resistance * compliance < self.ts:
+                raise ConfigError(
+                    f"time constant R*C = {resistance * compliance:g} s is shorter than one "
+                    f"sample ({self.ts:g} s): too stiff to simulate at this sample time",
+                    where=where,
+                    accepted=f"R*C >= {self.ts:g} s, i.e. C >= {self.ts / resistance:g} L/mbar",
                 )
 
     @property
