@@ -423,6 +423,13 @@ def test_a_thirty_mbar_rise_in_fifty_ms_is_not_slew_limited():
     assert steps.max() < 0.5 * scenario.blower.slew_rate_mbar_per_s * scenario.ts
 
 
+def test_numpy_commands_leave_python_floats_in_the_state():
+    plant = SimulatedPlant(get_scenario("adult"))
+    y = plant.step(np.float64(12.0))
+    assert type(y) is float
+    assert all(type(v) is float for v in plant.truth())
+
+
 def test_a_nan_command_is_refused():
     plant = SimulatedPlant(get_scenario("adult"))
     with pytest.raises(ValueError, match="blower command"):

@@ -16,7 +16,7 @@ Blower
 Hose and filter
     The outlet pressure reaches the Y-piece after ``delay_samples`` [5] (pressure-wave
     propagation); the hose flow obeys ``p_src - p_aw = Rh Q + Rh2 Q|Q|``
-    [Rh = 1.0 mbar*s/L, Rh2 = 1.5 mbar*s^2/L^2: about 2.5 mbar at 1 L/s].
+    [Rh = 1.0 mbar*s/L, Rh2 = 0.5 mbar*s^2/L^2: 1.5 mbar at 1 L/s].
 Leak (exhalation port, to ambient, at the Y-piece)
     Orifice ``Q = k p / sqrt(|p| + p_laminar)`` [k = 0.1 L/s/sqrt(mbar), p_laminar = 0.5 mbar:
     0.21 L/s at 5 mbar, 0.44 L/s at 20 mbar] or linear ``Q = k p``.
@@ -239,6 +239,7 @@ class SimulatedPlant:
         Commands outside [0, p_max] saturate (the blower cannot push air out). A NaN command is
         a ValueError: it is a controller bug, not something a blower can be asked.
         """
+        command = float(command)  # a numpy scalar would turn all the state below into numpy math
         if not command >= 0.0:
             if command != command:
                 raise ValueError(f"blower command must be a number of mbar, got {command!r}")
