@@ -1,0 +1,130 @@
+"""Rerun: the live sink saved to .rrd and `hil view` replaying an MCAP, read back with Rerun's own
+API (rerun.chunk.RrdReader)."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+import numpy as np
+import pyarrow as pa
+import pytest
+from rerun.chunk import RrdReader
+from test_recording import PERIOD, TS, synthetic_block, synthetic_breaths, write_synthetic_run
+
+from drivers.errors import ConfigError
+from hil.cli import main
+from hil.records import RunEvent
+from hil.rerun_sink import RerunSink, open_recording
+
+
+def design_plots():
+    f = np.logspace(-0.5, np.log10(240), 50)
+    z = np.exp(2j * np.pi * f * TS)
+    t = 0.1 / (z - 0.9) * z**-12
+    return {
+        "frfs": [
+            {"name": f"FRF {i}", "freq_hz": f, "response": t * (1 + 0.05 * i)} for i in range(3)
+        ],
+        "fit": {"freq_hz": f, "response": t},
+        "stability": [{"name": "FRF 0", "freq_hz": f, "without_q": np.abs(1 - t) + 0.5,
+                       "with_q": 0.6 * np.abs(1 - t)}],
+        "q_cutoff_hz": 23.0,
+    }  # fmt: skip
+
+
+def load_rrd(path):
+    """entity path -> {"static": [column names], "scalars": (n, k) array, "times": (n,)}."""
+    store = RrdReader(path).stream().collect()
+    out = defaultdict(lambda: {"static": set(), "scalars": [], "times": []})
+    for chunk in store.stream():
+        batch = chunk.to_record_batch()
+        entry = out[chunk.entity_path]
+        if chunk.is_static:
+            entry["static"] |= {n for n in batch.schema.names if ":" in n}
+            continue
+        if "Scalars:scalars" in batch.schema.names:
+            entry["scalars"] += batch.column("Scalars:scalars").to_pylist()
+            ns = batch.column("time").cast(pa.int64()).to_numpy(zero_copy_only=False)
+            entry["times"] += (ns / 1e9).tolist()
+    for entry in out.values():
+        order = np.argsort(entry["times"], kind="stable")
+        entry["times"] = np.asarray(entry["times"])[order]
+        entry["scalars"] = np.asarray(entry["scalars"], dtype=float)[order]
+    return dict(out)
+
+
+def test_live_sink_saves_an_rrd_with_the_expected_entities_and_values(tmp_path):
+    path = tmp_path / "live.rrd"
+    sink = RerunSink(rrd_path=path, design_plots=design_plots(), block_when_full=True)
+    sink.start({"scenario": "pediatric", "design": {"cutoff_hz": 23.0}}, {})
+    n = 3 * PERIOD
+    for controller in ("integral", "rc"):
+        for lo in range(0, n, 250):
+            sink.write_samples(synthetic_block(controller, lo, 250))
+        for metrics in synthetic_breaths(controller, 3):
+            sink.write_breath(controller, metrics)
+    sink.write_event(RunEvent(1.0, "freeze", "info", "learning frozen", "rc"))
+    sink.close()
+    entities = load_rrd(path)
+    for controller in ("integral", "rc"):
+        expected = synthetic_block(controller, 0, n)
+        p = entities[f"/pressure/{controller}"]
+        assert p["scalars"].shape == (n, 3)  # target, measured, p_aw: one entity, three series
+        assert "SeriesLines:names" in p["static"]
+        np.testing.assert_allclose(p["times"], expected.channel("t"), atol=2e-9)
+        np.testing.assert_allclose(p["scalars"][:, 1], expected.channel("measured"))
+        np.testing.assert_allclose(p["scalars"][:, 2], expected.channel("p_aw"))
+        err = entities[f"/error/{controller}"]["scalars"]
+        np.testing.assert_allclose(err[:, 0], expected.channel("error"))
+        np.testing.assert_allclose(
+            err[:, 1], expected.channel("target") - expected.channel("p_aw"), atol=1e-12
+        )
+        assert entities[f"/command/{controller}"]["scalars"].shape == (n, 2)
+        assert entities[f"/flow/{controller}"]["scalars"].shape == (n, 2)
+        assert entities[f"/volume/{controller}"]["scalars"].shape == (n, 1)
+        e2 = entities[f"/breath_e2/{controller}"]["scalars"]
+        want = [b["e2_sensor"] for b in synthetic_breaths(controller, 3)]
+        np.testing.assert_allclose(e2[:, 0], want)
+    for entity in ("/design/frf", "/design/stability", "/design/summary", "/run/metadata"):
+        assert entities[entity]["static"], entity
+    assert "EncodedImage:blob" in entities["/design/frf"]["static"]
+    assert "/events" in entities
+
+
+def test_hardware_run_has_no_truth_series(tmp_path):
+    path = tmp_path / "hw.rrd"
+    sink = RerunSink(rrd_path=path, block_when_full=True)
+    sink.start({}, {})
+    sink.write_samples(synthetic_block("rc", 0, 500, truth=False))
+    sink.close()
+    entities = load_rrd(path)
+    assert entities["/pressure/rc"]["scalars"].shape == (500, 2)
+    assert "/flow/rc" not in entities and "/volume/rc" not in entities
+
+
+def test_hil_view_replays_an_mcap_into_an_rrd(tmp_path, capsys):
+    mcap_path = tmp_path / "run.mcap"
+    write_synthetic_run(mcap_path, breaths=3, design_plots=design_plots())
+    rrd = tmp_path / "run.rrd"
+    assert main(["view", str(mcap_path), "--rrd", str(rrd)]) == 0
+    assert "3000" not in capsys.readouterr().err
+    entities = load_rrd(rrd)
+    for controller in ("integral", "rc"):
+        expected = synthetic_block(controller, 0, 3 * PERIOD)
+        got = entities[f"/pressure/{controller}"]["scalars"]
+        np.testing.assert_allclose(got[:, 1], expected.channel("measured"), rtol=1e-6)
+        assert entities[f"/breath_e2/{controller}"]["scalars"].shape[0] == 3
+    assert entities["/design/frf"]["static"]
+
+
+def test_hil_view_of_a_damaged_file_names_it_and_exits_2(tmp_path, capsys):
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"this is not mcap\n" * 20)
+    assert main(["view", str(bad), "--rrd", str(tmp_path / "x.rrd")]) == 2
+    err = capsys.readouterr().err
+    assert str(bad) in err and "not an MCAP" in err
+
+
+def test_a_rerun_destination_is_required():
+    with pytest.raises(ConfigError, match="no Rerun destination"):
+        open_recording()
