@@ -28,6 +28,8 @@ Variants (name suffixes, combinable, at most one hose and one leak variant)
     1 m hose: 3 samples delay, R = 0.6, R2 = 0.9.
 ``+narrow-hose``
     15 mm pediatric hose with filter: 5 samples delay, R = 3.0, R2 = 6.0.
+``+high-resistance-hose``
+    the default hose with a clogged filter: R = 1.0, R2 = 1.5 (2.5 mbar at 1 L/s).
 ``+no-leak``
     No leak (non-vented circuit).
 ``+small-leak`` / ``+large-leak``
@@ -272,7 +274,10 @@ class Hose:
     """
 
     resistance: float = 1.0
-    resistance_quadratic: float = 1.5
+    # 1.5 mbar at 1 L/s and 4 mbar at 2 L/s with the linear part: a 22 mm adult hose with an HME
+    # filter. At 1.5 mbar*s^2/L^2 the adult's 2 L/s expiratory flow makes the small-signal design
+    # drift over tens of breaths: see the +high-resistance-hose variant.
+    resistance_quadratic: float = 0.5
     delay_samples: int = 5
 
     def __post_init__(self) -> None:
@@ -503,6 +508,7 @@ HOSE_VARIANTS: dict[str, Hose] = {
     "long-hose": Hose(resistance=1.6, resistance_quadratic=2.5, delay_samples=8),
     "short-hose": Hose(resistance=0.6, resistance_quadratic=0.9, delay_samples=3),
     "narrow-hose": Hose(resistance=3.0, resistance_quadratic=6.0, delay_samples=5),
+    "high-resistance-hose": Hose(resistance=1.0, resistance_quadratic=1.5, delay_samples=5),
 }
 LEAK_VARIANTS: dict[str, Leak] = {
     "no-leak": Leak(k=0.0),
