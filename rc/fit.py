@@ -108,9 +108,8 @@ class ParametricModel(ArrayValueEquality):
         return np.concatenate([np.zeros(self.total_delay), self.b])
 
     def to_dlti(self) -> scipy.signal.dlti:
-        num = self.numerator_zinv()
-        den = np.concatenate([self.a, np.zeros(max(0, num.size - self.a.size))])
-        return scipy.signal.dlti(num, den, dt=self.ts)
+        # B(z) / (z^d A(z)), descending powers of z
+        return scipy.signal.dlti(self.b, np.concatenate([self.a, np.zeros(self.delay)]), dt=self.ts)
 
     def simulate(self, u: np.ndarray) -> np.ndarray:
         """Response to the input ``u`` (shape ``(n,)``, sample time ``ts``) from rest."""
@@ -176,6 +175,7 @@ def fit_frf(
     iterations: int = 30,
     max_pole_radius: float = 0.995,
     bands_hz: Sequence[tuple[float, float]] = DEFAULT_BANDS_HZ,
+    polish: bool = True,
 ) -> FitResult:
     """Fit ``T_fit = z^-delay B / A`` to an FRF over a band.
 
@@ -199,6 +199,8 @@ def fit_frf(
         Poles are kept inside this radius (stable, not marginal).
     bands_hz
         Bands for the reported fit error.
+    polish
+        Refine the Sanathanan-Koerner result by output-error least squares (default True).
 
     Returns
     -------
@@ -263,17 +265,20 @@ def fit_frf(
     b = solve_b(a)
     theta0 = np.concatenate([a[1:], b])
     cost0 = float(np.sum(residual(theta0) ** 2))
-    try:
-        polished = scipy.optimize.least_squares(residual, theta0, method="lm", max_nfev=200 * n_par)
-        a_p = np.concatenate([[1.0], polished.x[:n]])
-        if (
-            polished.success
-            and np.all(np.abs(np.roots(a_p)) < max_pole_radius)
-            and 2 * polished.cost < cost0
-        ):
-            a, b = a_p, polished.x[n:]
-    except (ValueError, np.linalg.LinAlgError):  # keep the SK result
-        pass
+    if polish:
+        try:
+            polished = scipy.optimize.least_squares(
+                residual, theta0, method="lm", max_nfev=200 * n_par
+            )
+            a_p = np.concatenate([[1.0], polished.x[:n]])
+            if (
+                polished.success
+                and np.all(np.abs(np.roots(a_p)) < max_pole_radius)
+                and 2 * polished.cost < cost0
+            ):
+                a, b = a_p, polished.x[n:]
+        except (ValueError, np.linalg.LinAlgError):  # keep the SK result
+            pass
     if b[0] == 0.0:
         b[0] = np.finfo(float).tiny
     model = ParametricModel(b, a, d, frf.ts)
@@ -303,7 +308,9 @@ def delay_scan(
 ) -> dict[int, float]:
     """Fit error over the band (see :func:`fit_error`) for each candidate delay, samples."""
     return {
-        int(d): fit_error(frf, fit_frf(frf, order, int(d), relative_degree, band_hz).model, band_hz)
+        int(d): fit_error(
+            frf, fit_frf(frf, order, int(d), relative_degree, band_hz, polish=False).model, band_hz
+        )
         for d in candidates
     }
 
@@ -313,15 +320,17 @@ def estimate_delay(
     candidates: Sequence[int] = tuple(range(0, 31)),
     order: int = 4,
     relative_degree: int = 1,
-    band_hz: float | tuple[float, float] = 60.0,
-    tolerance: float = 0.1,
+    band_hz: float | tuple[float, float] = 200.0,
+    tolerance: float = 0.02,
 ) -> int:
     """Pure delay ``d``, samples, of the model ``z^-d B/A`` that fits the FRF best.
 
-    Every candidate delay is fitted (:func:`delay_scan`); the answer is the *largest* delay whose
-    error is within ``(1 + tolerance)`` of the smallest. A shorter delay can always mimic a longer
-    one with a small leading numerator coefficient, at a slightly higher error, so the largest
-    delay that fits as well is the physical one; a longer delay than the true one fits badly.
+    Every candidate delay is fitted over ``band_hz`` (:func:`delay_scan`); the answer is the
+    *largest* delay whose error is within ``(1 + tolerance)`` of the smallest. A shorter delay can
+    always be mimicked by the numerator at about the same error, a longer one cannot, so the largest
+    delay that fits as well is the physical one. The band is wider than the fit band (default up to
+    200 Hz) because one sample of delay is only 0.75 rad at 60 Hz, which a fourth-order model
+    absorbs; at higher frequencies it cannot. With noisy FRFs expect +-1 sample.
     """
     errors = delay_scan(frf, candidates, order, relative_degree, band_hz)
     best = min(errors.values())
