@@ -256,8 +256,9 @@ class CanBlower:
                     where=self.name,
                 )
 
-    def check(self) -> BlowerStatus:
-        """The latest status if it is fresh and fault-free.
+    def check(self):
+        """The latest status (decoded frame: outlet_pressure, speed_rpm, fault_bits, mode,
+        counter) if it is fresh and fault-free.
 
         Raises
         ------
@@ -266,6 +267,11 @@ class CanBlower:
         SafetyFault
             The blower reports a latched fault (watchdog, over-pressure, over-temperature).
         """
+        self.poll()
+        s = self._status
+        age_s = time.monotonic() - self._status_time
+        if s is not None and age_s <= self.status_timeout_s and not s.fault_bits & LATCHED_FAULTS:
+            return s  # the 2 ms path: no object built
         status = self.status()
         if status is None or status.age_s > self.status_timeout_s:
             age = "never" if status is None else f"{status.age_s * 1e3:.1f} ms ago"

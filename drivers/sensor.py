@@ -109,12 +109,11 @@ class SerialPressureSensor:
 
     # -- reading -------------------------------------------------------------------------------
     def _fill(self) -> None:
-        """One blocking read of at most ``poll_s``: as many bytes as are waiting, or as complete
-        the frame at the head of the buffer."""
+        """One blocking read of at most ``poll_s``, of as many bytes as complete the frame at the
+        head of the buffer. (Not ``in_waiting`` first: on a pty that ioctl costs ~30 us.)"""
         port = self.port
         try:
-            waiting = port.in_waiting
-            data = port.read(max(waiting, self._parser.bytes_needed()))
+            data = port.read(self._parser.bytes_needed())
         except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
             # TypeError/AttributeError: pyserial's own failure modes on a port closed under it.
             raise DriverIOError(f"serial port failed: {exc}", where=self.name) from exc
