@@ -100,3 +100,15 @@ class Progress:
 def progress(total: float | None, description: str, **options) -> Progress:
     """Shorthand for :class:`Progress` (``with progress(n, "identify") as bar: ...``)."""
     return Progress(total, description, **options)
+
+
+def progress_bar(
+    total: float | None,
+    description: str,
+    *,
+    quiet: bool = False,
+    stream: TextIO | None = None,
+) -> Progress:
+    """A :class:`Progress` that ``quiet=True`` (``--json``, ``--quiet``) turns off regardless of
+    the terminal; otherwise drawn only on a terminal."""
+    return Progress(total, description, enabled=False if quiet else None, stream=stream)

@@ -307,8 +307,12 @@ def open_recording(
     port: int = DEFAULT_PORT,
     application_id: str = "hil",
     recording_id: str | None = None,
+    name: str | None = None,
 ):
-    """A Rerun recording stream sending to a viewer (spawned or given) and/or an .rrd file."""
+    """A Rerun recording stream sending to a viewer (spawned or given) and/or an .rrd file.
+
+    ``name`` is the recording's name in the viewer (e.g. ``"run"``, ``"identify"``).
+    """
     import rerun as rr
 
     if not (spawn or connect_url or rrd_path):
@@ -328,6 +332,8 @@ def open_recording(
             raise ConfigError("directory does not exist", where=str(rrd_path))
         sinks.append(rr.FileSink(str(rrd_path)))
     rec.set_sinks(*sinks, default_blueprint=blueprint())
+    if name:
+        rec.send_recording_name(name)
     return rec
 
 
@@ -351,6 +357,8 @@ class RerunSink:
     design_plots
         Plot data of the design (see :func:`hil.recording.design_plots_json` for the layout);
         also taken from a ``design_plots.json`` attachment given to ``start``.
+    name
+        The recording's name in the viewer (the command: ``run``, ``identify``, ...).
     """
 
     def __init__(
@@ -364,6 +372,7 @@ class RerunSink:
         queue_items: int = 128,
         block_when_full: bool = False,
         recording_id: str | None = None,
+        name: str | None = None,
     ):
         self.rec = open_recording(
             spawn=spawn,
@@ -371,6 +380,7 @@ class RerunSink:
             rrd_path=rrd_path,
             port=port,
             recording_id=recording_id,
+            name=name,
         )
         self._logger = RerunLogger(self.rec)
         self._design_plots = design_plots
