@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "hil.commands.benchmark",
     "hil.commands.view",
     "hil.commands.report",
+    "hil.commands.bench",
 )
 
 

@@ -1,0 +1,107 @@
+"""``hil bench serve``: the virtual rig as its own process, on a CAN bus and a serial pty.
+
+Another process then drives it with ``hil run --rig FILE`` exactly as it would drive hardware,
+e.g. inside the virtme-ng guest::
+
+    hil bench serve --can socketcan:vcan0 --serial /tmp/vent-rc-sensor --clock lockstep &
+    hil run --rig examples/rigs/vcan-standalone.toml
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+DEFAULT_SERIAL = "/tmp/vent-rc-sensor"
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser("bench", help="serve the virtual rig over CAN and serial")
+    sub = parser.add_subparsers(dest="bench_command", metavar="ACTION")
+    serve = sub.add_parser(
+        "serve",
+        help="run the virtual rig as its own process (blower on CAN, sensor on a pty)",
+        description="Serve a simulated patient as a CAN blower and a serial pressure sensor, "
+        "until SIGINT/SIGTERM. Prints one 'ready' line when the rig is up.",
+    )
+    serve.add_argument(
+        "--can",
+        default="socketcan:vcan0",
+        metavar="INTERFACE:CHANNEL",
+        help="python-can interface and channel (default socketcan:vcan0)",
+    )
+    serve.add_argument(
+        "--serial",
+        default=DEFAULT_SERIAL,
+        metavar="PATH",
+        help=f"path of the sensor's serial port, a symlink to the pty (default {DEFAULT_SERIAL})",
+    )
+    serve.add_argument("--scenario", default="pediatric", help="scenario name or file")
+    serve.add_argument("--plant", metavar="MODULE:FACTORY", help="plant factory (default model)")
+    serve.add_argument(
+        "--clock",
+        choices=("lockstep", "realtime"),
+        default="lockstep",
+        help="lockstep: one sample per command; realtime: 500 Hz wall clock",
+    )
+    serve.add_argument("--seed", type=int, default=0, help="plant noise seed (default 0)")
+    serve.add_argument(
+        "--rig",
+        metavar="FILE",
+        help="rig file whose [virtual] table sets the devices' behaviour "
+        "(watchdog, sensor faults) and whose [blower] the DBC",
+    )
+    serve.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    serve.set_defaults(handler=serve_command)
+    parser.set_defaults(handler=lambda args: parser.print_help() or 2)
+
+
+def serve_command(args: argparse.Namespace) -> int:
+    from drivers.blower_codec import BlowerCodec
+    from hil.rig import (
+        CanConfig,
+        RigConfig,
+        VirtualConfig,
+        build_virtual_plant,
+        load_rig_config,
+        open_bus,
+    )
+    from virtual_bench.rig.standalone import parse_can_spec, serve
+
+    interface, channel = parse_can_spec(args.can)
+    config = load_rig_config(args.rig) if args.rig else RigConfig()
+    virtual = VirtualConfig(
+        scenario=args.scenario,
+        plant=args.plant or "",
+        seed=args.seed,
+        blower=config.virtual.blower,
+        sensor_faults=config.virtual.sensor_faults,
+    )
+    plant = build_virtual_plant(virtual, "hil bench serve")
+    codec = BlowerCodec(config.blower.dbc or None, config.blower.signals)
+    bus = open_bus(CanConfig(interface=interface, channel=channel, bitrate=0))
+
+    def ready(device: str) -> None:
+        print(
+            f"hil bench serve: ready: can {interface}:{channel}, serial {args.serial} -> {device}, "
+            f"scenario {args.scenario}, clock {args.clock}, seed {args.seed}",
+            flush=True,
+        )
+
+    try:
+        rig = serve(
+            plant,
+            bus,
+            args.serial,
+            clock=args.clock,
+            seed=args.seed,
+            codec=codec,
+            blower=virtual.blower,
+            sensor_faults=virtual.sensor_faults,
+            duration_s=args.duration,
+            on_ready=ready,
+        )
+    finally:
+        bus.shutdown()
+    print(f"hil bench serve: stopped: {vars(rig.stats)}", file=sys.stderr, flush=True)
+    return 0

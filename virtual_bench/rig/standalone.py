@@ -1,0 +1,113 @@
+"""The standalone rig: the virtual rig as its own process (``hil bench serve``), on a real bus
+(socketcan ``vcan0``, or any python-can interface) and a pseudo-terminal reachable at a fixed
+path, so another process drives it with ``hil run --rig rig.toml`` exactly as it would drive
+hardware.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+from drivers.blower_codec import BlowerCodec
+from drivers.errors import ConfigError, DriverIOError
+from virtual_bench.protocol import Plant
+from virtual_bench.rig.devices import BlowerNodeParams, SensorFaults
+from virtual_bench.rig.rig import Clock, VirtualRig, open_pty_pair
+
+
+def parse_can_spec(spec: str) -> tuple[str, str]:
+    """``"socketcan:vcan0"`` -> ``("socketcan", "vcan0")``."""
+    interface, sep, channel = spec.partition(":")
+    if not sep or not interface or not channel:
+        raise ConfigError(
+            f"cannot read CAN bus {spec!r}",
+            where="--can",
+            accepted="INTERFACE:CHANNEL, e.g. socketcan:vcan0, virtual:bench",
+        )
+    return interface, channel
+
+
+@contextlib.contextmanager
+def serial_link(path: str | Path) -> Iterator[tuple[int, str]]:
+    """A pty pair whose slave is reachable at ``path`` (a symlink, like socat's ``link=``).
+
+    Yields ``(master_fd, slave_device)``. An existing symlink at ``path`` is replaced; any other
+    existing file is an error (it is not ours to remove).
+    """
+    path = Path(path)
+    if path.is_symlink():
+        path.unlink()
+    elif path.exists():
+        raise ConfigError(
+            "exists and is not a symlink: refusing to replace it",
+            where=str(path),
+            accepted="a free path, e.g. /tmp/vent-rc-sensor",
+        )
+    master, slave, device = open_pty_pair()
+    try:
+        os.symlink(device, path)
+        yield master, device
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            if path.is_symlink():
+                path.unlink()
+        os.close(master)
+        os.close(slave)
+
+
+def serve(
+    plant: Plant,
+    bus,
+    serial_path: str | Path,
+    *,
+    clock: Clock = "lockstep",
+    seed: int = 0,
+    codec: BlowerCodec | None = None,
+    blower: BlowerNodeParams | None = None,
+    sensor_faults: SensorFaults | None = None,
+    duration_s: float | None = None,
+    on_ready: Callable[[str], None] | None = None,
+) -> VirtualRig:
+    """Run the virtual rig on ``bus`` and a pty at ``serial_path`` until SIGINT/SIGTERM or
+    ``duration_s``; return the stopped rig (its ``stats``). Raises ``DriverIOError`` if the rig
+    thread died (bus gone)."""
+    stop = threading.Event()
+    old_handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old_handlers[sig] = signal.signal(sig, lambda *_: stop.set())
+    try:
+        with serial_link(serial_path) as (master, device):
+            rig = VirtualRig(
+                plant,
+                bus,
+                master,
+                clock=clock,
+                seed=seed,
+                codec=codec,
+                blower=blower,
+                sensor_faults=sensor_faults,
+            )
+            rig.start()
+            if on_ready is not None:
+                on_ready(device)
+            end = None if duration_s is None else time.monotonic() + duration_s
+            try:
+                while not stop.is_set() and rig.running:
+                    if end is not None and time.monotonic() >= end:
+                        break
+                    stop.wait(0.1)
+            finally:
+                rig.stop()
+            if rig.error is not None:
+                raise DriverIOError(f"virtual rig stopped: {rig.error}", where="hil bench serve")
+            return rig
+    finally:
+        for sig, handler in old_handlers.items():
+            signal.signal(sig, handler)
