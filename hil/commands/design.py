@@ -1,0 +1,197 @@
+"""``hil identify`` and ``hil design``: the paper's two-step RC design from measured FRFs.
+
+``hil identify`` runs the closed-loop multisine experiments (integral controller, each scenario at
+its PEEP and IPAP level) and writes the FRFs; ``hil design`` fits the mean FRF (order 4, 12
+samples of delay by default), inverts it with ZPETC, designs the zero-phase FIR Q and checks
+max |Q (1 - T_i L)| < 1 for every FRF, refusing (exit 2) a design that breaks it unless --force.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from hil.commands._options import add_plant_options, resolve_plant_factory, resolve_scenario
+
+DEFAULT_PATIENTS = ("adult", "pediatric", "baby")
+
+
+def _add_identify_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--scenarios",
+        nargs="+",
+        default=list(DEFAULT_PATIENTS),
+        metavar="NAME",
+        help="scenarios to identify, each at its PEEP and IPAP (default: adult pediatric baby)",
+    )
+    add_plant_options(parser, default_scenario=None)
+    parser.add_argument("--periods", type=int, default=102, help="multisine periods (default 102)")
+    parser.add_argument("--rms", type=float, default=1.0, help="multisine RMS, mbar (default 1.0)")
+
+
+def register(subparsers) -> None:
+    ident = subparsers.add_parser(
+        "identify",
+        help="measure FRFs of T at PEEP and IPAP of each scenario",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    _add_identify_options(ident)
+    ident.add_argument("--out", default="frfs.json", help="FRF file to write (default frfs.json)")
+    ident.add_argument("--json", action="store_true", help="print a JSON summary")
+    ident.set_defaults(handler=identify_command)
+
+    design = subparsers.add_parser(
+        "design",
+        help="design the RC (fit, ZPETC, Q, stability check) from FRFs",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    design.add_argument(
+        "--frfs", metavar="FILE", help="FRF file from `hil identify` (default: identify now)"
+    )
+    _add_identify_options(design)
+    design.add_argument("--order", type=int, default=4, help="fit denominator order (default 4)")
+    design.add_argument(
+        "--delay", default="12", help="fit delay, samples, or 'estimate' (default 12)"
+    )
+    design.add_argument("--q-order", type=int, default=50, help="FIR order of Q (default 50)")
+    design.add_argument(
+        "--cutoff", default="23", help="Q cut-off, Hz, or 'auto' (default 23, the paper's)"
+    )
+    design.add_argument(
+        "--margin",
+        type=float,
+        default=0.9,
+        help="bound for max |Q(1 - T_i L)| of the auto cut-off (default 0.9)",
+    )
+    design.add_argument(
+        "--zpetc-min-damping",
+        type=float,
+        help="ZPETC keeps (does not cancel) zeros damped less than this (default: rc's, 0.3)",
+    )
+    design.add_argument("--out", default="design.json", help="design file (default design.json)")
+    design.add_argument(
+        "--force", action="store_true", help="write a design that breaks the stability check"
+    )
+    design.add_argument("--json", action="store_true", help="print a JSON summary")
+    design.set_defaults(handler=design_command)
+
+
+def _settings(args):
+    from drivers.errors import ConfigError
+    from hil.identify import IdentificationSettings
+
+    if args.periods < 4:
+        raise ConfigError(f"{args.periods} periods", where="--periods", accepted="at least 4")
+    if not args.rms > 0:
+        raise ConfigError(f"RMS {args.rms}", where="--rms", accepted="a number > 0 mbar")
+    return IdentificationSettings(n_periods=args.periods, rms_mbar=args.rms, seed=args.seed)
+
+
+def _identify(args):
+    from hil.identify import identify
+    from hil.progress import progress_bar
+
+    scenarios = [resolve_scenario(name, args.overrides) for name in args.scenarios]
+    settings = _settings(args)
+    factory = resolve_plant_factory(args.plant)
+    started = time.perf_counter()
+    with progress_bar(total=2 * len(scenarios), description="identify", quiet=args.json) as bar:
+        frfs = identify(scenarios, settings, factory, on_done=lambda f: bar.advance(1))
+    return frfs, settings, time.perf_counter() - started
+
+
+def identify_command(args: argparse.Namespace) -> int:
+    from hil.identify import save_frfs
+
+    frfs, settings, seconds = _identify(args)
+    path = save_frfs(frfs, args.out, settings)
+    summary = {"frfs": [f.label for f in frfs], "out": str(path), "seconds": seconds}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"identified {len(frfs)} FRFs in {seconds:.1f} s -> {path}")
+    return 0
+
+
+def _number_or(value: str, word: str, option: str, kind=float):
+    from drivers.errors import ConfigError
+
+    if value == word:
+        return word
+    try:
+        return kind(value)
+    except ValueError:
+        raise ConfigError(
+            f"cannot read {value!r}", where=option, accepted=f"a number or '{word}'"
+        ) from None
+
+
+def design_command(args: argparse.Namespace) -> int:
+    from drivers.errors import ConfigError
+    from hil.identify import load_frfs
+    from rc.design import design_rc, save_design
+    from rc.errors import RCParameterError
+
+    started = time.perf_counter()
+    if args.frfs:
+        frfs, source = load_frfs(args.frfs), args.frfs
+    else:
+        frfs, _, _ = _identify(args)
+        source = "identified now: " + " ".join(args.scenarios)
+    try:
+        design = design_rc(
+            frfs,
+            order=args.order,
+            delay=_number_or(args.delay, "estimate", "--delay", int),
+            q_order=args.q_order,
+            cutoff_hz=_number_or(args.cutoff, "auto", "--cutoff"),
+            margin=args.margin,
+            **(
+                {}
+                if args.zpetc_min_damping is None
+                else {"zpetc_min_damping": args.zpetc_min_damping}
+            ),
+        )
+    except RCParameterError as exc:
+        raise ConfigError(str(exc), where="hil design") from None
+    seconds = time.perf_counter() - started
+    worst = design.worst
+    summary = {
+        "frfs": source,
+        "cutoff_hz": design.cutoff_hz,
+        "delay": design.delay,
+        "relative_degree": design.relative_degree,
+        "preview": design.preview,
+        "p_q": design.p_q,
+        "fit_errors": design.fit_errors,
+        "margins": {m.label: {"max": m.max_value, "at_hz": m.at_hz} for m in design.margins},
+        "stable": design.stable,
+        "seconds": seconds,
+    }
+    if not design.stable and not args.force:
+        raise ConfigError(
+            f"the design breaks the stability condition: max |Q(1 - T L)| = "
+            f"{worst.max_value:.3f} for FRF {worst.label!r} at {worst.at_hz:.1f} Hz; "
+            f"nothing written",
+            where="hil design",
+            accepted="a lower --cutoff, --cutoff auto, or --force to write it anyway",
+        )
+    path = save_design(design, Path(args.out))
+    summary["out"] = str(path)
+    if args.json:
+        print(json.dumps(summary))
+        return 0
+    print(
+        f"design: delay {design.delay} + relative degree {design.relative_degree}, preview "
+        f"{design.preview} samples, Q order {2 * design.p_q} cut-off {design.cutoff_hz:.1f} Hz"
+    )
+    print(
+        "fit error (relative): " + ", ".join(f"{k} {v:.3f}" for k, v in design.fit_errors.items())
+    )
+    print(design.stability_report())
+    print(f"{'stable' if design.stable else 'UNSTABLE (forced)'}; wrote {path} in {seconds:.1f} s")
+    return 0

@@ -1,0 +1,188 @@
+"""``hil run``: the RC beside the integral controller on a (virtual) patient, breath by breath."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+from pathlib import Path
+
+from hil.commands._options import (
+    add_plant_options,
+    add_record_options,
+    close_sinks,
+    open_sinks,
+    resolve_plant_factory,
+    resolve_scenario,
+)
+
+DEFAULT_SCENARIO = "pediatric"
+DEFAULT_BREATHS = 20
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "run",
+        help="run the RC beside the integral controller and report per-breath errors",
+        description="Run the repetitive controller (shipped default design unless --design) and "
+        "the integral controller C(z) = 0.01257/(z-1) on one scenario, one after the other from "
+        "the same seed, and print the error 2-norm per breath at the sensor and at the patient.",
+    )
+    add_plant_options(parser, DEFAULT_SCENARIO)
+    parser.add_argument(
+        "--controller",
+        choices=("both", "rc", "integral"),
+        default="both",
+        help="which controller(s) to run (default both)",
+    )
+    parser.add_argument(
+        "--breaths", type=int, default=DEFAULT_BREATHS, help=f"breaths (default {DEFAULT_BREATHS})"
+    )
+    parser.add_argument(
+        "--design", metavar="FILE", help="RC design file (default: the shipped one)"
+    )
+    parser.add_argument(
+        "--rise-time", type=float, metavar="S", help="target rise/fall time, s (default: scenario)"
+    )
+    parser.add_argument("--json", action="store_true", help="print one JSON object, no table")
+    add_record_options(parser)
+    parser.set_defaults(handler=run_command)
+
+
+def _check_breaths(n: int) -> int:
+    from drivers.errors import ConfigError
+
+    if not 1 <= n <= 100_000:
+        raise ConfigError(f"{n} breaths", where="--breaths", accepted="1 to 100000")
+    return n
+
+
+def run_command(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from hil.design_plots import design_plot_data
+    from hil.metrics import convergence_breath
+    from hil.progress import progress_bar
+    from hil.recording import DESIGN_PLOTS_ATTACHMENT, design_plots_json, software_versions
+    from hil.session import DirectRun, default_design_path, load_run_design, run_controller
+
+    n_breaths = _check_breaths(args.breaths)
+    scenario = resolve_scenario(args.scenario, args.overrides)
+    run = DirectRun(
+        scenario=scenario,
+        n_breaths=n_breaths,
+        seed=args.seed,
+        rise_time_s=args.rise_time,
+        plant_factory=resolve_plant_factory(args.plant),
+    )
+    profile = run.profile  # validates the profile before anything is recorded
+    controllers = ("integral", "rc") if args.controller == "both" else (args.controller,)
+    design_path = Path(args.design) if args.design else default_design_path()
+    design = load_run_design(design_path) if "rc" in controllers else None
+
+    sinks = open_sinks(args, "run", lockstep=True)
+    results = {}
+    try:
+        metadata = {
+            "command": "hil run",
+            "argv": sys.argv[1:],
+            "scenario": dataclasses.asdict(scenario),
+            "profile": {
+                "peep_mbar": profile.peep,
+                "ipap_mbar": profile.ipap,
+                "period_samples": profile.period_samples,
+                "inspiratory_samples": profile.inspiratory_samples,
+                "rise_time_s": profile.rise_time_s,
+                "ts_s": profile.ts,
+            },
+            "controllers": list(controllers),
+            "breaths": n_breaths,
+            "seed": args.seed,
+            "plant": args.plant or "virtual_bench.plant:make_plant",
+            "design_file": str(design_path) if design else None,
+            "versions": software_versions(),
+        }
+        attachments = {}
+        if design is not None:
+            attachments[design_path.name] = design_path.read_bytes()
+            attachments[DESIGN_PLOTS_ATTACHMENT] = design_plots_json(design_plot_data(design))
+        for sink in sinks:
+            sink.start(metadata, attachments)
+        with progress_bar(
+            total=n_breaths * len(controllers), description="breaths", quiet=args.json
+        ) as bar:
+            for kind in controllers:
+                results[kind] = run_controller(
+                    run, kind, design, sinks=sinks, on_breath=lambda m: bar.advance(1)
+                )
+    finally:
+        close_sinks(sinks)  # what was recorded stays recorded, whatever happened
+
+    summary = {
+        "scenario": scenario.name,
+        "breaths": n_breaths,
+        "seed": args.seed,
+        "rise_time_s": profile.rise_time_s,
+        "design": str(design_path) if design else None,
+        "speed_vs_real_time": {k: r.speed_vs_real_time for k, r in results.items()},
+        "per_breath": {k: r.breaths for k, r in results.items()},
+        "recording": str(sinks[0].path) if sinks and hasattr(sinks[0], "path") else None,
+    }
+    if "rc" in results:
+        e2 = results["rc"].metric("e2_sensor")
+        summary["rc_converged_breath"] = convergence_breath(e2)
+        if "integral" in results:
+            summary["ratio_final"] = float(results["integral"].metric("e2_sensor")[-1] / e2[-1])
+    if args.json:
+        print(json.dumps(summary, allow_nan=False, default=_finite))
+        return 0
+    console = Console()
+    if not console.is_terminal:
+        console = Console(width=120)  # a log or a pipe: no need to squeeze the table
+    _print_table(console, results, summary, profile)
+    return 0
+
+
+def _finite(value):
+    return None if isinstance(value, float) and not math.isfinite(value) else value
+
+
+def _print_table(console, results, summary, profile) -> None:
+    from rich.table import Table
+
+    table = Table(
+        title=f"{summary['scenario']}: error 2-norm per breath, mbar (rise time "
+        f"{1000 * profile.rise_time_s:g} ms); tidal volume, mL",
+        title_justify="left",
+    )
+    kinds = list(results)
+    short = {"integral": "I", "rc": "RC"}
+    table.add_column("breath", justify="right")
+    for where in ("sensor", "patient"):
+        for kind in kinds:
+            table.add_column(f"{short[kind]} @{where}", justify="right")
+        if len(kinds) == 2:
+            table.add_column(f"I/RC @{where}", justify="right")
+    for kind in kinds:
+        table.add_column(f"{short[kind]} Vt", justify="right")
+    n = min(len(r.breaths) for r in results.values())
+    for b in range(n):
+        row = [str(b + 1)]
+        for where in ("sensor", "patient"):
+            values = [results[kind].breaths[b][f"e2_{where}"] for kind in kinds]
+            row += [f"{v:.2f}" for v in values]
+            if len(kinds) == 2:
+                row.append(f"{values[0] / values[1]:.1f}")
+        row += [f"{results[kind].breaths[b]['tidal_volume']:.0f}" for kind in kinds]
+        table.add_row(*row)
+    console.print(table)
+    if "ratio_final" in summary:
+        console.print(
+            "final breath: integral / RC error 2-norm at the sensor = "
+            f"{summary['ratio_final']:.1f}x; RC within 10 % of its final error from breath "
+            f"{summary['rc_converged_breath']}"
+        )
+    if summary["recording"]:
+        console.print(f"recorded to {summary['recording']}  (hil view / hil report)")
