@@ -217,7 +217,12 @@ class CanBlower:
         elif status.fault_bits:
             stats.fault_changes += 1
         self._status = status
-        self._status_time = time.monotonic()
+        now = time.monotonic()
+        # Age from the frame's receive timestamp (epoch seconds on socketcan and virtual) when
+        # it is plausible: a frame that waited in the queue is as old as it is, not as fresh
+        # as the moment it was drained.
+        waited = time.time() - msg.timestamp if msg.timestamp else 0.0
+        self._status_time = now - waited if 0.0 < waited < 10.0 else now
         stats.status_frames += 1
         return True
 

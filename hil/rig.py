@@ -5,7 +5,8 @@ ports. Three kinds:
 
 ``embedded``
     The virtual rig in this process (python-can ``virtual`` bus + a pty pair, a rig thread): the
-    default rig of ``hil run``. Ground truth of every sample is available.
+    default rig of ``hil run``. Ground truth of every sample is available. With ``[can]
+    interface = "socketcan"``, ``channel = "vcan0"`` the embedded rig talks over vcan0 instead.
 ``standalone``
     The virtual rig in another process (``hil bench serve``), reached over the configured bus and
     serial port exactly like hardware; it also accepts SimControl resets (lockstep needs them).
@@ -347,6 +348,8 @@ def open_rig(config: RigConfig, *, plant: Plant | None = None) -> Iterator[Rig]:
 
             if plant is None:
                 plant = build_virtual_plant(config.virtual, config.source)
+            # python-can's virtual bus by default; [can] may name another (socketcan vcan0).
+            interface = config.can.interface
             virtual = stack.enter_context(
                 EmbeddedRig(
                     plant,
@@ -355,11 +358,17 @@ def open_rig(config: RigConfig, *, plant: Plant | None = None) -> Iterator[Rig]:
                     codec=codec,
                     blower=config.virtual.blower,
                     sensor_faults=config.virtual.sensor_faults,
+                    interface=interface,
+                    channel=None if interface == "virtual" else config.can.channel,
                 )
             )
-            bus_config = CanConfig(interface="virtual", channel=virtual.channel, bitrate=0)
+            bus_config = CanConfig(interface=interface, channel=virtual.channel, bitrate=0)
             port_url = virtual.serial_path
-            name = "embedded"
+            name = (
+                "embedded"
+                if interface == "virtual"
+                else f"embedded on {interface}:{virtual.channel}"
+            )
         else:
             bus_config, port_url = config.can, config.serial.port
             name = f"{config.can.interface}:{config.can.channel} + {port_url}"

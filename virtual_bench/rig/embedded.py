@@ -1,5 +1,6 @@
-"""The embedded rig: the virtual rig in this process, on python-can's ``virtual`` bus and a
-pseudo-terminal pair: the default rig of ``hil run``.
+"""The embedded rig: the virtual rig in this process, on python-can's ``virtual`` bus (or any
+other python-can interface, e.g. socketcan ``vcan0``) and a pseudo-terminal pair: the default rig
+of ``hil run``.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ import uuid
 import can
 
 from drivers.blower_codec import BlowerCodec
+from drivers.errors import DriverIOError
 from virtual_bench.protocol import Plant
 from virtual_bench.rig.devices import BlowerNodeParams, SensorFaults
 from virtual_bench.rig.rig import Clock, VirtualRig, open_pty_pair
@@ -21,8 +23,9 @@ class EmbeddedRig:
     The host opens its ends with ``can.Bus(interface="virtual", channel=rig.channel)`` and
     ``serial.serial_for_url(rig.serial_path)``, exactly as it would open hardware.
 
-    Parameters are those of :class:`VirtualRig`; ``channel`` defaults to a fresh unique name so
-    that rigs in one process never hear each other.
+    Parameters are those of :class:`VirtualRig`, plus the rig's bus: ``interface`` (python-can
+    name, default ``"virtual"``) and ``channel`` (for ``virtual`` a fresh unique name by default,
+    so that rigs in one process never hear each other).
     """
 
     def __init__(
@@ -34,9 +37,15 @@ class EmbeddedRig:
         codec: BlowerCodec | None = None,
         blower: BlowerNodeParams | None = None,
         sensor_faults: SensorFaults | None = None,
+        interface: str = "virtual",
         channel: str | None = None,
     ) -> None:
-        self.channel = channel or f"vent-rc-{uuid.uuid4().hex[:12]}"
+        if channel is None:
+            if interface != "virtual":
+                raise ValueError(f"interface {interface!r} needs a channel")
+            channel = f"vent-rc-{uuid.uuid4().hex[:12]}"
+        self.interface = interface
+        self.channel = channel
         self._kwargs = dict(
             clock=clock, seed=seed, codec=codec, blower=blower, sensor_faults=sensor_faults
         )
@@ -47,7 +56,12 @@ class EmbeddedRig:
         self._master = self._slave = -1
 
     def __enter__(self) -> EmbeddedRig:
-        self._bus = can.Bus(interface="virtual", channel=self.channel)
+        try:
+            self._bus = can.Bus(interface=self.interface, channel=self.channel)
+        except (can.CanError, OSError, ImportError, ValueError) as exc:
+            raise DriverIOError(
+                f"cannot open the rig's CAN bus: {exc}", where=f"{self.interface}:{self.channel}"
+            ) from exc
         self._master, self._slave, self.serial_path = open_pty_pair()
         try:
             self.rig = VirtualRig(self.plant, self._bus, self._master, **self._kwargs).start()
@@ -70,6 +84,11 @@ class EmbeddedRig:
         if self._slave >= 0:
             os.close(self._slave)
             self._slave = -1
+
+    def inject_serial(self, data: bytes) -> None:
+        """Put raw bytes on the sensor line (between the rig's frames): garbage, forged frames."""
+        if self._master >= 0:
+            os.write(self._master, data)
 
     def vanish_sensor(self) -> None:
         """Close the sensor's end of the line (stops the rig first): the host's port fails, as

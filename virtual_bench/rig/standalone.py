@@ -73,11 +73,12 @@ def serve(
     sensor_faults: SensorFaults | None = None,
     duration_s: float | None = None,
     on_ready: Callable[[str], None] | None = None,
+    stop: threading.Event | None = None,
 ) -> VirtualRig:
     """Run the virtual rig on ``bus`` and a pty at ``serial_path`` until SIGINT/SIGTERM or
-    ``duration_s``; return the stopped rig (its ``stats``). Raises ``DriverIOError`` if the rig
-    thread died (bus gone)."""
-    stop = threading.Event()
+    ``duration_s`` or ``stop`` is set; return the stopped rig (its ``stats``). Raises
+    ``DriverIOError`` if the rig thread died (bus gone)."""
+    stop = stop or threading.Event()
     old_handlers = {}
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
