@@ -94,7 +94,9 @@ def auto_cutoff(
     Method: scan cut-offs from ``f_low_hz`` up to just below Nyquist in steps of ``step_hz``, keep
     the highest that satisfies the condition for all FRFs, then bisect between it and the next
     (failing) grid point down to ``resolution_hz``. The condition need not be monotonic in the
-    cut-off, hence the full scan rather than a bisection from the start.
+    cut-off (a low cut-off can fail too: the FIR's stop band is about -53 dB whatever the cut-off,
+    and ``|1 - T_i L|`` is large where a measured ``T_i`` is at its noise floor and ``|L|`` is
+    large), hence the full scan rather than a bisection from the start.
 
     Parameters
     ----------
@@ -114,8 +116,8 @@ def auto_cutoff(
     Returns
     -------
     float
-        Cut-off, Hz. Raises :class:`~rc.errors.RCParameterError` (field ``margin``) if not even
-        ``f_low_hz`` satisfies the condition.
+        Cut-off, Hz. Raises :class:`~rc.errors.RCParameterError` (field ``margin``) if no
+        cut-off on the grid satisfies the condition.
     """
     margin = positive("margin", margin)
     if margin > 1.0:
@@ -137,12 +139,12 @@ def auto_cutoff(
     nyquist = 0.5 / ts
     grid = np.arange(f_low_hz, nyquist - step_hz / 2, step_hz)
     ok = [worst(c)[0] < margin for c in grid]
-    if not ok[0]:
-        value, label, at = worst(grid[0])
+    if not any(ok):
+        value, label, at = min((worst(c) for c in grid), key=lambda item: item[0])
         raise RCParameterError(
             "margin",
             margin,
-            f"a margin above {value:.3g} (FRF {label!r} at {at:.3g} Hz, cut-off {grid[0]:g} Hz)",
+            f"a margin above {value:.3g} (at best, FRF {label!r} at {at:.3g} Hz)",
             "no cut-off keeps |Q(1 - T L)| below the margin",
         )
     top = int(np.flatnonzero(ok)[-1])
