@@ -1,0 +1,205 @@
+"""The loop over a rig: lockstep equals the direct loop, every exit path reaches the safe state
+and says why, real time records latencies, the standalone rig works like the embedded one."""
+
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+from dataclasses import replace
+
+import can
+import numpy as np
+import pytest
+
+from drivers.blower_codec import Mode
+from drivers.errors import BenchTimeoutError, SafetyFault
+from hil.loop import RunLog
+from hil.rig import CanConfig, RigConfig, SerialConfig, VirtualConfig, open_rig
+from hil.rig_loop import run_on_rig, run_rig_loop
+from hil.session import DirectRun, load_run_design, make_controller, profile_for, run_controller
+from virtual_bench.plant import make_plant
+from virtual_bench.protocol import PlantTruth
+from virtual_bench.rig.devices import SensorFaults
+from virtual_bench.rig.standalone import serve
+from virtual_bench.scenarios import get_scenario
+
+pytestmark = pytest.mark.timeout(120)
+
+SCENARIO = get_scenario("pediatric")
+PROFILE = profile_for(SCENARIO)
+
+
+class FirstOrderPlant:
+    """A tiny stand-in plant: y[k+1] = a y[k] + (1 - a) u[k - d], no noise."""
+
+    ts = 0.002
+
+    def __init__(self, a: float = 0.9, delay: int = 3, gain: float = 1.0):
+        self.a, self.delay, self.gain = a, delay, gain
+        self.reset()
+
+    def reset(self, seed=None) -> float:
+        self.y = 0.0
+        self.queue = [0.0] * self.delay
+        return self.y
+
+    def step(self, command: float) -> float:
+        self.queue.append(command)
+        u = self.queue.pop(0)
+        self.y = self.a * self.y + (1 - self.a) * self.gain * u
+        return self.y
+
+    def truth(self) -> PlantTruth:
+        return PlantTruth(self.y, self.y, 0.0, 0.0, 0.0, self.y)
+
+
+def log_for(name: str, n_breaths: int, sinks=()) -> RunLog:
+    return RunLog(
+        name,
+        PROFILE.samples(),
+        n_breaths * PROFILE.period_samples,
+        peep=PROFILE.peep,
+        ipap=PROFILE.ipap,
+        inspiratory_samples=PROFILE.inspiratory_samples,
+        ts=PROFILE.ts,
+        sinks=sinks,
+    )
+
+
+@pytest.mark.parametrize("kind", ["integral", "rc"])
+def test_lockstep_over_the_wire_equals_the_direct_loop(kind):
+    design = load_run_design(None) if kind == "rc" else None
+    direct = run_controller(DirectRun(SCENARIO, n_breaths=3, seed=5), kind, design)
+    controller = make_controller(kind, SCENARIO, PROFILE, design)
+    rig = run_on_rig(
+        "embedded", controller, PROFILE, 3, controller_name=kind, seed=5, plant=make_plant(SCENARIO)
+    )
+    # Only the set-point's 0.0001 mbar step on CAN separates the runs; the modelled sensor
+    # quantises at 0.01 mbar, so a sample may land one quantisation step apart.
+    np.testing.assert_allclose(rig.metric("e2_sensor"), direct.metric("e2_sensor"), rtol=1e-3)
+    np.testing.assert_allclose(rig.metric("e2_patient"), direct.metric("e2_patient"), rtol=1e-3)
+    diff = np.abs(rig.channel("measured") - direct.channel("measured"))
+    assert diff.max() <= 0.0101 and np.mean(diff > 1e-6) < 0.01
+    assert np.all(np.isfinite(rig.channel("p_aw")))  # ground truth from the embedded rig
+    kinds = [e.kind for e in rig.events]
+    assert kinds[-2:] == ["safe_state", "link_stats"]
+    stats = rig.events[-1].detail
+    assert stats["sensor"]["lost"] == 0 and stats["blower"]["checksum_errors"] == 0
+
+
+def test_normal_end_leaves_the_virtual_blower_off():
+    config = RigConfig()
+    with open_rig(config, plant=FirstOrderPlant()) as rig:
+        controller = make_controller("integral", SCENARIO, PROFILE, None)
+        result = run_rig_loop(rig, controller, log_for("integral", 1), PROFILE.period_samples)
+        deadline = time.monotonic() + 2
+        while rig.virtual.rig.node.mode != Mode.OFF and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert rig.virtual.rig.node.mode == Mode.OFF
+    safe = [e for e in result.events if e.kind == "safe_state"]
+    assert safe and safe[0].message == "safe state: run complete"
+
+
+def test_a_sensor_that_stops_mid_run_is_a_timeout_with_the_safe_state():
+    config = RigConfig(virtual=VirtualConfig(sensor_faults=SensorFaults(stop_after_samples=500)))
+    config = replace(config, sensor=replace(config.sensor, sample_timeout_s=0.05))
+    controller = make_controller("integral", SCENARIO, PROFILE, None)
+    start = time.monotonic()
+    with pytest.raises(BenchTimeoutError) as info:
+        run_on_rig(
+            config, controller, PROFILE, 2, controller_name="integral", plant=FirstOrderPlant()
+        )
+    assert time.monotonic() - start < 10
+    result = info.value.run_result
+    assert result.data.shape[1] == 500  # every sample that arrived was used and recorded
+    safe = next(e for e in result.events if e.kind == "safe_state")
+    assert safe.severity == "fault" and "no pressure sample" in safe.message
+
+
+class InterruptingController:
+    saturated = False
+    rc_output = 0.0
+    learning = False
+
+    def __init__(self, at: int):
+        self.k, self.at = 0, at
+
+    def step(self, target, measured):
+        self.k += 1
+        if self.k == self.at:
+            raise KeyboardInterrupt
+        return 5.0
+
+
+def test_ctrl_c_reaches_the_safe_state_and_is_recorded():
+    with open_rig(RigConfig(), plant=FirstOrderPlant()) as rig:
+        log = log_for("integral", 1)
+        with pytest.raises(KeyboardInterrupt) as info:
+            run_rig_loop(rig, InterruptingController(100), log, PROFILE.period_samples)
+        assert rig.blower.safe_state_reason == "interrupted (Ctrl-C)"
+    events = info.value.run_result.events
+    assert next(e for e in events if e.kind == "safe_state").severity == "warning"
+
+
+def test_pressure_above_the_limit_is_a_safety_fault():
+    config = RigConfig()
+    config = replace(config, limits=replace(config.limits, max_pressure_mbar=8.0))
+    controller = make_controller("integral", SCENARIO, PROFILE, None)
+    with pytest.raises(SafetyFault, match="outside the limits"):
+        run_on_rig(
+            config, controller, PROFILE, 2, controller_name="integral", plant=FirstOrderPlant()
+        )
+
+
+def test_realtime_records_every_tick_latency_and_loses_nothing():
+    config = RigConfig(clock="realtime")
+    controller = make_controller("integral", SCENARIO, PROFILE, None)
+    start = time.monotonic()
+    result = run_on_rig(
+        config, controller, PROFILE, 1, controller_name="integral", plant=make_plant(SCENARIO)
+    )
+    wall = time.monotonic() - start
+    n = PROFILE.period_samples
+    assert wall >= 0.9 * n * PROFILE.ts  # it really ran on the wall clock
+    latency = result.channel("latency_s")
+    assert latency.shape == (n,) and np.all(latency >= 0)
+    stats = result.events[-1].detail
+    assert stats["latency"]["ticks"] == n
+    assert np.median(latency) < 0.002
+
+
+def test_standalone_rig_is_driven_like_hardware():
+    """``hil bench serve``'s rig in a thread, reached only through a bus name and a port path."""
+    channel = f"standalone-{uuid.uuid4().hex[:8]}"
+    path = f"/tmp/vent-rc-test-{uuid.uuid4().hex[:8]}"
+    rig_bus = can.Bus(interface="virtual", channel=channel)
+    stop = threading.Event()
+    ready = threading.Event()
+    server = threading.Thread(
+        target=serve,
+        args=(make_plant(SCENARIO), rig_bus, path),
+        kwargs={"clock": "lockstep", "seed": 2, "stop": stop, "on_ready": lambda _: ready.set()},
+        daemon=True,
+    )
+    server.start()
+    try:
+        assert ready.wait(5)
+        config = RigConfig(
+            kind="standalone",
+            clock="lockstep",
+            can=CanConfig(interface="virtual", channel=channel),
+            serial=SerialConfig(port=path),
+            virtual=VirtualConfig(seed=2),
+        )
+        controller = make_controller("integral", SCENARIO, PROFILE, None)
+        result = run_on_rig(config, controller, PROFILE, 2, controller_name="integral")
+        direct = run_controller(DirectRun(SCENARIO, n_breaths=2, seed=2), "integral", None)
+        np.testing.assert_allclose(
+            result.metric("e2_sensor"), direct.metric("e2_sensor"), rtol=1e-4
+        )
+        assert np.all(np.isnan(result.channel("p_aw")))  # no ground truth over the wire
+    finally:
+        stop.set()
+        server.join(5)
+        rig_bus.shutdown()
