@@ -13,7 +13,7 @@ TS = 0.002
 @st.composite
 def profiles(draw):
     peep = draw(st.floats(0.0, 20.0))
-    ipap = peep + draw(st.floats(0.0, 40.0))
+    ipap = peep + draw(st.just(0.0) | st.floats(0.01, 40.0))  # flat, or a physical span
     n_i = draw(st.integers(1, 800))
     n_e = draw(st.integers(1, 1200))
     n_r = draw(st.integers(0, n_i - 1))
