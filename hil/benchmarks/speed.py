@@ -1,0 +1,146 @@
+"""``hil benchmark speed``: how fast the direct loop runs and what one control step costs.
+
+Measured side by side in one run (medians of repeats, this machine is shared): the direct loop
+(SimulatedPlant + controller + bookkeeping, no recorder) in steps per second and as a multiple
+of real time (500 steps/s at Ts = 2 ms), for the integral controller and for the RC; the cost of
+one step of the plant, the integral controller and the RC alone (median and p99 of
+individually timed calls); and the wall time of identifying and designing for the three paper
+patients. Targets: direct loop >= 100x real time, RC step <= 20 us median, identify + design
+<= 60 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import numpy as np
+
+TARGET_SPEED = 100.0
+TARGET_RC_STEP_US = 20.0
+TARGET_DESIGN_S = 60.0
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "speed",
+        help="direct-loop speed vs real time, per-step costs, design time",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--scenario", default="pediatric", help="scenario (default pediatric)")
+    parser.add_argument("--breaths", type=int, default=10, help="breaths per loop run (default 10)")
+    parser.add_argument("--repeats", type=int, default=5, help="repeats per figure (default 5)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.set_defaults(handler=speed_command)
+
+
+def _step_costs_us(step, args_list, repeats: int) -> np.ndarray:
+    """Per-call cost of ``step(*args)``, us, each call timed on its own (includes ~0.1 us of
+    timer overhead)."""
+    clock = time.perf_counter_ns
+    costs = np.empty(len(args_list) * repeats)
+    i = 0
+    for _ in range(repeats):
+        for a in args_list:
+            t0 = clock()
+            step(*a)
+            costs[i] = clock() - t0
+            i += 1
+    return costs / 1000.0
+
+
+def speed_command(args: argparse.Namespace) -> int:
+    from hil.identify import identify
+    from hil.session import DirectRun, load_run_design, make_controller, run_controller
+    from rc.design import design_rc
+    from virtual_bench.plant import make_plant
+    from virtual_bench.scenarios import get_scenario
+
+    design = load_run_design(None)
+    scenario = get_scenario(args.scenario)
+    run = DirectRun(scenario, args.breaths)
+    profile = run.profile
+    loop = {}
+    for kind in ("integral", "rc"):
+        speeds = [run_controller(run, kind, design).speed_vs_real_time for _ in range(args.repeats)]
+        loop[kind] = {
+            "speed_vs_real_time_median": statistics.median(speeds),
+            "steps_per_s_median": statistics.median(speeds) / profile.ts,
+            "repeats": speeds,
+        }
+
+    # One step alone, on the inputs of a real breath (closed loop recorded once).
+    reference = run_controller(run, "rc", design)
+    targets = reference.channel("target").tolist()
+    measured = reference.channel("measured").tolist()
+    commands = reference.channel("command").tolist()
+    steps = {}
+    for kind in ("integral", "rc"):
+        controller = make_controller(kind, scenario, profile, design)
+        costs = _step_costs_us(
+            controller.step, list(zip(targets, measured, strict=True)), args.repeats
+        )
+        steps[kind] = costs
+    plant = make_plant(scenario)
+    plant.reset(0)
+    steps["plant"] = _step_costs_us(plant.step, [(u,) for u in commands], args.repeats)
+    step_table = {
+        name: {
+            "median_us": float(np.median(c)),
+            "p99_us": float(np.percentile(c, 99)),
+            "calls": int(c.size),
+        }
+        for name, c in steps.items()
+    }
+
+    started = time.perf_counter()
+    frfs = identify([get_scenario(n) for n in ("adult", "pediatric", "baby")])
+    identified = time.perf_counter() - started
+    design_rc(frfs)
+    designed = time.perf_counter() - started
+
+    out = {
+        "scenario": scenario.name,
+        "loop": loop,
+        "step": step_table,
+        "identify_s": identified,
+        "identify_and_design_s": designed,
+        "targets": {
+            "direct_loop_100x_real_time": loop["rc"]["speed_vs_real_time_median"] >= TARGET_SPEED,
+            "rc_step_median_20us": step_table["rc"]["median_us"] <= TARGET_RC_STEP_US,
+            "identify_and_design_60s": designed <= TARGET_DESIGN_S,
+        },
+    }
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    table = Table(
+        title=f"direct loop on {scenario.name}, {args.breaths} breaths x "
+        f"{args.repeats} repeats (no recorder)",
+        title_justify="left",
+    )
+    for col in ("controller", "x real time (median)", "steps/s (median)"):
+        table.add_column(col, justify="right")
+    for kind, v in loop.items():
+        table.add_row(
+            kind, f"{v['speed_vs_real_time_median']:.0f}", f"{v['steps_per_s_median']:.0f}"
+        )
+    console.print(table)
+    table = Table(title="one step, timed call by call", title_justify="left")
+    for col in ("step", "median us", "p99 us", "calls"):
+        table.add_column(col, justify="right")
+    for name, v in step_table.items():
+        table.add_row(name, f"{v['median_us']:.2f}", f"{v['p99_us']:.2f}", str(v["calls"]))
+    console.print(table)
+    console.print(f"identify 3 patients x 2 levels: {identified:.1f} s; + design: {designed:.1f} s")
+    console.print(
+        "targets: " + ", ".join(f"{k} {'PASS' if v else 'FAIL'}" for k, v in out["targets"].items())
+    )
+    return 0
