@@ -149,7 +149,8 @@ class RepetitiveController:
     period_samples
         N, samples per breath. Must satisfy ``P + p_q <= N``.
     gain
-        Integral gain per sample (default 0.01257).
+        Integral gain per sample. Default: the design's ``integral_gain`` (the loop its FRFs were
+        measured on), else 0.01257.
     u_min, u_max
         Command limits, mbar (default 0 and 60).
     initial_command
@@ -176,11 +177,13 @@ class RepetitiveController:
         self,
         design,
         period_samples: int,
-        gain: float = INTEGRAL_GAIN,
+        gain: float | None = None,
         u_min: float = 0.0,
         u_max: float = DEFAULT_U_MAX,
         initial_command: float = 0.0,
     ):
+        if gain is None:  # the gain the FRFs were measured with, so L inverts the right loop
+            gain = getattr(design, "integral_gain", INTEGRAL_GAIN)
         self.gain = finite_number("gain", gain)
         if self.gain <= 0:
             raise RCParameterError("gain", gain, "a finite number > 0")

@@ -221,3 +221,26 @@ def test_set_period_warp_stretches_a_learned_period():
     ctl.freeze()
     _, w = run_open_loop(ctl, np.zeros(100))
     np.testing.assert_allclose(w, np.sin(2 * np.pi * np.arange(100) / 100), atol=2e-3)
+
+
+def test_default_gain_is_the_designs():
+    f = sample_filters()
+    assert RepetitiveController(f, 60).gain == INTEGRAL_GAIN  # no integral_gain attribute
+    f.integral_gain = 0.02
+    assert RepetitiveController(f, 60).gain == 0.02
+    assert RepetitiveController(f, 60, gain=0.01).gain == 0.01
+
+
+def test_steps_do_not_accumulate_memory():
+    import tracemalloc
+
+    ctl = RepetitiveController(sample_filters(), 600)
+    for _ in range(2000):
+        ctl.step(5.0, 4.0)
+    tracemalloc.start()
+    before = tracemalloc.get_traced_memory()[0]
+    for _ in range(20000):
+        ctl.step(5.0, 4.0)
+    after, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert after - before < 2048 and peak - before < 4096  # buffers preallocated
