@@ -12,6 +12,7 @@ import importlib
 import sys
 
 from drivers.errors import BenchError
+from rc.errors import RCParameterError
 
 # Modules that add subcommands, in the order ``hil --help`` lists them.
 COMMAND_MODULES = (
@@ -53,6 +54,9 @@ def main(argv: list[str] | None = None) -> int:
     except BenchError as exc:
         print(f"hil {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_code
+    except RCParameterError as exc:  # a design, profile or controller parameter: user input
+        print(f"hil {args.command}: error: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"hil {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -96,6 +96,7 @@ def run_case(scenario, design, plant_factory, rise_time_s, n_breaths, seed, grou
 
 def tracking_command(args: argparse.Namespace) -> int:
     from hil.commands._options import resolve_plant_factory
+    from hil.commands.run import json_safe
     from hil.progress import progress_bar
     from hil.session import load_run_design
     from virtual_bench.scenarios import get_scenario, scenario_names
@@ -138,7 +139,7 @@ def tracking_command(args: argparse.Namespace) -> int:
         "cases": cases,
     }
     if args.json:
-        print(json.dumps(out, default=lambda v: None if isinstance(v, float) else str(v)))
+        print(json.dumps(json_safe(out), allow_nan=False))
     else:
         _print(out)
     return 0

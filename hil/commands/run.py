@@ -136,7 +136,7 @@ def run_command(args: argparse.Namespace) -> int:
         if "integral" in results:
             summary["ratio_final"] = float(results["integral"].metric("e2_sensor")[-1] / e2[-1])
     if args.json:
-        print(json.dumps(summary, allow_nan=False, default=_finite))
+        print(json.dumps(json_safe(summary), allow_nan=False))
         return 0
     console = Console()
     if not console.is_terminal:
@@ -145,8 +145,15 @@ def run_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def _finite(value):
-    return None if isinstance(value, float) and not math.isfinite(value) else value
+def json_safe(value):
+    """``value`` with every NaN or infinite float replaced by None (strict JSON has no NaN)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value
 
 
 def _print_table(console, results, summary, profile) -> None:

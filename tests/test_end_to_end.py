@@ -1,0 +1,100 @@
+"""Identify, design and run, end to end, as a user would; and the shipped default design."""
+
+import json
+
+import numpy as np
+import pytest
+
+from hil.cli import main
+from hil.identify import IdentificationSettings, identify, load_frfs, save_frfs
+from hil.session import DirectRun, default_design_path, load_run_design, run_controller
+from rc.design import design_rc, load_design
+from virtual_bench.scenarios import get_scenario
+
+
+def test_identify_design_run_one_patient_converges_and_beats_the_integral_controller():
+    scenario = get_scenario("pediatric")
+    frfs = identify([scenario], IdentificationSettings(n_periods=22))
+    assert [f.label for f in frfs] == ["pediatric-peep", "pediatric-ipap"]
+    design = design_rc(frfs)
+    assert design.stable
+    run = DirectRun(scenario, n_breaths=8, rise_time_s=0.05)
+    rc = run_controller(run, "rc", design).metric("e2_sensor")
+    integral = run_controller(run, "integral", None).metric("e2_sensor")
+    # Same first breath (the memory is empty), then the RC learns: within 10 % of its final
+    # error by breath 5 and at least 10x below the integral controller at the end.
+    assert rc[0] == pytest.approx(integral[0], rel=0.05)
+    assert np.all(rc[4:] <= 1.1 * rc[-1])
+    assert integral[-1] / rc[-1] >= 10.0
+
+
+def test_shipped_design_is_what_identify_and_design_produce_on_the_paper_patients():
+    shipped = load_design(default_design_path())
+    frfs = identify([get_scenario(n) for n in ("adult", "pediatric", "baby")])
+    fresh = design_rc(frfs)
+    assert (fresh.delay, fresh.relative_degree, fresh.preview, fresh.p_q) == (
+        shipped.delay,
+        shipped.relative_degree,
+        shipped.preview,
+        shipped.p_q,
+    )
+    assert fresh.cutoff_hz == shipped.cutoff_hz
+    np.testing.assert_allclose(fresh.q_taps, shipped.q_taps, rtol=0, atol=1e-12)
+    # The learning filter where it matters (below the Q cut-off): within 1 % in magnitude and
+    # 1 degree in phase (FRF noise moves the fit a little, the seed is the same).
+    f = np.linspace(0.5, 23.0, 60)
+    l_fresh, l_shipped = fresh.learning_filter.response(f), shipped.learning_filter.response(f)
+    np.testing.assert_allclose(np.abs(l_fresh), np.abs(l_shipped), rtol=0.01)
+    np.testing.assert_allclose(np.angle(l_fresh / l_shipped), 0.0, atol=np.radians(1.0))
+    for a, b in zip(fresh.margins, shipped.margins, strict=True):
+        assert a.label == b.label
+        assert a.max_value == pytest.approx(b.max_value, abs=0.02)
+
+
+def test_hil_run_json(capsys):
+    assert main(["run", "--breaths", "4", "--no-record", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["scenario"] == "pediatric" and out["breaths"] == 4
+    assert len(out["per_breath"]["rc"]) == len(out["per_breath"]["integral"]) == 4
+    assert out["ratio_final"] > 10
+
+
+@pytest.mark.parametrize(
+    ("argv", "names"),
+    [
+        (["run", "--scenario", "neonate"], ["neonate", "pediatric"]),
+        (["run", "--set", "ventilation.ipap_mbar=2"], ["ipap", "PEEP"]),
+        (["run", "--set", "patient.compliance=-0.01"], ["patient.compliance"]),
+        (["run", "--plant", "no_such_module:factory"], ["--plant", "no_such_module"]),
+        (["run", "--breaths", "0"], ["--breaths"]),
+        (["design", "--frfs", "missing.json"], ["missing.json"]),
+    ],
+)
+def test_bad_input_is_a_clear_error_and_exit_code_2(capsys, argv, names):
+    assert main([*argv, "--no-record"] if argv[0] == "run" else argv) == 2
+    err = capsys.readouterr().err
+    for name in names:
+        assert name in err
+    assert "Traceback" not in err
+
+
+def test_design_file_of_another_version_is_refused(tmp_path, capsys):
+    doc = json.loads(default_design_path().read_text())
+    doc["format_version"] = 999
+    bad = tmp_path / "design.json"
+    bad.write_text(json.dumps(doc))
+    assert main(["run", "--design", str(bad), "--breaths", "1", "--no-record"]) == 2
+    assert "design.json" in capsys.readouterr().err
+
+
+def test_design_refuses_a_design_that_breaks_the_stability_check(tmp_path, capsys):
+    frfs = identify([get_scenario("pediatric")], IdentificationSettings(n_periods=12))
+    path = save_frfs(frfs, tmp_path / "frfs.json", IdentificationSettings(n_periods=12))
+    assert [f.label for f in load_frfs(path)] == [f.label for f in frfs]
+    out = tmp_path / "d.json"
+    # Q = (nearly) 1 up to 240 Hz cannot hold |Q(1 - T L)| < 1
+    assert main(["design", "--frfs", str(path), "--cutoff", "240", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "pediatric-" in err and "Hz" in err and not out.exists()
+    assert main(["design", "--frfs", str(path), "--out", str(out)]) == 0
+    assert load_run_design(out).stable
