@@ -46,9 +46,45 @@ def register(subparsers) -> None:
     parser.add_argument(
         "--rise-time", type=float, metavar="S", help="target rise/fall time, s (default: scenario)"
     )
+    parser.add_argument(
+        "--rig",
+        default="embedded",
+        metavar="embedded|direct|RIG.toml",
+        help="where the loop runs: 'embedded' (default: the virtual rig in this process, over "
+        "python-can's virtual bus and a pty, through the real drivers, lockstep), 'direct' (plant "
+        "and controller in-process, no wire: fastest) or a rig file "
+        "(examples/rigs/: embedded, standalone over vcan, real hardware)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object, no table")
     add_record_options(parser)
     parser.set_defaults(handler=run_command)
+
+
+def _run_one(rig_spec: str, run, kind: str, design, sinks, bar):
+    """One controller's run, in-process or on a rig (the one place the two meet)."""
+    from hil.session import make_controller, run_controller
+
+    if rig_spec == "direct":
+        return run_controller(run, kind, design, sinks=sinks, on_breath=lambda m: bar.advance(1))
+    from hil.rig import resolve_rig
+    from hil.rig_loop import run_on_rig
+    from virtual_bench.plant import build_plant
+
+    config = resolve_rig(rig_spec)
+    # A virtual rig serves the scenario resolved here (with --set overrides and --plant).
+    plant = build_plant(run.scenario, run.plant_factory) if config.kind == "embedded" else None
+    controller = make_controller(kind, run.scenario, run.profile, design)
+    return run_on_rig(
+        config,
+        controller,
+        run.profile,
+        run.n_breaths,
+        sinks,
+        controller_name=kind,
+        seed=run.seed,
+        plant=plant,
+        on_breath=lambda m: bar.advance(1),
+    )
 
 
 def _check_breaths(n: int) -> int:
@@ -66,7 +102,7 @@ def run_command(args: argparse.Namespace) -> int:
     from hil.metrics import convergence_breath
     from hil.progress import progress_bar
     from hil.recording import DESIGN_PLOTS_ATTACHMENT, design_plots_json, software_versions
-    from hil.session import DirectRun, default_design_path, load_run_design, run_controller
+    from hil.session import DirectRun, default_design_path, load_run_design
 
     n_breaths = _check_breaths(args.breaths)
     scenario = resolve_scenario(args.scenario, args.overrides)
@@ -101,6 +137,7 @@ def run_command(args: argparse.Namespace) -> int:
             "breaths": n_breaths,
             "seed": args.seed,
             "plant": args.plant or "virtual_bench.plant:make_plant",
+            "rig": args.rig,
             "design_file": str(design_path) if design else None,
             "versions": software_versions(),
         }
@@ -114,9 +151,7 @@ def run_command(args: argparse.Namespace) -> int:
             total=n_breaths * len(controllers), description="breaths", quiet=args.json
         ) as bar:
             for kind in controllers:
-                results[kind] = run_controller(
-                    run, kind, design, sinks=sinks, on_breath=lambda m: bar.advance(1)
-                )
+                results[kind] = _run_one(args.rig, run, kind, design, sinks, bar)
     finally:
         close_sinks(sinks)  # what was recorded stays recorded, whatever happened
 
@@ -126,6 +161,7 @@ def run_command(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "rise_time_s": profile.rise_time_s,
         "design": str(design_path) if design else None,
+        "rig": args.rig,
         "speed_vs_real_time": {k: r.speed_vs_real_time for k, r in results.items()},
         "per_breath": {k: r.breaths for k, r in results.items()},
         "recording": str(sinks[0].path) if sinks and hasattr(sinks[0], "path") else None,
