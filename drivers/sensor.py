@@ -218,6 +218,11 @@ class SerialPressureSensor:
         self._frames.clear()
         self._last = None
 
+    def restart_sequence(self) -> None:
+        """Forget the last sequence number (the stream restarted, e.g. after a rig reset) without
+        discarding what was received."""
+        self._last = None
+
     def close(self) -> None:
         """Stop using the port (it stays open: it is the caller's)."""
         self._closed = True

@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from drivers.blower_codec import LATCHED_FAULTS, Fault
-from drivers.errors import BenchError, SafetyFault
+from drivers.errors import BenchError, BenchTimeoutError, SafetyFault
 from drivers.sensor_codec import SEQUENCE_MODULO, SensorStatus
 from hil.loop import Controller, RunLog, RunResult
 from hil.realtime import DeadlineClock, LatencyRecord, realtime_thread
@@ -204,7 +204,21 @@ def _start(rig: Rig, log: RunLog, seed: int, timeout: float):
     wait = max(0.5, 10 * rig.config.blower.status_timeout_s)
     if rig.reset is not None:
         rig.reset(seed)  # also resets the virtual blower: no latched faults after it
-        status = blower.wait_status(wait)
+        blower.wait_status(wait)
+        # A streaming (real-time) rig may have sent a sample of its old stream between our flush
+        # and the reset: skip to sequence 0 of the new stream.
+        deadline = time.monotonic() + wait
+        while True:
+            sample = sensor.read_sample(max(timeout, wait))
+            if sample.sequence == 0:
+                return sample
+            if time.monotonic() > deadline:
+                raise BenchTimeoutError(
+                    f"the rig did not restart its sensor stream after a reset (last sequence "
+                    f"{sample.sequence})",
+                    where=sensor.name,
+                )
+            sensor.restart_sequence()
     else:
         status = blower.wait_status(wait)
         if status.fault_bits & LATCHED_FAULTS:

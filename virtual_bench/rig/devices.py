@@ -219,11 +219,16 @@ class SensorStream:
     def __init__(self, ts: float, faults: SensorFaults | None = None):
         self.ts = ts
         self.faults = faults or SensorFaults()
-        self.reset()
+        self.reset(self.POWER_ON_SEQUENCE)
 
-    def reset(self) -> None:
-        self.sequence = 0
+    # A sensor's sequence number at power-on is arbitrary; a SimControl reset restarts it at 0,
+    # so a host that asked for a reset can tell the new stream from the old one.
+    POWER_ON_SEQUENCE = 0x4000
+
+    def reset(self, sequence: int = 0) -> None:
+        self.sequence = sequence
         self.frames_sent = 0
+        self.emitted = 0
         self._held: bytes | None = None
         self._rng = random.Random(self.faults.seed)
 
@@ -231,12 +236,14 @@ class SensorStream:
         """Bytes for the next sample (mbar), with the configured faults applied."""
         seq = self.sequence
         self.sequence += 1
-        frame = encode_frame(seq, round(seq * self.ts * 1e6), pressure, status)
+        emitted = self.emitted
+        self.emitted = emitted + 1
+        frame = encode_frame(seq, round(emitted * self.ts * 1e6), pressure, status)
         f = self.faults
         if not f.any:
             self.frames_sent += 1
             return frame
-        if 0 <= f.stop_after_samples <= seq:
+        if 0 <= f.stop_after_samples <= emitted:
             return b""
         rng = self._rng
         out = b""

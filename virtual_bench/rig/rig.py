@@ -153,7 +153,7 @@ class VirtualRig:
             data=bytes(self.codec.status_length),
         )
         self._measured = plant.reset(seed)
-        self._record_truth(0)
+        self._record_truth(self.sensor.sequence)
 
     # -- life cycle ----------------------------------------------------------------------------
     def start(self) -> VirtualRig:
@@ -274,7 +274,8 @@ class VirtualRig:
         watchdog_s = node.params.watchdog_s
         resets = self.stats.resets
         t0 = time.monotonic()
-        self._send_sample(self.plant.truth())  # sample 0
+        if not resets:
+            self._send_sample(self.plant.truth())  # sample 0 (a reset sent its own)
         j = 1
         while not self._stop.is_set():
             deadline = t0 + j * ts

@@ -1,0 +1,293 @@
+"""``hil benchmark loop``: the control loop through the wire protocols, against the embedded rig.
+
+Three runs of the same controller on the same scenario and seed:
+
+1. the direct loop (in-process plant): the reference per-breath errors;
+2. lockstep over the transports (CAN frames on python-can's virtual bus, sensor frames on a
+   pty): its speed as a multiple of real time, and how far its per-breath errors are from the
+   direct loop's;
+3. real time at 500 Hz on the wall clock for ``--seconds`` (rounded up to whole breaths): tick
+   latency p50 / p99 / p99.9 / max (command sent minus its absolute deadline), overruns (ticks
+   whose latency reached 2 ms), frames per second each way, frame errors of both links, the rig's
+   own overruns, and the final error 2-norm against the lockstep run's.
+
+Targets (the issue's): lockstep >= 20 x real time with the direct loop's per-breath errors;
+real time p99 < 1 ms, overruns < 0.1 %, no frame lost, final error within 10 % of lockstep.
+The machine is shared: quote medians of repeated runs and compare runs side by side.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+
+import numpy as np
+
+TARGET_LOCKSTEP_SPEED = 20.0
+TARGET_P99_S = 1e-3
+TARGET_OVERRUN_FRACTION = 1e-3
+TARGET_FINAL_ERROR_REL = 0.10
+SAME_ERRORS_RTOL = 1e-3
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "loop",
+        help="the loop over CAN + serial on the embedded rig: lockstep speed, real-time latency",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument(
+        "--seconds",
+        type=float,
+        default=300.0,
+        help="real-time run length, s (default 300 = the target's 5 minutes)",
+    )
+    parser.add_argument("--scenario", default="pediatric", help="scenario (default pediatric)")
+    parser.add_argument("--controller", choices=("rc", "integral"), default="rc")
+    parser.add_argument("--design", metavar="FILE", help="RC design (default: the shipped one)")
+    parser.add_argument("--seed", type=int, default=0, help="plant noise seed (default 0)")
+    parser.add_argument(
+        "--rig",
+        metavar="FILE",
+        help="rig file of an embedded rig to use instead of the default "
+        "(e.g. one on socketcan vcan0); its clock is overridden per run",
+    )
+    parser.add_argument("--no-realtime", action="store_true", help="only direct and lockstep")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.set_defaults(handler=loop_command)
+
+
+def _rel_diff(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-12))) if a.size else math.nan
+
+
+def run_benchmark(
+    seconds: float,
+    scenario_name: str = "pediatric",
+    controller: str = "rc",
+    design_path: str | None = None,
+    seed: int = 0,
+    rig_file: str | None = None,
+    realtime: bool = True,
+) -> dict:
+    """All three runs; returns the JSON-ready result (see the module docstring)."""
+    from drivers.errors import ConfigError
+    from hil.rig import resolve_rig
+    from hil.rig_loop import run_on_rig
+    from hil.session import DirectRun, load_run_design, make_controller, run_controller
+    from virtual_bench.plant import make_plant
+    from virtual_bench.scenarios import get_scenario
+
+    if not seconds > 0:
+        raise ConfigError(f"{seconds!r}", where="--seconds", accepted="a duration > 0 s")
+    scenario = get_scenario(scenario_name)
+    design = load_run_design(design_path) if controller == "rc" else None
+    run = DirectRun(scenario, n_breaths=1, seed=seed)
+    profile = run.profile
+    n_breaths = max(1, math.ceil(seconds / (profile.period_samples * profile.ts)))
+    run = dataclasses.replace(run, n_breaths=n_breaths)
+    base = resolve_rig(rig_file)
+    if base.kind != "embedded":
+        raise ConfigError(
+            f"a {base.kind} rig",
+            where=rig_file or "--rig",
+            accepted="an embedded rig (the benchmark needs its lockstep clock)",
+        )
+
+    direct = run_controller(run, controller, design)
+    result: dict = {
+        "scenario": scenario.name,
+        "controller": controller,
+        "seed": seed,
+        "n_breaths": n_breaths,
+        "simulated_s": n_breaths * profile.period_samples * profile.ts,
+        "rig": base.source,
+        "direct": {
+            "speed_x_realtime": direct.speed_vs_real_time,
+            "e2_sensor": direct.metric("e2_sensor").tolist(),
+        },
+    }
+
+    lock_cfg = dataclasses.replace(base, clock="lockstep")
+    lock = run_on_rig(
+        lock_cfg,
+        make_controller(controller, scenario, profile, design),
+        profile,
+        n_breaths,
+        controller_name=controller,
+        seed=seed,
+        plant=make_plant(scenario),
+    )
+    lock_stats = lock.events[-1].detail
+    le, de = lock.metric("e2_sensor"), direct.metric("e2_sensor")
+    result["lockstep"] = {
+        "speed_x_realtime": lock.speed_vs_real_time,
+        "wall_s": lock.wall_time_s,
+        "e2_sensor": le.tolist(),
+        "e2_patient": lock.metric("e2_patient").tolist(),
+        "max_rel_diff_vs_direct": _rel_diff(le, de),
+        "frame_errors": _frame_errors(lock_stats),
+    }
+    if realtime:
+        rt_cfg = dataclasses.replace(base, clock="realtime")
+        rt = run_on_rig(
+            rt_cfg,
+            make_controller(controller, scenario, profile, design),
+            profile,
+            n_breaths,
+            controller_name=controller,
+            seed=seed,
+            plant=make_plant(scenario),
+        )
+        stats = rt.events[-1].detail
+        wall = stats["wall_s"]
+        lat = stats["latency"]
+        re_ = rt.metric("e2_sensor")
+        result["realtime"] = {
+            **lat,
+            "wall_s": wall,
+            "frames_per_s_host_to_rig": stats["blower"]["commands_sent"] / wall,
+            "frames_per_s_rig_to_host": (
+                stats["blower"]["status_frames"] + stats["sensor"]["samples"]
+            )
+            / wall,
+            "frame_errors": _frame_errors(stats),
+            "frames_lost": stats["sensor"]["lost"] + stats["blower"]["counter_gaps"],
+            "rig_overruns": stats.get("virtual_rig", {}).get("overruns", 0),
+            "realtime_notes": stats["realtime_notes"],
+            "e2_sensor": re_.tolist(),
+            "final_e2": float(re_[-1]),
+            "lockstep_final_e2": float(le[-1]),
+            "final_rel_diff_vs_lockstep": abs(float(re_[-1]) - float(le[-1])) / float(le[-1]),
+        }
+    result["targets"] = _targets(result)
+    return result
+
+
+def _frame_errors(stats: dict) -> dict[str, int]:
+    s, b = stats["sensor"], stats["blower"]
+    return {
+        "sensor_crc_errors": s["crc_errors"],
+        "sensor_garbage_bytes": s["garbage_bytes"],
+        "sensor_lost": s["lost"],
+        "sensor_duplicates": s["duplicates"],
+        "sensor_out_of_order": s["out_of_order"],
+        "blower_checksum_errors": b["checksum_errors"],
+        "blower_counter_gaps": b["counter_gaps"],
+        "blower_unknown_frames": b["unknown_frames"],
+        "blower_malformed_frames": b["malformed_frames"],
+        "blower_error_frames": b["error_frames"],
+    }
+
+
+def _targets(result: dict) -> dict[str, dict]:
+    lock = result["lockstep"]
+    targets = {
+        "lockstep_speed": {
+            "value": lock["speed_x_realtime"],
+            "target": f">= {TARGET_LOCKSTEP_SPEED:g}",
+            "met": lock["speed_x_realtime"] >= TARGET_LOCKSTEP_SPEED,
+        },
+        "lockstep_same_errors_as_direct": {
+            "value": lock["max_rel_diff_vs_direct"],
+            "target": f"rel diff <= {SAME_ERRORS_RTOL:g}",
+            "met": lock["max_rel_diff_vs_direct"] <= SAME_ERRORS_RTOL,
+        },
+    }
+    rt = result.get("realtime")
+    if rt:
+        targets.update(
+            {
+                "realtime_p99": {
+                    "value": rt["latency_p99_s"],
+                    "target": f"< {TARGET_P99_S * 1e3:g} ms",
+                    "met": rt["latency_p99_s"] < TARGET_P99_S,
+                },
+                "realtime_overruns": {
+                    "value": rt["overrun_fraction"],
+                    "target": f"< {TARGET_OVERRUN_FRACTION:.1%}",
+                    "met": rt["overrun_fraction"] < TARGET_OVERRUN_FRACTION,
+                },
+                "realtime_no_frame_lost": {
+                    "value": rt["frames_lost"],
+                    "target": "0",
+                    "met": rt["frames_lost"] == 0,
+                },
+                "realtime_final_error": {
+                    "value": rt["final_rel_diff_vs_lockstep"],
+                    "target": f"within {TARGET_FINAL_ERROR_REL:.0%} of lockstep",
+                    "met": rt["final_rel_diff_vs_lockstep"] <= TARGET_FINAL_ERROR_REL,
+                },
+            }
+        )
+    return targets
+
+
+def loop_command(args: argparse.Namespace) -> int:
+    result = run_benchmark(
+        args.seconds,
+        args.scenario,
+        args.controller,
+        args.design,
+        args.seed,
+        args.rig,
+        realtime=not args.no_realtime,
+    )
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    lock = result["lockstep"]
+    console.print(
+        f"[bold]hil benchmark loop[/]: {result['controller']} on {result['scenario']}, seed "
+        f"{result['seed']}, {result['n_breaths']} breaths ({result['simulated_s']:.0f} s simulated)"
+    )
+    table = Table("run", "figure", "value")
+    table.add_row("direct", "speed", f"{result['direct']['speed_x_realtime']:.0f} x real time")
+    table.add_row("lockstep", "speed", f"{lock['speed_x_realtime']:.1f} x real time")
+    table.add_row(
+        "lockstep", "max rel. diff of e2/breath vs direct", f"{lock['max_rel_diff_vs_direct']:.2e}"
+    )
+    table.add_row("lockstep", "final e2 (sensor)", f"{lock['e2_sensor'][-1]:.3f} mbar")
+    rt = result.get("realtime")
+    if rt:
+        table.add_row("real time", "ticks", f"{rt['ticks']} in {rt['wall_s']:.1f} s")
+        for key, label in (
+            ("latency_p50_s", "latency p50"),
+            ("latency_p99_s", "latency p99"),
+            ("latency_p999_s", "latency p99.9"),
+            ("latency_max_s", "latency max"),
+        ):
+            table.add_row("real time", label, f"{rt[key] * 1e3:.3f} ms")
+        table.add_row(
+            "real time",
+            "overruns (latency >= 2 ms)",
+            f"{rt['overruns']} ({rt['overrun_fraction']:.3%})",
+        )
+        table.add_row("real time", "frames/s host -> rig", f"{rt['frames_per_s_host_to_rig']:.0f}")
+        table.add_row("real time", "frames/s rig -> host", f"{rt['frames_per_s_rig_to_host']:.0f}")
+        errors = {k: v for k, v in rt["frame_errors"].items() if v}
+        table.add_row(
+            "real time", "frame errors", ", ".join(f"{k} {v}" for k, v in errors.items()) or "none"
+        )
+        table.add_row("real time", "rig overruns", str(rt["rig_overruns"]))
+        table.add_row(
+            "real time",
+            "final e2 (sensor)",
+            f"{rt['final_e2']:.3f} mbar ({rt['final_rel_diff_vs_lockstep']:.1%} from lockstep)",
+        )
+        for note in rt["realtime_notes"]:
+            table.add_row("real time", "setup", note)
+    console.print(table)
+    for name, t in result["targets"].items():
+        mark = "[green]met[/]" if t["met"] else "[red]missed[/]"
+        value = t["value"]
+        shown = f"{value:.4g}" if isinstance(value, float) else str(value)
+        console.print(f"  {name}: {shown} (target {t['target']}): {mark}")
+    return 0
