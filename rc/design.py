@@ -148,6 +148,7 @@ def design_rc(
     relative_degree: int = 1,
     q_order: int = 50,
     cutoff_hz: float | Literal["auto"] = 23.0,
+    q_window: str | tuple = "hamming",
     margin: float = 0.9,
     fit_band_hz: float = 60.0,
     zpetc_min_damping: float = 0.3,
@@ -168,6 +169,11 @@ def design_rc(
         ``p`` of the fit (default 1).
     q_order
         FIR order of Q (default 50, ``p_q = 25``).
+    q_window
+        Window of the FIR design (:func:`scipy.signal.firwin`), default ``"hamming"``. ``"hann"``
+        has a slightly softer pass band but side lobes that fall off fast: since ``|L|`` grows
+        roughly like ``1 / |T|`` with frequency, that keeps ``|Q L|`` (the learning path's noise
+        gain) and ``|Q (1 - T L)|`` at high frequency much smaller.
     cutoff_hz
         Q cut-off, Hz (default 23), or ``"auto"`` (:func:`rc.stability.auto_cutoff` with
         ``margin``).
@@ -200,10 +206,10 @@ def design_rc(
     )
     learning = zpetc(model, zpetc_min_damping)
     if cutoff_hz == "auto":
-        cutoff_hz = auto_cutoff(frfs, learning, q_order, margin, mean.ts)
+        cutoff_hz = auto_cutoff(frfs, learning, q_order, margin, mean.ts, window=q_window)
     elif isinstance(cutoff_hz, str):
         raise RCParameterError("cutoff_hz", cutoff_hz, "a frequency in Hz or 'auto'")
-    q = design_q(q_order, cutoff_hz, mean.ts)
+    q = design_q(q_order, cutoff_hz, mean.ts, window=q_window)
     margins = tuple(stability_margin(frfs, learning, q))
     return RCDesign(
         learning_b=learning.b,

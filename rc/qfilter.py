@@ -72,7 +72,7 @@ class QFilter(ArrayValueEquality):
 
 
 def design_q(
-    order: int = 50, cutoff_hz: float = 23.0, ts: float = 0.002, window: str = "hamming"
+    order: int = 50, cutoff_hz: float = 23.0, ts: float = 0.002, window: str | tuple = "hamming"
 ) -> QFilter:
     """Design the zero-phase FIR low-pass Q.
 
@@ -86,7 +86,8 @@ def design_q(
     ts
         Sample time, s (default 0.002).
     window
-        Window for :func:`scipy.signal.firwin` (default ``"hamming"``).
+        Window for :func:`scipy.signal.firwin` (default ``"hamming"``; ``"hann"`` trades a
+        slightly softer pass band for side lobes that fall off fast, see :func:`rc.design_rc`).
 
     Returns
     -------
@@ -103,6 +104,11 @@ def design_q(
         raise RCParameterError("cutoff_hz", cutoff_hz, f"a frequency in (0, {nyquist:g}) Hz")
     if order == 0:
         return QFilter(np.array([1.0]), ts, cutoff)
-    taps = scipy.signal.firwin(order + 1, cutoff, window=window, fs=1.0 / ts)
+    try:
+        taps = scipy.signal.firwin(order + 1, cutoff, window=window, fs=1.0 / ts)
+    except ValueError as exc:
+        raise RCParameterError(
+            "q_window", window, "a scipy.signal.get_window name", str(exc)
+        ) from None
     taps = 0.5 * (taps + taps[::-1])  # exactly symmetric
     return QFilter(taps, ts, cutoff)

@@ -88,6 +88,7 @@ def auto_cutoff(
     f_low_hz: float = 1.0,
     step_hz: float = 0.5,
     resolution_hz: float = 0.01,
+    window: str | tuple = "hamming",
 ) -> float:
     """The highest Q cut-off that keeps ``max |Q (1 - T_i L)| < margin`` for every FRF.
 
@@ -112,6 +113,8 @@ def auto_cutoff(
         Sample time, s (default: the FRFs').
     f_low_hz, step_hz, resolution_hz
         Scan start, scan step and final resolution, Hz.
+    window
+        FIR window (see :func:`rc.qfilter.design_q`).
 
     Returns
     -------
@@ -127,7 +130,7 @@ def auto_cutoff(
     residues = [(f.freq_hz, np.abs(1.0 - f.response * learning.response(f.freq_hz))) for f in frfs]
 
     def worst(cutoff: float) -> tuple[float, str, float]:
-        q = design_q(order, cutoff, ts)
+        q = design_q(order, cutoff, ts, window)
         best = (-1.0, "", 0.0)
         for frf, (freq, res) in zip(frfs, residues, strict=True):
             values = np.abs(q.response(freq)) * res

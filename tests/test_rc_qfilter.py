@@ -36,3 +36,13 @@ def test_identity_and_bad_parameters():
     with pytest.raises(RCParameterError) as info:
         QFilter(np.array([0.2, 0.5, 0.3]))
     assert info.value.field == "q_taps"
+
+
+def test_hann_window_has_a_much_lower_far_stop_band():
+    freq = np.linspace(100, 250, 300)
+    hamming, hann = design_q(50, 23.0), design_q(50, 23.0, window="hann")
+    assert np.abs(hann.response(freq)).max() < 0.1 * np.abs(hamming.response(freq)).max()
+    assert hann.response(np.array([23.0]))[0] == pytest.approx(0.5, abs=0.01)
+    with pytest.raises(RCParameterError) as info:
+        design_q(50, 23.0, window="no-such-window")
+    assert info.value.field == "q_window"
