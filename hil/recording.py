@@ -37,12 +37,12 @@ footer, maybe a partial last chunk) up to its last whole chunk.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import json
 import math
 import os
 import platform
-import queue
 import re
 import struct
 import sys
@@ -320,7 +320,59 @@ def encode_sample_messages(
     return out
 
 
+class Mailbox:
+    """Bounded hand-off from the control thread to a sink's thread, without locks or wake-ups.
+
+    ``put`` is a ``deque.append`` (atomic under the GIL, ~0.1 us): unlike ``queue.Queue`` it takes
+    no lock and signals no condition, so the control thread never wakes the sink's thread (which
+    then competes for the GIL at the worst moment); the sink's thread polls every ``poll_s``.
+
+    Parameters
+    ----------
+    capacity
+        Items held at most; ``put`` beyond it returns False (the caller counts the drop).
+    poll_s
+        How often an idle consumer looks for work, s.
+    """
+
+    def __init__(self, capacity: int, poll_s: float = 0.02):
+        if capacity < 1:
+            raise ConfigError(f"queue capacity {capacity}", accepted="at least 1 item")
+        self.capacity = capacity
+        self.poll_s = poll_s
+        self._items: collections.deque = collections.deque()
+
+    def put(self, item, *, wait: bool = False) -> bool:
+        """Append ``item``; if full, return False, or with ``wait`` poll until there is room."""
+        items = self._items
+        if len(items) >= self.capacity:
+            if not wait:
+                return False
+            while len(items) >= self.capacity:
+                time.sleep(0.001)
+        items.append(item)
+        return True
+
+    def get(self, timeout: float):
+        """The oldest item, or None after ``timeout`` s without one (consumer side)."""
+        items = self._items
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                return items.popleft()
+            except IndexError:
+                pass
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            time.sleep(min(self.poll_s, remaining))
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
 # Items on the logger queue: (kind, payload).
+_SLICE = 8  # samples encoded between two GIL yields (~0.15 ms of work)
 _START, _SAMPLES, _BREATH, _EVENT, _STOP = range(5)
 
 
@@ -392,7 +444,7 @@ class McapRecorder:
         self._writer = Writer(
             self._file, chunk_size=chunk_size, compression=compressions[compression]
         )
-        self._queue: queue.Queue = queue.Queue(maxsize=queue_items)
+        self._queue = Mailbox(queue_items)
         self._flush_interval_s = flush_interval_s
         self._fsync = fsync
         self._block_when_full = block_when_full
@@ -427,12 +479,7 @@ class McapRecorder:
     def _put(self, item: tuple, samples: int = 0) -> None:
         if self._closed:
             raise BenchError("the recorder is closed", where=str(self.path))
-        try:
-            if self._block_when_full:
-                self._queue.put(item)
-            else:
-                self._queue.put_nowait(item)
-        except queue.Full:
+        if not self._queue.put(item, wait=self._block_when_full):
             self._dropped_items += 1
             self._dropped_samples += samples
 
@@ -441,7 +488,7 @@ class McapRecorder:
             raise BenchError("start() called twice", where=str(self.path))
         self._started = True
         # Not droppable: the file must say what it is. The queue is empty at start.
-        self._queue.put((_START, (dict(metadata), dict(attachments))))
+        self._queue.put((_START, (dict(metadata), dict(attachments))), wait=True)
 
     def write_samples(self, block: SampleBlock) -> None:
         # The loop hands over a copy it no longer touches (hil.loop.RunLog.flush_block).
@@ -470,7 +517,7 @@ class McapRecorder:
         if self._closed:
             return
         self._closed = True
-        self._queue.put((_STOP, None))
+        self._queue.put((_STOP, None), wait=True)
         self._thread.join()
         if self.error is not None:
             raise BenchError(
@@ -491,10 +538,8 @@ class McapRecorder:
             dirty = False
             while True:
                 timeout = max(0.0, self._flush_interval_s - (time.monotonic() - last_flush))
-                try:
-                    kind, payload = self._queue.get(timeout=timeout)
-                except queue.Empty:
-                    kind, payload = None, None
+                item = self._queue.get(timeout)
+                kind, payload = item if item is not None else (None, None)
                 if kind == _STOP:
                     break
                 if kind is not None:
@@ -519,7 +564,8 @@ class McapRecorder:
             # Keep draining so a blocking put() never waits on a dead thread.
             with contextlib.suppress(Exception):
                 while True:
-                    if self._queue.get(timeout=0.1)[0] == _STOP:
+                    item = self._queue.get(0.1)
+                    if item is not None and item[0] == _STOP:
                         break
         finally:
             with contextlib.suppress(OSError):
@@ -584,10 +630,10 @@ class McapRecorder:
         first = self._sequence.get(controller, 0)
         add = self._writer.add_message
         templates = self._templates
-        # Encode and write in slices so the GIL goes back to the control thread every ~0.5 ms
+        # Encode and write in slices so the GIL goes back to the control thread every ~0.15 ms
         # (a whole 250-sample block is ~5 ms of Python: longer than the 2 ms tick).
-        for lo in range(0, n, 24):
-            part = data[:, lo : lo + 24]
+        for lo in range(0, n, _SLICE):
+            part = data[:, lo : lo + _SLICE]
             for kind in SAMPLE_TOPICS:
                 channel = self._channel(topic(controller, kind), _TOPIC_SCHEMA[kind])
                 messages = encode_sample_messages(

@@ -31,7 +31,6 @@ from __future__ import annotations
 import contextlib
 import io
 import math
-import queue
 import shutil
 import socket
 import subprocess
@@ -45,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from drivers.errors import BenchError, ConfigError
+from hil.recording import Mailbox
 from hil.records import CHANNEL_INDEX, RunEvent, SampleBlock
 
 DEFAULT_PORT = 9876
@@ -137,11 +137,13 @@ class RerunLogger:
     """Logs a run's records to a Rerun recording stream, synchronously (the sink's thread, or
     ``hil view`` replaying a file, call it)."""
 
-    def __init__(self, recording):
+    def __init__(self, recording, *, yield_gil: bool = False):
         import rerun as rr
 
         self._rr = rr
         self.rec = recording
+        # Beside a real-time loop: give the GIL back between entities (each is ~50 us of work).
+        self._yield_gil = yield_gil
         self._truth: dict[str, bool] = {}
 
     def _static(self, entity: str, archetype) -> None:
@@ -220,6 +222,8 @@ class RerunLogger:
                 indexes=[times],
                 columns=rr.Scalars.columns(scalars=values),
             )
+            if self._yield_gil:
+                time.sleep(0)
 
     def log_breath(self, controller: str, metrics: Mapping[str, float], t: float) -> None:
         rr = self._rr
@@ -382,9 +386,9 @@ class RerunSink:
             recording_id=recording_id,
             name=name,
         )
-        self._logger = RerunLogger(self.rec)
+        self._logger = RerunLogger(self.rec, yield_gil=True)
         self._design_plots = design_plots
-        self._queue: queue.Queue = queue.Queue(maxsize=queue_items)
+        self._queue = Mailbox(queue_items)
         self._block_when_full = block_when_full
         self._last_t: dict[str, float] = {}
         self._closed = False
@@ -396,16 +400,11 @@ class RerunSink:
     def _put(self, item) -> None:
         if self._closed:
             raise BenchError("the Rerun sink is closed")
-        try:
-            if self._block_when_full:
-                self._queue.put(item)
-            else:
-                self._queue.put_nowait(item)
-        except queue.Full:
+        if not self._queue.put(item, wait=self._block_when_full):
             self.dropped_items += 1
 
     def start(self, metadata: dict[str, Any], attachments: dict[str, bytes]) -> None:
-        self._queue.put((_START, (dict(metadata), dict(attachments))))
+        self._queue.put((_START, (dict(metadata), dict(attachments))), wait=True)
 
     def write_samples(self, block: SampleBlock) -> None:
         self._put((_SAMPLES, block))
@@ -421,7 +420,7 @@ class RerunSink:
         if self._closed:
             return
         self._closed = True
-        self._queue.put((_STOP, None))
+        self._queue.put((_STOP, None), wait=True)
         self._thread.join()
         with contextlib.suppress(Exception):
             self.rec.flush()
@@ -431,7 +430,10 @@ class RerunSink:
 
     def _run(self) -> None:
         while True:
-            kind, payload = self._queue.get()
+            item = self._queue.get(1.0)
+            if item is None:
+                continue
+            kind, payload = item
             if kind == _STOP:
                 return
             if self.error is not None:
