@@ -5,6 +5,27 @@ a delay, ZPETC inversion, the zero-phase FIR robustness filter Q, the stability 
 ``|Q (1 - T L)| < 1``, the two-step design with a versioned design file, and the run-time
 controllers (integral feedback, plus the add-on memory loop). Sample time 2 ms, pressures in mbar.
 No I/O besides the design file, no clocks, no threads: usable from a notebook.
+
+Example (a linear plant, no bench)::
+
+    import numpy as np
+    import rc
+    from rc.linear import LinearPlant, complementary_sensitivity, exact_frf
+
+    pole = np.exp(-0.002 / 0.02)  # 20 ms lung lag, 12 samples of delay
+    b, a = np.r_[np.zeros(12), 0.8 * (1 - pole)], np.array([1.0, -pole])
+    frf = exact_frf(*complementary_sensitivity(b, a), np.arange(0.5, 250, 0.5))
+    design = rc.design_rc([frf])                 # fit, ZPETC, Q = 23 Hz, stability check
+    print(design.stability_report())
+    profile = rc.BreathProfile.from_rate(20, 1.0, peep=5, ipap=20)   # 50 ms rise by default
+    controller = rc.RepetitiveController(design, profile.period_samples)
+    plant, y = LinearPlant(b, a), 0.0
+    for r in profile.target(10 * profile.period_samples):
+        y = plant.step(controller.step(r, y))
+    rc.save_design(design, "design.json")        # rc.load_design("design.json") == design
+
+On measured FRFs, use :func:`rc.multisine` for the excitation and :func:`rc.estimate_frf` on the
+recorded reference and output.
 """
 
 from rc.controllers import (

@@ -122,6 +122,16 @@ class IntegralController:
         self._ec_prev = 0.0
         self.saturated = False
 
+    # Same interface as RepetitiveController, so the loop can treat both alike: nothing to learn.
+    def freeze(self) -> None:
+        """No-op (the integral controller has no memory)."""
+
+    def resume(self) -> None:
+        """No-op (the integral controller has no memory)."""
+
+    def set_period(self, period_samples: int, policy: str = "clear") -> None:
+        """No-op: the integral controller does not depend on the period."""
+
     def step(self, target: float, measured: float) -> float:
         u = self._u + self.gain * self._ec_prev
         if u > self.u_max:
