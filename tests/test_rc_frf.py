@@ -1,4 +1,4 @@
-"""Multisine and FRF estimation: against scipy.signal.freqz of known systems, open and closed loop."""
+"""Multisine and FRF estimation, against scipy.signal.freqz of known systems (open, closed loop)."""
 
 import numpy as np
 import pytest
