@@ -20,6 +20,9 @@ from drivers.blower_codec import LATCHED_FAULTS, BlowerCodec, BlowerSignals, Fau
 from drivers.errors import BenchTimeoutError, DriverIOError, SafetyFault
 from drivers.protocols import BlowerStatus
 
+_LATCHED = int(LATCHED_FAULTS)
+_PRESSURE = int(Mode.PRESSURE)  # a plain int: IntFlag arithmetic is slow in the 2 ms path
+
 
 @dataclass
 class BlowerLinkStats:
@@ -139,7 +142,8 @@ class CanBlower:
         self.stats.commands_sent += 1
 
     def send_command(self, pressure_setpoint: float) -> None:
-        """Send one pressure set-point (mbar), clamped to ``[0, max_setpoint]``. Non-blocking.
+        """Send one pressure set-point (mbar), clamped to ``[0, max_setpoint]``. Non-blocking;
+        it does not read the bus (:meth:`status`, :meth:`check` and :meth:`poll` do).
 
         Raises
         ------
@@ -156,8 +160,7 @@ class CanBlower:
         p = self.setpoint_gain * pressure_setpoint + self.setpoint_offset
         if p > self.max_setpoint:
             p = self.max_setpoint
-        self._send(p, Mode.PRESSURE)
-        self.poll()
+        self._send(p, _PRESSURE)
 
     def enter_safe_state(self, reason: str) -> None:
         """Command the safe state (mode Off: outlet to ambient) and latch it in the driver.
@@ -261,9 +264,10 @@ class CanBlower:
                     where=self.name,
                 )
 
-    def check(self):
+    def check(self, max_age_s: float | None = None):
         """The latest status (decoded frame: outlet_pressure, speed_rpm, fault_bits, mode,
-        counter) if it is fresh and fault-free.
+        counter) if it is fresh (younger than ``max_age_s``, default ``status_timeout_s``) and
+        fault-free.
 
         Raises
         ------
@@ -273,16 +277,16 @@ class CanBlower:
             The blower reports a latched fault (watchdog, over-pressure, over-temperature).
         """
         self.poll()
+        limit = self.status_timeout_s if max_age_s is None else max_age_s
         s = self._status
         age_s = time.monotonic() - self._status_time
-        if s is not None and age_s <= self.status_timeout_s and not s.fault_bits & LATCHED_FAULTS:
+        if s is not None and age_s <= limit and not s.fault_bits & _LATCHED:
             return s  # the 2 ms path: no object built
         status = self.status()
-        if status is None or status.age_s > self.status_timeout_s:
+        if status is None or status.age_s > limit:
             age = "never" if status is None else f"{status.age_s * 1e3:.1f} ms ago"
             raise BenchTimeoutError(
-                f"blower status is stale (last valid frame: {age}; limit "
-                f"{self.status_timeout_s * 1e3:.0f} ms)",
+                f"blower status is stale (last valid frame: {age}; limit {limit * 1e3:.0f} ms)",
                 where=self.name,
             )
         if status.fault_bits & LATCHED_FAULTS:

@@ -26,6 +26,10 @@ from drivers.sensor_codec import (
     sequence_delta,
 )
 
+# Plain ints: IntFlag arithmetic costs microseconds per operation in a 2 ms loop.
+_STALE = int(SensorStatus.STALE)
+_SENSOR_FAULT = int(SensorStatus.SENSOR_FAULT)
+
 
 @dataclass
 class SensorLinkStats:
@@ -134,13 +138,13 @@ class SerialPressureSensor:
                 return None
             if delta > 1:
                 stats.lost += delta - 1
-            if frame.status & SensorStatus.STALE or (
+            if frame.status & _STALE or (
                 (frame.timestamp_us - last.timestamp_us) % TIMESTAMP_MODULO == 0
             ):
                 stats.stale += 1
-        elif frame.status & SensorStatus.STALE:
+        elif frame.status & _STALE:
             stats.stale += 1
-        if frame.status & SensorStatus.SENSOR_FAULT:
+        if frame.status & _SENSOR_FAULT:
             stats.faults += 1
         self._last = frame
         stats.samples += 1

@@ -40,6 +40,7 @@ from hil.rig import Rig, RigConfig, open_rig, resolve_rig
 from virtual_bench.protocol import Plant
 
 _NAN_TRUTH = (math.nan,) * 6
+_SENSOR_FAULT = int(SensorStatus.SENSOR_FAULT)
 
 
 def run_rig_loop(
@@ -116,6 +117,9 @@ def run_rig_loop(
                 log.record,
             )
             read = sensor.read_sample
+            # Lockstep: the status of each command arrives before the next sample, so a stall of
+            # this process (not of the blower) is what ages it; allow it the sample timeout.
+            status_age = None if realtime else cfg.blower.status_timeout_s + timeout
             now_ns = time.perf_counter_ns
             y = sample.pressure
             while k < n_samples:
@@ -128,7 +132,7 @@ def run_rig_loop(
                         if k >= n_samples:
                             break
                     y = sample.pressure
-                if not p_min <= y <= p_max or sample.status & SensorStatus.SENSOR_FAULT:
+                if not p_min <= y <= p_max or sample.status & _SENSOR_FAULT:
                     raise SafetyFault(
                         _pressure_fault(y, sample.status, p_min, p_max), where=sensor.name
                     )
@@ -154,7 +158,7 @@ def run_rig_loop(
                         *(truth if truth is not None else _NAN_TRUTH),
                     )
                 )
-                check()
+                check(status_age)
                 k += 1
     except KeyboardInterrupt as exc:
         reason, severity, error = "interrupted (Ctrl-C)", "warning", exc

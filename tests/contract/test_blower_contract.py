@@ -18,11 +18,13 @@ pytestmark = pytest.mark.timeout(60)
 
 
 def drive(blower, setpoint: float, seconds: float) -> None:
-    """Send ``setpoint`` every 2 ms (absolute deadlines) for ``seconds``."""
+    """Send ``setpoint`` every 2 ms (absolute deadlines) for ``seconds``, reading the status
+    stream as the loop does."""
     start = time.monotonic()
     k = 0
     while time.monotonic() - start < seconds:
         blower.send_command(setpoint)
+        blower.poll()
         k += 1
         delay = start + k * 0.002 - time.monotonic()
         if delay > 0:

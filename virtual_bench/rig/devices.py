@@ -18,6 +18,10 @@ from drivers.blower_codec import BlowerCodec, Fault, Mode
 from drivers.errors import ConfigError
 from drivers.sensor_codec import encode_frame
 
+# Plain ints in the per-sample path (IntFlag/IntEnum arithmetic costs microseconds).
+_PRESSURE = int(Mode.PRESSURE)
+_SAFE_STATE = int(Fault.SAFE_STATE)
+
 
 @dataclass(frozen=True)
 class BlowerNodeParams:
@@ -77,15 +81,15 @@ class BlowerNode:
     @property
     def command(self) -> float:
         """What the blower applies to the plant, mbar (0 in the safe state)."""
-        if self.mode == Mode.PRESSURE and not self.latched:
+        if self.mode == _PRESSURE and not self.latched:
             return self.setpoint
         return 0.0
 
     @property
     def fault_bits(self) -> int:
         bits = self.latched | self.transient
-        if self.mode != Mode.PRESSURE or self.latched:
-            bits |= Fault.SAFE_STATE
+        if self.mode != _PRESSURE or self.latched:
+            bits |= _SAFE_STATE
         return bits
 
     def on_command(self, data: bytes, now: float) -> bool:
@@ -94,27 +98,28 @@ class BlowerNode:
             cmd = self.codec.decode_command(data)
         except ValueError:
             self.commands_rejected += 1
-            self.transient |= Fault.COMMAND_CHECKSUM
+            self.transient |= int(Fault.COMMAND_CHECKSUM)
             return False
         if not cmd.checksum_ok:
             self.commands_rejected += 1
-            self.transient |= Fault.COMMAND_CHECKSUM
+            self.transient |= int(Fault.COMMAND_CHECKSUM)
             return False
         if cmd.counter == self.last_counter:
             self.commands_rejected += 1
-            self.transient |= Fault.COMMAND_COUNTER
+            self.transient |= int(Fault.COMMAND_COUNTER)
             return False
         self.last_counter = cmd.counter
         self.last_valid_time = now
         self.commands_valid += 1
-        if cmd.mode == Mode.CLEAR_FAULTS:
+        mode = cmd.mode
+        if mode == _PRESSURE:
+            if not self.latched:
+                self.mode = _PRESSURE
+                self.setpoint = cmd.setpoint
+        elif mode == Mode.CLEAR_FAULTS:
             self.latched = 0
             self.mode = Mode.OFF
             self.setpoint = 0.0
-        elif cmd.mode == Mode.PRESSURE:
-            if not self.latched:
-                self.mode = Mode.PRESSURE
-                self.setpoint = cmd.setpoint
         else:
             self.mode = Mode.OFF
             self.setpoint = 0.0
@@ -123,9 +128,9 @@ class BlowerNode:
     def check_watchdog(self, now: float, watchdog_s: float) -> bool:
         """Trip the latched WATCHDOG fault if armed and silent for ``watchdog_s``; True if it
         tripped now."""
-        if self.mode == Mode.PRESSURE and self.last_valid_time is not None:
+        if self.mode == _PRESSURE and self.last_valid_time is not None:
             if now - self.last_valid_time > watchdog_s:
-                self.latched |= Fault.WATCHDOG
+                self.latched |= int(Fault.WATCHDOG)
                 self.mode = Mode.OFF
                 self.setpoint = 0.0
                 return True
@@ -136,7 +141,7 @@ class BlowerNode:
         per-frame error bits. Trips OVER_PRESSURE when the outlet exceeds the device limit."""
         p = self.params
         if outlet_pressure > p.over_pressure_mbar:
-            self.latched |= Fault.OVER_PRESSURE
+            self.latched |= int(Fault.OVER_PRESSURE)
             self.mode = Mode.OFF
         speed = p.rated_speed_rpm * math.sqrt(max(outlet_pressure, 0.0) / p.rated_pressure_mbar)
         data = self.codec.encode_status(
