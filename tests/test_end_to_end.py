@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from hil.cli import main
+from hil.commands.design import DEFAULT_Q_WINDOW
 from hil.identify import IdentificationSettings, identify, load_frfs, save_frfs
 from hil.session import DirectRun, default_design_path, load_run_design, run_controller
 from rc.design import design_rc, load_design
@@ -31,7 +32,7 @@ def test_identify_design_run_one_patient_converges_and_beats_the_integral_contro
 def test_shipped_design_is_what_identify_and_design_produce_on_the_paper_patients():
     shipped = load_design(default_design_path())
     frfs = identify([get_scenario(n) for n in ("adult", "pediatric", "baby")])
-    fresh = design_rc(frfs)
+    fresh = design_rc(frfs, q_window=DEFAULT_Q_WINDOW)
     assert (fresh.delay, fresh.relative_degree, fresh.preview, fresh.p_q) == (
         shipped.delay,
         shipped.relative_degree,

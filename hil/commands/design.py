@@ -16,6 +16,11 @@ from pathlib import Path
 from hil.commands._options import add_plant_options, resolve_plant_factory, resolve_scenario
 
 DEFAULT_PATIENTS = ("adult", "pediatric", "baby")
+# Window of the FIR Q. Hann rather than rc's Hamming default: its far stop band falls off, so
+# |Q L| (the gain from sensor noise into the memory) peaks at 23 in the pass band instead of 94
+# at 200 Hz, where the ZPETC inverse reaches 1e5; the margin improves from 0.42 to 0.29 and the
+# tracking is within 3 %. Measured with `hil design --q-window hamming|hann` + `hil run`.
+DEFAULT_Q_WINDOW = "hann"
 
 
 def _add_identify_options(parser: argparse.ArgumentParser) -> None:
@@ -60,6 +65,11 @@ def register(subparsers) -> None:
     design.add_argument("--q-order", type=int, default=50, help="FIR order of Q (default 50)")
     design.add_argument(
         "--cutoff", default="23", help="Q cut-off, Hz, or 'auto' (default 23, the paper's)"
+    )
+    design.add_argument(
+        "--q-window",
+        default=DEFAULT_Q_WINDOW,
+        help=f"window of the FIR Q, a scipy.signal.get_window name (default {DEFAULT_Q_WINDOW})",
     )
     design.add_argument(
         "--margin",
@@ -150,6 +160,7 @@ def design_command(args: argparse.Namespace) -> int:
             q_order=args.q_order,
             cutoff_hz=_number_or(args.cutoff, "auto", "--cutoff"),
             margin=args.margin,
+            q_window=args.q_window,
             **(
                 {}
                 if args.zpetc_min_damping is None
