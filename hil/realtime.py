@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import ctypes.util
+import gc
 import math
 import os
 import sys
@@ -116,6 +117,7 @@ def realtime_thread(
     cpu: int = -1,
     lock_memory: bool = False,
     switch_interval_s: float | None = None,
+    pause_gc: bool = False,
 ) -> Iterator[list[str]]:
     """Apply real-time settings to the calling thread for the duration of the block.
 
@@ -130,6 +132,9 @@ def realtime_thread(
     switch_interval_s
         Python's thread switch interval while the block runs (other Python threads holding the
         GIL delay this one by up to that long; the default 5 ms is two whole ticks).
+    pause_gc
+        Disable Python's cyclic garbage collector for the block (a full collection can take
+        milliseconds; reference counting still frees everything the loop allocates).
 
     Yields
     ------
@@ -145,6 +150,10 @@ def realtime_thread(
         sys.setswitchinterval(switch_interval_s)
         restore.append(lambda: sys.setswitchinterval(old))
         notes.append(f"python switch interval {switch_interval_s * 1e3:g} ms (was {old * 1e3:g})")
+    if pause_gc and gc.isenabled():
+        gc.disable()
+        restore.append(gc.enable)
+        notes.append("cyclic garbage collector paused")
     if priority:
         try:
             old_policy, old_param = os.sched_getscheduler(0), os.sched_getparam(0)

@@ -120,12 +120,14 @@ class VirtualConfig:
     """The virtual rig (embedded kind): what it simulates and how its devices behave.
 
     ``scenario`` is a scenario name or file (see ``hil scenarios``), ``plant`` an optional
-    ``package.module:factory``; ``seed`` the plant noise seed.
+    ``package.module:factory``; ``seed`` the plant noise seed; ``priority`` the SCHED_FIFO
+    priority of the rig's thread on the real-time clock (0: normal scheduling).
     """
 
     scenario: str = "pediatric"
     plant: str = ""
     seed: int = 0
+    priority: int = 0
     blower: BlowerNodeParams = field(default_factory=BlowerNodeParams)
     sensor_faults: SensorFaults = field(default_factory=SensorFaults)
 
@@ -360,6 +362,7 @@ def open_rig(config: RigConfig, *, plant: Plant | None = None) -> Iterator[Rig]:
                     sensor_faults=config.virtual.sensor_faults,
                     interface=interface,
                     channel=None if interface == "virtual" else config.can.channel,
+                    priority=config.virtual.priority,
                 )
             )
             bus_config = CanConfig(interface=interface, channel=virtual.channel, bitrate=0)

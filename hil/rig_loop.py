@@ -100,6 +100,7 @@ def run_rig_loop(
             cpu=rt.cpu if realtime else -1,
             lock_memory=rt.lock_memory and realtime,
             switch_interval_s=rt.switch_interval_s if realtime else None,
+            pause_gc=realtime,
         ) as notes:
             for note in notes:
                 log.event(RunEvent(0.0, "realtime_setup", "info", note, log.controller))
@@ -302,6 +303,7 @@ def link_stats(
         detail["latency"] = latency.summary()
     if rig.virtual is not None and rig.virtual.rig is not None:
         detail["virtual_rig"] = dict(vars(rig.virtual.rig.stats))
+        detail["realtime_notes"] += rig.virtual.rig.notes
     return detail
 
 

@@ -55,6 +55,15 @@ def register(subparsers) -> None:
         help="rig file of an embedded rig to use instead of the default "
         "(e.g. one on socketcan vcan0); its clock is overridden per run",
     )
+    parser.add_argument(
+        "--priority",
+        type=int,
+        default=50,
+        metavar="P",
+        help="SCHED_FIFO priority 1..99 for the control thread and the rig's thread in the "
+        "real-time run (default 50; 0: normal scheduling, as the rig file says). Where the "
+        "system refuses it the run goes on and the table says so",
+    )
     parser.add_argument("--no-realtime", action="store_true", help="only direct and lockstep")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(handler=loop_command)
@@ -72,6 +81,7 @@ def run_benchmark(
     seed: int = 0,
     rig_file: str | None = None,
     realtime: bool = True,
+    priority: int = 0,
 ) -> dict:
     """All three runs; returns the JSON-ready result (see the module docstring)."""
     from drivers.errors import ConfigError
@@ -105,6 +115,7 @@ def run_benchmark(
         "n_breaths": n_breaths,
         "simulated_s": n_breaths * profile.period_samples * profile.ts,
         "rig": base.source,
+        "priority": priority,
         "direct": {
             "speed_x_realtime": direct.speed_vs_real_time,
             "e2_sensor": direct.metric("e2_sensor").tolist(),
@@ -133,6 +144,12 @@ def run_benchmark(
     }
     if realtime:
         rt_cfg = dataclasses.replace(base, clock="realtime")
+        if priority:
+            rt_cfg = dataclasses.replace(
+                rt_cfg,
+                realtime=dataclasses.replace(rt_cfg.realtime, priority=priority),
+                virtual=dataclasses.replace(rt_cfg.virtual, priority=priority),
+            )
         rt = run_on_rig(
             rt_cfg,
             make_controller(controller, scenario, profile, design),
@@ -235,6 +252,7 @@ def loop_command(args: argparse.Namespace) -> int:
         args.seed,
         args.rig,
         realtime=not args.no_realtime,
+        priority=args.priority,
     )
     if args.json:
         print(json.dumps(result))

@@ -39,6 +39,7 @@ class EmbeddedRig:
         sensor_faults: SensorFaults | None = None,
         interface: str = "virtual",
         channel: str | None = None,
+        priority: int = 0,
     ) -> None:
         if channel is None:
             if interface != "virtual":
@@ -47,7 +48,12 @@ class EmbeddedRig:
         self.interface = interface
         self.channel = channel
         self._kwargs = dict(
-            clock=clock, seed=seed, codec=codec, blower=blower, sensor_faults=sensor_faults
+            clock=clock,
+            seed=seed,
+            codec=codec,
+            blower=blower,
+            sensor_faults=sensor_faults,
+            priority=priority,
         )
         self.plant = plant
         self.rig: VirtualRig | None = None

@@ -118,6 +118,9 @@ class VirtualRig:
         Behaviour of the simulated blower.
     sensor_faults
         Misbehaviour of the simulated sensor.
+    priority
+        Real-time clock: SCHED_FIFO priority for the rig's thread (0: normal scheduling). Where
+        it is not permitted the rig runs anyway and says so in ``notes``.
     """
 
     def __init__(
@@ -131,6 +134,7 @@ class VirtualRig:
         codec: BlowerCodec | None = None,
         blower: BlowerNodeParams | None = None,
         sensor_faults: SensorFaults | None = None,
+        priority: int = 0,
     ) -> None:
         if clock not in CLOCKS:
             raise ConfigError(f"unknown clock {clock!r}", where="clock", accepted=", ".join(CLOCKS))
@@ -139,6 +143,8 @@ class VirtualRig:
         self.sensor_fd = sensor_fd
         self.clock = clock
         self.seed = seed
+        self.priority = priority
+        self.notes: list[str] = []  # what the rig thread could and could not set up
         self.codec = codec or BlowerCodec()
         self.node = BlowerNode(self.codec, blower)
         self.sensor = SensorStream(plant.ts, sensor_faults)
@@ -269,6 +275,12 @@ class VirtualRig:
                 self._step()
 
     def _run_realtime(self) -> None:
+        if self.priority:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
+                self.notes.append(f"rig thread SCHED_FIFO priority {self.priority}")
+            except (PermissionError, OSError) as exc:
+                self.notes.append(f"rig thread SCHED_FIFO {self.priority} not permitted ({exc})")
         ts = self.plant.ts
         recv, handle, node = self.bus.recv, self._handle, self.node
         watchdog_s = node.params.watchdog_s
