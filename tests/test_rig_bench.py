@@ -1,0 +1,93 @@
+"""``hil bench serve`` as a process, and ``hil benchmark loop`` end to end (short)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+import pytest
+
+from hil.benchmarks.loop import run_benchmark
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.timeout(60)
+
+
+def test_serve_prints_ready_links_the_pty_and_cleans_up(tmp_path):
+    link = tmp_path / "sensor"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "hil.cli",
+            "bench",
+            "serve",
+            "--can",
+            f"virtual:{uuid.uuid4().hex}",
+            "--serial",
+            str(link),
+            "--clock",
+            "realtime",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        line = proc.stdout.readline()
+        assert "ready" in line and str(link) in line
+        assert link.is_symlink() and os.readlink(link).startswith("/dev/pts/")
+        import serial
+
+        from drivers.sensor import SerialPressureSensor
+
+        port = serial.serial_for_url(str(link), timeout=0.005)
+        try:
+            sample = SerialPressureSensor(port).read_sample(2.0)  # it streams on its own clock
+            assert sample.pressure == sample.pressure
+        finally:
+            port.close()
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0, err
+    assert "stopped" in err
+    assert not link.exists() and not link.is_symlink()
+
+
+def test_serve_refuses_a_bad_bus_with_exit_code_2():
+    result = subprocess.run(
+        [sys.executable, "-m", "hil.cli", "bench", "serve", "--can", "vcan0"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert result.returncode == 2
+    assert "INTERFACE:CHANNEL" in result.stderr
+
+
+def test_benchmark_loop_reports_every_figure():
+    result = run_benchmark(2.0, controller="integral", priority=0)
+    lock, rt = result["lockstep"], result["realtime"]
+    assert lock["max_rel_diff_vs_direct"] < 1e-3  # same per-breath errors as the direct loop
+    assert lock["speed_x_realtime"] > 1.0
+    for key in (
+        "latency_p50_s",
+        "latency_p99_s",
+        "latency_p999_s",
+        "latency_max_s",
+        "overruns",
+        "frames_per_s_host_to_rig",
+        "frames_per_s_rig_to_host",
+    ):
+        assert key in rt
+    assert rt["ticks"] == result["n_breaths"] * 1500
+    assert 400 < rt["frames_per_s_host_to_rig"] < 600  # 500 Hz
+    assert set(result["targets"]) >= {"lockstep_speed", "realtime_p99", "realtime_overruns"}
+    json.dumps(result)  # --json must be able to print it
