@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
 # Runs as root inside the virtme-ng guest (started by run-in-guest.sh): make vcan0, then run the
 # command with the project's venv first on PATH; leave its exit status in $out/guest-exit-status.
-#   guest-init.sh REPO OUT PYTHON TIMEOUT_S CMD [ARG...]
+#   guest-init.sh REPO OUT PYTHON TIMEOUT_S CACHED_DIRS CMD [ARG...]
+# CACHED_DIRS: colon-separated read-only trees that run-in-guest.sh exported with --rodir; they are
+# remounted here with 9p cache=loose, which makes Python imports ~3 times faster under TCG.
 set -uo pipefail
-repo=$1 out=$2 python_bin=$3 timeout_s=$4
-shift 4
+repo=$1 out=$2 python_bin=$3 timeout_s=$4 cached_dirs=$5
+shift 5
 
 # The guest console drops stderr: send everything to stdout, and keep a copy for the host.
 exec > >(tee -a "$out/guest.log") 2>&1
@@ -15,6 +17,17 @@ if ! { modprobe vcan && ip link add dev vcan0 type vcan && ip link set up vcan0;
     exit 125  # no status file: the host reports a setup failure
 fi
 ip -brief link show vcan0
+
+IFS=: read -r -a dirs <<<"$cached_dirs"
+for dir in "${dirs[@]}"; do
+    tag=$(awk -v d="$dir" '$2 == d && $3 == "9p" { print $1 }' /proc/mounts)
+    if [[ -n $tag ]] && umount "$dir" &&
+        mount -n -t 9p -o ro,version=9p2000.L,trans=virtio,access=any,msize=512000,cache=loose "$tag" "$dir"; then
+        echo "guest: $dir cached (9p cache=loose, read-only)"
+    else
+        echo "guest: $dir left uncached (no 9p mount of its own, or remount failed): slower imports"
+    fi
+done
 
 export VCAN_PYTHON=$python_bin VCAN_OUT=$out
 export PATH=$(dirname "$python_bin"):$PATH

@@ -58,8 +58,18 @@ rm -f "$status_file" "$out/guest.log"
 # The command's own limit inside the guest, leaving time to boot and to shut down cleanly.
 if ((timeout_s > 180)); then inner_timeout_s=$((timeout_s - 90)); else inner_timeout_s=$((timeout_s / 2)); fi
 
+# Python under TCG spends most of an import walking 9p, which virtme-ng mounts uncached. The guest
+# remounts these read-only trees with cache=loose (they do not change while the guest runs): the
+# interpreter's standard library and the project's venv. Measured: numpy+scipy+can+cantools import
+# 34-45 s uncached, 13-15 s cached (0.6 s on the host).
+stdlib=$("$python_bin" -c 'import sysconfig; print(sysconfig.get_path("stdlib"))')
+cached_dirs=("$stdlib" "$repo/.venv")
+rodir_args=()
+for dir in "${cached_dirs[@]}"; do rodir_args+=(--rodir "$dir"); done
+cached_list=$(IFS=:; echo "${cached_dirs[*]}")
+
 # One shell-quoted string for vng --exec: the guest init script, then CMD... verbatim.
-guest_cmd=$(printf '%q ' bash "$here/guest-init.sh" "$repo" "$out" "$python_bin" "$inner_timeout_s" "$@")
+guest_cmd=$(printf '%q ' bash "$here/guest-init.sh" "$repo" "$out" "$python_bin" "$inner_timeout_s" "$cached_list" "$@")
 
 echo "run-in-guest: booting $kernel (TCG, $cpus CPUs, $memory), hard timeout ${timeout_s} s"
 start=$SECONDS
@@ -68,7 +78,7 @@ set +e
 # host never sees (pytest's tmp_path). No --network: the guest has only lo and vcan0.
 PATH=$here/.venv/bin:$PATH timeout --kill-after=20 "$timeout_s" \
     "$vng_bin" --disable-kvm --run "$kernel" --memory "$memory" --cpus "$cpus" \
-    --rwdir "$out" --overlay-rwdir /tmp --cwd "$repo" --exec "$guest_cmd" </dev/null 2>&1 | cat
+    --rwdir "$out" "${rodir_args[@]}" --overlay-rwdir /tmp --cwd "$repo" --exec "$guest_cmd" </dev/null 2>&1 | cat
 # Through a pipe: qemu reopens its console output, which truncates a regular file given as stdout.
 vng_status=${PIPESTATUS[0]}
 set -e
