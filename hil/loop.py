@@ -75,6 +75,12 @@ class RunResult:
         return simulated / self.wall_time_s if self.wall_time_s > 0 else math.inf
 
 
+class TickMonitor(Protocol):
+    """A per-tick guard around the controller (see :class:`hil.safety.SafetyMonitor`)."""
+
+    def step(self, target: float, measured: float) -> float: ...
+
+
 class RunLog:
     """Sample record, per-breath metrics and sink hand-off for one controller's run.
 
@@ -183,6 +189,7 @@ def run_direct(
     n_samples: int,
     *,
     seed: int | None = 0,
+    monitor: TickMonitor | None = None,
 ) -> RunResult:
     """Run ``controller`` against ``plant`` in-process for ``n_samples`` ticks.
 
@@ -198,13 +205,18 @@ def run_direct(
         Ticks to run (``n_breaths * N`` for whole breaths).
     seed
         Plant noise seed: the same seed gives the same run, sample for sample.
+    monitor
+        Optional safety monitor (:class:`hil.safety.SafetyMonitor`) wrapping ``controller``:
+        its ``step(target, measured)`` is called instead of ``controller.step`` once per tick and
+        returns the command to send (0 in the safe state). It may raise
+        :class:`drivers.errors.SafetyFault` to end the run; ``log`` then holds the run so far.
     """
     target = log.target_period.tolist()  # python floats: no numpy scalar math per tick
     period = len(target)
     y = plant.reset(seed)
     truth = plant.truth()
     step_controller, step_plant, get_truth, record = (
-        controller.step,
+        controller.step if monitor is None else monitor.step,
         plant.step,
         plant.truth,
         log.record,

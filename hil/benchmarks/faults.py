@@ -1,0 +1,565 @@
+"""``hil benchmark faults``: every injected fault, through the safety monitor, on the direct loop.
+
+Each case runs the RC (the shipped default design, ``hil.session.load_run_design(None)``) on the
+pediatric patient by default, with a :class:`virtual_bench.faults.FaultyPlant` and a
+:class:`hil.safety.SafetyMonitor` (``on_fault="hold"``: after a safe state the command stays 0 to
+the end of the run, so the pressure after it is seen). Reported per case:
+
+- the alarms raised, and the time from the fault's start to the first (detection) and from
+  detection to the safe state (the tick whose command is 0), in ms;
+- the peak true airway pressure (ground truth p_aw) from the fault's start on, and the
+  high-pressure limit it is judged against (limit + ``P_AW_MARGIN_MBAR``);
+- whether learning froze (the ``learning`` channel is 0 from detection to the resume, or to the
+  end after a safe state) and whether it resumed;
+- breaths to re-converge after recovery: the first full breath after the fault ended and
+  learning resumed, counted 1, 2, ... until the error 2-norm at the sensor is within 10 % (or
+  0.5 mbar) of the reference: the same run without the fault (temporary faults) or the run's
+  own last breath (permanent changes: patient, rate). "n/a" where the fault ends in a safe state;
+- whether the record is complete: the run was recorded to MCAP (``hil.recording.McapRecorder``)
+  and read back (``read_run``) with every event and every sample, and every alarm that started
+  either ended or led to the safe state.
+
+Targets: peak p_aw < high-pressure limit + 2 mbar; detection and safe state within the times
+stated per alarm in :data:`DETECTION_TARGET_MS` (and safe state 0 ms after detection);
+re-convergence within 5 breaths where recovery is possible.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil.loop import RunLog, RunResult, run_direct
+from hil.records import RunEvent
+from hil.safety import SafetyLimits, SafetyMonitor
+from virtual_bench.faults import (
+    FaultSchedule,
+    FaultSpec,
+    FaultyPlant,
+    load_fault_file,
+    parse_fault_option,
+)
+
+P_AW_MARGIN_MBAR = 2.0
+TARGET_RECONVERGE_BREATHS = 5
+RECONVERGE_TOLERANCE = 0.10
+RECONVERGE_ABS_MBAR = 0.5
+# Stated detection times, ms from the fault's start (sensor delay of 12 samples included).
+DETECTION_TARGET_MS = {
+    "high_pressure": 2.0,  # from the sample above the limit
+    "outlet_high_pressure": 2.0,
+    "sensor_invalid": 2.0,
+    "sensor_lost": 25.0,
+    "sensor_stuck": 150.0,
+    "disconnection": 100.0,
+    "occlusion": 350.0,
+    "blower_fault": 150.0,
+}
+
+
+@dataclass(frozen=True)
+class FaultCase:
+    """One benchmark case: a schedule and what the monitor is expected to do about it.
+
+    Attributes
+    ----------
+    name
+        Short name in the table.
+    schedule
+        The faults.
+    expect
+        Alarm kinds of which at least one must be raised (empty: none expected, e.g. a patient
+        change the RC absorbs, or an offset too small to see).
+    recoverable
+        True if the run should end in normal control again (no safe state).
+    """
+
+    name: str
+    schedule: FaultSchedule
+    expect: tuple[str, ...] = ()
+    recoverable: bool = True
+
+
+def _case(name: str, *specs: str, expect=(), recoverable=True) -> FaultCase:
+    faults = tuple(parse_fault_option(s) for s in specs)
+    return FaultCase(name, FaultSchedule(name=name, fault=faults), tuple(expect), recoverable)
+
+
+def default_cases() -> list[FaultCase]:
+    """The shipped cases (examples/faults/*.toml hold the same as files). Faults start 0.3 s
+    into breath 6 (mid-inspiration) unless said otherwise."""
+    return [
+        _case("disconnect", "disconnect@6.1-7", expect=("disconnection",)),
+        _case("occlusion", "occlusion@6.1", expect=("occlusion",), recoverable=False),
+        _case(
+            "patient R 50->25, C 10->20 mL/mbar",
+            "patient@6,resistance=25,compliance=0.02",
+            recoverable=True,
+        ),
+        _case("sensor stuck", "sensor_stuck@6.3", expect=("sensor_stuck",), recoverable=False),
+        _case("sensor offset -3 mbar", "sensor_offset@6.1,offset_mbar=-3", recoverable=True),
+        _case(
+            "sensor offset +8 mbar",
+            "sensor_offset@6.1,offset_mbar=8",
+            expect=("sensor_invalid",),
+            recoverable=False,
+        ),
+        _case(
+            "sensor noise burst", "sensor_noise@6.1-6.2,sigma_mbar=2", expect=("sensor_invalid",)
+        ),
+        _case("sensor NaN burst", "sensor_nan@6.1-6.103", expect=("sensor_invalid",)),
+        _case("sensor NaN", "sensor_nan@6.1", expect=("sensor_lost",), recoverable=False),
+        _case("sensor dead", "sensor_dead@6.1", expect=("sensor_lost",), recoverable=False),
+        _case("blower stall", "blower_stall@6.1", expect=("blower_fault",), recoverable=False),
+        _case("blower ignores", "blower_ignore@6.1", expect=("blower_fault",), recoverable=False),
+        _case("rate 20 -> 24 /min", "rate@6,rate_per_min=24", recoverable=True),
+    ]
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "faults",
+        help="every injected fault through the safety monitor: detection, peak p_aw, recovery",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--scenario", default="pediatric", help="scenario (default pediatric)")
+    parser.add_argument("--breaths", type=int, default=14, help="breaths per case (default 14)")
+    parser.add_argument("--seed", type=int, default=0, help="plant noise seed (default 0)")
+    parser.add_argument(
+        "--faults",
+        dest="fault_files",
+        action="append",
+        default=[],
+        metavar="FILE.toml",
+        help="run this fault file instead of the shipped cases (repeatable)",
+    )
+    parser.add_argument(
+        "--fault",
+        dest="fault_options",
+        action="append",
+        default=[],
+        metavar="KIND@START[-END][,k=v]",
+        help="run this one fault instead of the shipped cases (repeatable: one case each)",
+    )
+    parser.add_argument("--no-record", action="store_true", help="skip the MCAP record check")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.set_defaults(handler=faults_command)
+
+
+# -- running one case ------------------------------------------------------------------------------
+def _profile(scenario, rate_per_min: float | None = None):
+    from hil.session import profile_for
+    from virtual_bench.scenarios import with_overrides
+
+    if rate_per_min is not None:
+        scenario = with_overrides(scenario, {"ventilation.rate_per_min": rate_per_min})
+    return scenario, profile_for(scenario)
+
+
+def _new_log(profile, n, sinks, name="rc") -> RunLog:
+    return RunLog(
+        name,
+        profile.samples(),
+        n,
+        peep=profile.peep,
+        ipap=profile.ipap,
+        inspiratory_samples=profile.inspiratory_samples,
+        ts=profile.ts,
+        sinks=sinks,
+    )
+
+
+def _run_segments(plant, controller, monitor, segments, seed) -> tuple[list[RunResult], float]:
+    """The direct loop over several segments of different breath periods (a rate change): the
+    plant is reset once; between segments the controller gets ``set_period`` at the breath
+    boundary. ``segments``: [(profile, n_breaths, log)]. Same tick as :func:`run_direct`."""
+    y = plant.reset(seed)
+    truth = plant.truth()
+    ts = plant.ts
+    results = []
+    k0 = 0
+    t_start = time.perf_counter()
+    for i, (profile, n_breaths, log) in enumerate(segments):
+        if i:
+            controller.set_period(profile.period_samples)
+        target = profile.samples().tolist()
+        period = len(target)
+        for k in range(n_breaths * period):
+            r = target[k % period]
+            u = monitor.step(r, y)
+            log.record(
+                (
+                    (k0 + k) * ts,
+                    k // period,
+                    r,
+                    y,
+                    r - y,
+                    u,
+                    controller.rc_output,
+                    1.0 if controller.saturated else 0.0,
+                    1.0 if controller.learning else 0.0,
+                    0.0,
+                    *truth,
+                )
+            )
+            y = plant.step(u)
+            truth = plant.truth()
+        k0 += n_breaths * period
+        results.append(log.result(0.0))
+    return results, time.perf_counter() - t_start
+
+
+def run_case(
+    case: FaultCase,
+    scenario,
+    design,
+    n_breaths: int,
+    *,
+    seed: int = 0,
+    limits: SafetyLimits | None = None,
+    record_path: Path | None = None,
+) -> dict[str, Any]:
+    """Run one case and return its figures (see the module docstring), plus ``_data`` (the
+    recorded samples, shape (channels, n)) and ``_monitor`` for tests."""
+    from hil.session import make_controller
+    from virtual_bench.plant import make_plant
+
+    scenario, profile = _profile(scenario)
+    period_s = profile.period_samples * profile.ts
+    controller = make_controller("rc", scenario, profile, design)
+    plant = FaultyPlant(make_plant(scenario), case.schedule, period_s)
+    sinks = []
+    recorder = None
+    if record_path is not None:
+        from hil.recording import McapRecorder
+
+        recorder = McapRecorder(record_path, fsync=False, block_when_full=True)
+        recorder.start({"benchmark": "faults", "case": case.name, "scenario": scenario.name}, {})
+        sinks.append(recorder)
+    events: list[RunEvent] = []
+
+    def emit(event: RunEvent) -> None:
+        events.append(event)
+        for sink in sinks:
+            sink.write_event(event)
+
+    monitor = SafetyMonitor(
+        controller,
+        peep=profile.peep,
+        ipap=profile.ipap,
+        ts=profile.ts,
+        limits=limits,
+        blower_status=plant.blower_status,
+        sensor_status=lambda: plant.sensor_status,
+        emit=emit,
+        controller_name="rc",
+    )
+    rates = case.schedule.rate_changes(period_s)
+    try:
+        if rates:
+            (t_rate, rate), *_ = rates
+            b1 = round(t_rate / period_s)
+            _, profile2 = _profile(scenario, rate)
+            segments = [
+                (profile, b1, _new_log(profile, b1 * profile.period_samples, sinks)),
+                (
+                    profile2,
+                    n_breaths - b1,
+                    _new_log(profile2, (n_breaths - b1) * profile2.period_samples, sinks),
+                ),
+            ]
+            parts, _ = _run_segments(plant, controller, monitor, segments, seed)
+            data = np.hstack([p.data for p in parts])
+            breaths = [b for p in parts for b in p.breaths]
+            breath_starts = [
+                *(i * profile.period_samples for i in range(b1)),
+                *(
+                    b1 * profile.period_samples + i * profile2.period_samples
+                    for i in range(n_breaths - b1)
+                ),
+            ]
+        else:
+            n = n_breaths * profile.period_samples
+            result = run_direct(
+                plant, controller, _new_log(profile, n, sinks), n, seed=seed, monitor=monitor
+            )
+            data, breaths = result.data, result.breaths
+            breath_starts = [i * profile.period_samples for i in range(n_breaths)]
+    finally:
+        if recorder is not None:
+            recorder.close()
+    figures = _figures(case, profile, monitor, events, data, breaths, breath_starts, period_s)
+    if record_path is not None:
+        figures["record_complete"], figures["record_note"] = _check_record(
+            record_path, events, data.shape[1], len(breaths)
+        )
+    figures["_data"] = data
+    figures["_monitor"] = monitor
+    return figures
+
+
+def _figures(case, profile, monitor, events, data, breaths, breath_starts, period_s):
+    from hil.records import CHANNEL_INDEX as ci
+
+    ts = profile.ts
+    windows = [f.window(period_s) for f in case.schedule.fault]
+    t_fault = min(w[0] for w in windows)
+    t_end = max(w[1] for w in windows)
+    k_fault = round(t_fault / ts)
+    alarms = [e for e in events if e.severity in ("warning", "fault") and e.t >= t_fault - 1e-9]
+    alarm_kinds = sorted({e.kind for e in alarms if e.kind != "safe_state"})
+    detection = alarms[0] if alarms else None
+    safe = next((e for e in events if e.kind == "safe_state"), None)
+    resumed = [e for e in events if e.kind == "learning_resumed" and e.t >= t_fault]
+    p_aw = data[ci["p_aw"]]
+    learning = data[ci["learning"]]
+    peak = float(np.max(p_aw[k_fault:]))
+    limit = monitor.p_high
+    froze = None
+    if detection is not None:
+        k_det = round(detection.t / ts) + 1
+        k_res = round(resumed[0].t / ts) if resumed else data.shape[1]
+        froze = bool(np.all(learning[k_det:k_res] == 0.0)) if k_res > k_det else True
+    # Re-convergence: breaths after recovery until e2 is back near the reference.
+    e2 = np.array([b["e2_sensor"] for b in breaths])
+    reconverge = None
+    permanent = math.isinf(t_end)
+    if case.recoverable and safe is None:
+        t_recovered = max(
+            t_end if not permanent else t_fault,
+            max((e.t for e in resumed), default=t_fault),
+        )
+        k_rec = math.ceil(t_recovered / ts)
+        first = next((i for i, s in enumerate(breath_starts) if s >= k_rec), None)
+        if first is not None:
+            reference = case_reference(breaths, e2, permanent)
+            for i in range(first, len(e2)):
+                ok = e2[i] <= max(
+                    reference[i] * (1 + RECONVERGE_TOLERANCE), reference[i] + RECONVERGE_ABS_MBAR
+                )
+                if ok:
+                    reconverge = i - first + 1
+                    break
+    started = {e.kind for e in events if e.detail.get("state") == "start"}
+    ended = {e.kind for e in events if e.detail.get("state") == "end"}
+    open_alarms = sorted(started - ended - ({safe.detail.get("cause")} if safe else set()))
+    detection_ms = (detection.t - t_fault) * 1e3 if detection else None
+    target_ms = DETECTION_TARGET_MS.get(detection.kind) if detection else None
+    p_out = data[ci["p_out"]]
+    blower_off_ms = None
+    if safe is not None:
+        k_safe = round(safe.t / ts)
+        below = np.nonzero(p_out[k_safe:] < 1.0)[0]
+        blower_off_ms = float(below[0] * ts * 1e3) if below.size else None
+    return {
+        "case": case.name,
+        "faults": [dataclasses.asdict(f) for f in case.schedule.fault],
+        "fault_start_s": t_fault,
+        "fault_end_s": None if permanent else t_end,
+        "alarms": alarm_kinds,
+        "expected": list(case.expect),
+        "detected": bool(set(case.expect) & set(alarm_kinds)) if case.expect else None,
+        "detection_kind": detection.kind if detection else None,
+        "detection_ms": detection_ms,
+        "detection_target_ms": target_ms,
+        "safe_state": safe is not None,
+        "safe_state_after_detection_ms": (safe.t - detection.t) * 1e3 if safe else None,
+        "outlet_below_1mbar_after_safe_state_ms": blower_off_ms,
+        "peak_p_aw_mbar": peak,
+        "high_pressure_limit_mbar": limit,
+        "peak_within_limit": peak < limit + P_AW_MARGIN_MBAR,
+        "learning_froze": froze,
+        "learning_resumed": bool(resumed) if detection else None,
+        "recoverable": case.recoverable,
+        "reconverge_breaths": reconverge,
+        "e2_sensor": e2.tolist(),
+        "open_alarms": open_alarms,
+        "frozen_ticks": monitor.frozen_ticks,
+    }
+
+
+_REFERENCE: dict[str, np.ndarray] = {}
+
+
+def case_reference(breaths, e2: np.ndarray, permanent: bool) -> np.ndarray:
+    """Reference e2 per breath: the fault-free run (set by :func:`run_cases`) for temporary
+    faults, the run's own last breath for permanent changes."""
+    if permanent or "nominal" not in _REFERENCE:
+        return np.full(e2.shape, e2[-1])
+    ref = _REFERENCE["nominal"]
+    return ref[: e2.size] if ref.size >= e2.size else np.full(e2.shape, e2[-1])
+
+
+def _check_record(path: Path, events: list[RunEvent], n_samples: int, n_breaths: int):
+    from hil.recording import read_run
+
+    rec = read_run(path)
+    got = [(round(e.t, 6), e.kind, e.message) for e in rec.events]
+    want = [(round(e.t, 6), e.kind, e.message) for e in events]
+    samples = sum(len(cols["t"]) for cols in rec.samples.values())
+    breaths = sum(len(b) for b in rec.breaths.values())
+    missing = [w for w in want if w not in got]
+    notes = []
+    if missing:
+        notes.append(f"{len(missing)} of {len(want)} events missing")
+    if samples != n_samples:
+        notes.append(f"{samples} of {n_samples} samples read back")
+    if breaths != n_breaths:
+        notes.append(f"{breaths} of {n_breaths} breaths read back")
+    if rec.truncated:
+        notes.append(f"truncated: {rec.damage}")
+    return not notes, "; ".join(notes) or f"{len(want)} events, {samples} samples read back"
+
+
+def run_cases(cases, scenario, design, n_breaths, *, seed=0, record=True) -> dict[str, Any]:
+    """Run the fault-free reference and every case; the benchmark's JSON object."""
+    nominal = FaultCase("no fault", FaultSchedule(name="none", fault=()))
+    _REFERENCE.clear()
+    ref = _run_nominal(nominal, scenario, design, n_breaths, seed)
+    _REFERENCE["nominal"] = np.array(ref["e2_sensor"])
+    out = []
+    with tempfile.TemporaryDirectory(prefix="hil-faults-") as tmp:
+        for i, case in enumerate(cases):
+            path = Path(tmp) / f"case{i}.mcap" if record else None
+            fig = run_case(case, scenario, design, n_breaths, seed=seed, record_path=path)
+            fig.pop("_data")
+            fig.pop("_monitor")
+            fig["pass"] = _passes(fig)
+            out.append(fig)
+    return {
+        "scenario": scenario.name,
+        "breaths": n_breaths,
+        "seed": seed,
+        "p_aw_margin_mbar": P_AW_MARGIN_MBAR,
+        "reconverge_target_breaths": TARGET_RECONVERGE_BREATHS,
+        "nominal_alarms": ref["alarms"],
+        "nominal_e2_sensor": ref["e2_sensor"],
+        "cases": out,
+        "all_pass": all(c["pass"] for c in out) and not ref["alarms"],
+    }
+
+
+def _run_nominal(case, scenario, design, n_breaths, seed):
+    # A no-fault run still needs a start time for the figures: use breath 0.
+    spec = FaultSpec(kind="sensor_offset", start_s=0.0, offset_mbar=0.0)
+    case = dataclasses.replace(case, schedule=FaultSchedule(name="none", fault=(spec,)))
+    fig = run_case(case, scenario, design, n_breaths, seed=seed)
+    return fig
+
+
+def _passes(fig: dict[str, Any]) -> bool:
+    ok = fig["peak_within_limit"]
+    if fig["expected"]:
+        ok &= bool(fig["detected"])
+        if fig["detection_target_ms"] is not None and fig["detection_ms"] is not None:
+            ok &= fig["detection_ms"] <= fig["detection_target_ms"]
+    if fig["safe_state"]:
+        ok &= fig["safe_state_after_detection_ms"] <= 0.0 + 1e-9
+        ok &= not fig["recoverable"]
+    if fig["recoverable"]:
+        ok &= not fig["safe_state"]
+        ok &= fig["reconverge_breaths"] is not None
+        ok &= (fig["reconverge_breaths"] or 99) <= TARGET_RECONVERGE_BREATHS
+    if fig["learning_froze"] is not None:
+        ok &= fig["learning_froze"]
+    if "record_complete" in fig:
+        ok &= fig["record_complete"]
+    ok &= not fig["open_alarms"] or not fig["recoverable"]
+    return bool(ok)
+
+
+# -- the command -----------------------------------------------------------------------------------
+def faults_command(args: argparse.Namespace) -> int:
+    from drivers.errors import ConfigError
+    from hil.session import load_run_design
+    from virtual_bench.scenarios import get_scenario
+
+    try:
+        scenario = get_scenario(args.scenario)
+        cases: list[FaultCase] = []
+        for path in args.fault_files:
+            schedule = load_fault_file(path)
+            cases.append(FaultCase(schedule.name, schedule, (), True))
+        for text in args.fault_options:
+            cases.append(_case(text, text))
+        if args.breaths < 8:
+            raise ConfigError(f"{args.breaths} breaths", where="--breaths", accepted=">= 8")
+    except ConfigError as exc:
+        print(f"hil benchmark faults: {exc}")
+        return 2
+    if not cases:
+        cases = default_cases()
+    design = load_run_design(None)
+    t0 = time.perf_counter()
+    out = run_cases(
+        cases, scenario, design, args.breaths, seed=args.seed, record=not args.no_record
+    )
+    out["wall_time_s"] = time.perf_counter() - t0
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    _print_table(out)
+    return 0
+
+
+def _fmt(value, spec="{:.1f}", none="-") -> str:
+    if value is None:
+        return none
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    return spec.format(value)
+
+
+def _print_table(out: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    table = Table(
+        title=f"faults on {out['scenario']}, RC with the default design, {out['breaths']} breaths "
+        f"(peak p_aw judged against limit + {out['p_aw_margin_mbar']:g} mbar)",
+        title_justify="left",
+    )
+    for col in (
+        "case",
+        "alarms",
+        "detect ms",
+        "target ms",
+        "safe +ms",
+        "peak p_aw",
+        "limit",
+        "froze",
+        "re-conv.",
+        "record",
+        "pass",
+    ):
+        table.add_column(col, justify="right" if col not in ("case", "alarms") else "left")
+    for c in out["cases"]:
+        table.add_row(
+            c["case"],
+            ", ".join(c["alarms"]) or "none",
+            _fmt(c["detection_ms"]),
+            _fmt(c["detection_target_ms"], "{:.0f}"),
+            _fmt(c["safe_state_after_detection_ms"], "{:.0f}"),
+            _fmt(c["peak_p_aw_mbar"]),
+            _fmt(c["high_pressure_limit_mbar"]),
+            _fmt(c["learning_froze"]),
+            _fmt(c["reconverge_breaths"], "{:d}", "n/a"),
+            _fmt(c.get("record_complete")),
+            _fmt(c["pass"]),
+        )
+    console.print(table)
+    console.print(
+        f"fault-free run: alarms {out['nominal_alarms'] or 'none'}; all pass: "
+        f"{'yes' if out['all_pass'] else 'no'}; {out.get('wall_time_s', 0):.1f} s"
+    )

@@ -1,0 +1,578 @@
+"""Safety limits and alarms of the control loop: :class:`SafetyMonitor`.
+
+The monitor sits between the loop and the controller. Every tick (Ts = 2 ms) the loop calls
+:meth:`SafetyMonitor.step` instead of ``controller.step``: the monitor checks the new sample (and
+the blower status, if it has a source for one), decides what to do, steps the controller (or not)
+and returns the blower command to send. It never allocates per tick and costs a few microseconds.
+
+Alarms, their thresholds (:class:`SafetyLimits` defaults) and reactions
+-------------------------------------------------------------------------
+``high_pressure`` (reaction: safe state)
+    measured > ``p_high`` = min(IPAP + ``high_pressure_margin_mbar`` [12],
+    ``high_pressure_abs_mbar`` [60]), or ``high_pressure_mbar`` if given. (12, not 10: the
+    shipped RC's first learned breath overshoots IPAP by up to 10.8 mbar, on ``iso-15``.)
+    Detection: the first sample above the limit (the sensor shows p_aw about 6 samples = 12 ms
+    late). Safe state: the command of that same tick
+    is 0 (within 0 samples of detection).
+``outlet_high_pressure`` (safe state; needs a blower status)
+    blower outlet pressure > ``p_high`` + ``outlet_allowance_mbar`` [5]. The airway can only be
+    fed by the outlet, so this bounds p_aw even when the airway sensor lies (offset, stuck).
+``sensor_invalid`` (bridge + freeze learning, then safe state)
+    a sample that is NaN, outside [``sensor_min_mbar``, ``sensor_max_mbar``] [-5, 100],
+    flagged SENSOR_FAULT / OVER_RANGE / STALE by the sensor, or that steps further than physics
+    allows from the last good sample: up by more than ``max_rise_step_mbar`` [6] per elapsed
+    sample (the blower slews at most 5 mbar per sample and the pilot line smooths it), or down
+    below ``(1 - max_fall_fraction)`` [0.6] of the last good value minus ``step_noise_mbar`` [1]
+    (the 3 ms pilot-line lag passes at most 49 % of a sudden drop, e.g. a disconnection, per
+    sample). A rejected sample is replaced by the last good one (the controller is bridged, as
+    the rig loop bridges a lost frame) and learning freezes at once; more than
+    ``sensor_bridge_samples`` [10 = 20 ms] rejected in a row is ``sensor_lost``: safe state.
+``sensor_stuck`` (safe state)
+    the same value ``stuck_samples`` [20 = 40 ms] times in a row while the command, taken
+    ``response_delay_samples`` [12] earlier (the loop's delay), moved by more than
+    ``stuck_command_span_mbar`` [2]: a live sensor would have seen that. (A noiseless simulated
+    sensor on a flat plateau does not trip it: the command does not move there.)
+``disconnection`` (standby: freeze learning, command held at PEEP; automatic recovery)
+    measured < ``disconnect_fraction`` [0.2] of the command (an open Y-piece holds a few mbar
+    however hard the blower pushes: 2 mbar at 35, 3.7 at 60 in the model) while the command
+    exceeds the measured pressure by more than
+    ``disconnect_excess_mbar`` [3], for ``disconnect_samples`` [25 = 50 ms]. While it lasts the
+    blower gets PEEP (``max(PEEP, 2 mbar)``) and the RC does not learn. Reconnection: measured
+    >= ``reconnect_fraction`` [0.6] of that standby pressure for ``reconnect_samples``
+    [50 = 100 ms]; then the controller is *reset* (a reconnection may be a new patient; its memory
+    holds up to 50 ms of errors from before the detection) with its integrator started at the
+    standby command, so the restart is bumpless, and learning starts afresh.
+``occlusion`` (safe state)
+    command - measured > ``occlusion_drop_mbar`` [15] while measured >= ``disconnect_fraction``
+    of the command, for ``occlusion_samples`` [100 = 200 ms]: the blower pushes and the airway
+    does not follow (a blocked inspiratory line). A complete occlusion upstream of the pilot line
+    looks like a disconnection to a pressure-only bench and is reported as one.
+``blower_fault`` (safe state; needs a blower status)
+    latched fault bits (watchdog, over-pressure, over-temperature); a status older than
+    ``status_max_age_s`` [50 ms]; or an outlet that does not follow the command: |outlet -
+    command ``blower_delay_samples`` [1] earlier| > ``blower_tracking_mbar`` [10] for
+    ``blower_tracking_samples`` [40 = 80 ms] (a stall, or a blower that ignores commands).
+
+Start-up: the disconnection check is armed when the measured pressure first reaches the
+reconnection pressure (pressurising from ambient is not a disconnection); not pressurised within
+``startup_timeout_samples`` [500 = 1 s] is a disconnection. Learning is not frozen during the
+start-up: the shipped RC learns from tick 0, and starting it later from a settled integral loop
+makes its first learned breath overshoot more (see the report of ``hil benchmark faults``).
+
+Learning is frozen (``controller.freeze()``) from the first tick of any alarm and resumed
+``recovery_hold_off_samples`` [250 = 0.5 s] after the last alarm cleared. Every alarm start and
+end is a :class:`hil.records.RunEvent` (kind = alarm name, severity ``warning`` or ``fault``, the
+message naming threshold and measured value); entering the safe state adds a ``safe_state`` event
+and a :class:`drivers.errors.SafetyFault` (:attr:`SafetyMonitor.fault`), which :meth:`step` raises
+when ``on_fault="end"`` and otherwise keeps (``"hold"``: the command stays 0 to the end of the
+run). The safe state is latched: only :meth:`rearm` leaves it.
+
+What the monitor cannot see, with one airway sensor and no flow sensor: a slow sensor offset
+drift within the step limit (the outlet check still bounds p_aw), an occlusion downstream of the
+pilot line (p_aw looks right, the patient gets no volume), a stuck sensor that still adds noise.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from typing import Literal
+
+from drivers.blower_codec import LATCHED_FAULTS, Fault
+from drivers.errors import ConfigError, SafetyFault
+from drivers.protocols import BlowerStatus
+from drivers.sensor_codec import SensorStatus
+from hil.records import RunEvent
+
+_BAD_SENSOR_BITS = int(SensorStatus.SENSOR_FAULT | SensorStatus.OVER_RANGE | SensorStatus.STALE)
+_HISTORY = 64  # command history ring (>= every delay used below), power of two
+SAFE_STATE_ALARMS = (
+    "high_pressure",
+    "outlet_high_pressure",
+    "sensor_lost",
+    "sensor_stuck",
+    "occlusion",
+    "blower_fault",
+)
+ALARMS = (*SAFE_STATE_ALARMS, "sensor_invalid", "disconnection")
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """Thresholds of the safety monitor (pressures mbar, samples of Ts = 2 ms, times s).
+
+    See the module docstring for what each one guards and how the monitor reacts. Load from a
+    TOML table with ``drivers.config.from_mapping(SafetyLimits, table, where)``.
+    """
+
+    high_pressure_mbar: float | None = None
+    high_pressure_margin_mbar: float = 12.0
+    high_pressure_abs_mbar: float = 60.0
+    outlet_allowance_mbar: float = 5.0
+    sensor_min_mbar: float = -5.0
+    sensor_max_mbar: float = 100.0
+    max_rise_step_mbar: float = 6.0
+    max_fall_fraction: float = 0.6
+    step_noise_mbar: float = 1.0
+    sensor_bridge_samples: int = 10
+    stuck_samples: int = 20
+    stuck_command_span_mbar: float = 2.0
+    response_delay_samples: int = 12
+    disconnect_fraction: float = 0.2
+    disconnect_excess_mbar: float = 3.0
+    disconnect_samples: int = 25
+    standby_min_mbar: float = 2.0
+    reconnect_fraction: float = 0.6
+    reconnect_samples: int = 50
+    occlusion_drop_mbar: float = 15.0
+    occlusion_samples: int = 100
+    blower_delay_samples: int = 1
+    blower_tracking_mbar: float = 10.0
+    blower_tracking_samples: int = 40
+    status_max_age_s: float = 0.05
+    recovery_hold_off_samples: int = 250
+    startup_timeout_samples: int = 500
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if value is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ConfigError(f"{value!r} is not a number", where=f"safety.{f.name}")
+            if not math.isfinite(value):
+                raise ConfigError(
+                    f"{value!r} is not finite", where=f"safety.{f.name}", accepted="a number"
+                )
+            if f.name != "sensor_min_mbar" and value < 0:
+                raise ConfigError(
+                    f"{value!r} is negative", where=f"safety.{f.name}", accepted=">= 0"
+                )
+        for name in ("max_fall_fraction", "disconnect_fraction", "reconnect_fraction"):
+            if not 0.0 < getattr(self, name) < 1.0:
+                raise ConfigError(
+                    f"{getattr(self, name)!r} is not a fraction",
+                    where=f"safety.{name}",
+                    accepted="0 < value < 1",
+                )
+        if not self.sensor_min_mbar < self.sensor_max_mbar:
+            raise ConfigError(
+                f"sensor range [{self.sensor_min_mbar}, {self.sensor_max_mbar}] is empty",
+                where="safety.sensor_max_mbar",
+                accepted="sensor_max_mbar > sensor_min_mbar",
+            )
+        for name in ("response_delay_samples", "blower_delay_samples"):
+            if getattr(self, name) >= _HISTORY:
+                raise ConfigError(
+                    f"{getattr(self, name)} samples is too long",
+                    where=f"safety.{name}",
+                    accepted=f"< {_HISTORY}",
+                )
+
+    def high_pressure_limit(self, ipap: float) -> float:
+        """The high-pressure limit for a breath with this IPAP, mbar."""
+        if self.high_pressure_mbar is not None:
+            return float(self.high_pressure_mbar)
+        return min(ipap + self.high_pressure_margin_mbar, self.high_pressure_abs_mbar)
+
+
+class SafetyMonitor:
+    """Limits and alarms around one controller; call :meth:`step` once per tick.
+
+    Parameters
+    ----------
+    controller
+        The run-time controller (``rc.IntegralController`` or ``rc.RepetitiveController``).
+        Learning is frozen with ``freeze()``/``resume()`` where it has them.
+    peep, ipap
+        The profile's pressures, mbar (they set the limits).
+    ts
+        Sample time, s (event times are ``k * ts``).
+    limits
+        Thresholds (defaults documented in the module).
+    blower_status
+        Optional callable returning the latest :class:`drivers.protocols.BlowerStatus` (or None),
+        called once per tick; without it the blower checks are off.
+    sensor_status
+        Optional callable returning the status bits of the latest sample
+        (:class:`drivers.sensor_codec.SensorStatus`), called once per tick.
+    emit
+        Optional callable receiving every :class:`RunEvent` (e.g. ``RunLog.event``).
+    on_fault
+        ``"hold"`` (default): after the safe state the command stays 0 to the end of the run;
+        ``"end"``: :meth:`step` raises the :class:`SafetyFault`.
+    controller_name
+        Recorded with the events.
+
+    Attributes
+    ----------
+    events
+        Every event emitted, in order.
+    fault
+        The :class:`SafetyFault` of the safe state, or None.
+    frozen_ticks
+        Ticks during which learning was frozen by the monitor.
+    """
+
+    def __init__(
+        self,
+        controller,
+        *,
+        peep: float,
+        ipap: float,
+        ts: float = 0.002,
+        limits: SafetyLimits | None = None,
+        blower_status: Callable[[], BlowerStatus | None] | None = None,
+        sensor_status: Callable[[], int] | None = None,
+        emit: Callable[[RunEvent], None] | None = None,
+        on_fault: Literal["hold", "end"] = "hold",
+        controller_name: str = "",
+    ) -> None:
+        if on_fault not in ("hold", "end"):
+            raise ConfigError(f"{on_fault!r}", where="on_fault", accepted="'hold' or 'end'")
+        self.controller = controller
+        self.limits = lim = limits or SafetyLimits()
+        self.ts = float(ts)
+        self.peep, self.ipap = float(peep), float(ipap)
+        self.p_high = lim.high_pressure_limit(self.ipap)
+        self.p_outlet_high = self.p_high + lim.outlet_allowance_mbar
+        self.p_standby = max(self.peep, lim.standby_min_mbar)
+        self.p_reconnect = lim.reconnect_fraction * self.p_standby
+        self._blower_status = blower_status
+        self._sensor_status = sensor_status
+        self._emit = emit
+        self.on_fault = on_fault
+        self.controller_name = controller_name
+        self._freeze = getattr(controller, "freeze", None)
+        self._resume = getattr(controller, "resume", None)
+        self.events: list[RunEvent] = []
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the start of a run: no alarm, no safe state, tick 0 (the controller is not
+        touched)."""
+        self.k = 0
+        self.fault: SafetyFault | None = None
+        self.safe_state_reason: str | None = None
+        self.active: dict[str, float] = {}  # alarm -> start time, s
+        self.frozen_ticks = 0
+        self._frozen = False
+        self._quiet_since = -1  # tick the last alarm cleared (-1: none pending)
+        self._u_hist = [0.0] * _HISTORY
+        self._u = 0.0
+        self._y_good = math.nan
+        self._rejected = 0
+        self._y_prev = math.nan
+        self._same = 0
+        self._same_cmd_lo = math.inf
+        self._same_cmd_hi = -math.inf
+        self._low = 0
+        self._high_drop = 0
+        self._tracking = 0
+        self._standby = False
+        self._reconnected = 0
+        self._armed = False
+
+    # -- events ----------------------------------------------------------------------------------
+    def _event(self, kind: str, severity: str, message: str, **detail) -> None:
+        event = RunEvent(self.k * self.ts, kind, severity, message, self.controller_name, detail)
+        self.events.append(event)
+        if self._emit is not None:
+            self._emit(event)
+
+    def _alarm_start(self, kind: str, message: str, severity: str = "", **detail) -> None:
+        if kind in self.active:
+            return
+        severity = severity or ("fault" if kind in SAFE_STATE_ALARMS else "warning")
+        self.active[kind] = self.k * self.ts
+        self._event(kind, severity, message, state="start", **detail)
+        self._quiet_since = -1
+        if not self._frozen and self._freeze is not None:
+            self._freeze()
+            self._frozen = True
+            self._event("learning_frozen", "info", f"learning frozen: {kind} alarm")
+
+    def _alarm_end(self, kind: str, message: str, **detail) -> None:
+        start = self.active.pop(kind, None)
+        if start is None:
+            return
+        self._event(
+            kind, "info", message, state="end", duration_s=self.k * self.ts - start, **detail
+        )
+        if not self.active:
+            self._quiet_since = self.k
+
+    def _safe_state(self, kind: str, message: str, **detail) -> float:
+        self._alarm_start(kind, message, **detail)
+        if self.fault is None:
+            self.safe_state_reason = f"{kind}: {message}"
+            self.fault = SafetyFault(f"safe state (blower off) after {kind}: {message}")
+            self._event(
+                "safe_state",
+                "fault",
+                f"safe state: blower command 0 after {kind} ({message})",
+                cause=kind,
+            )
+        if self.on_fault == "end":
+            raise self.fault
+        return 0.0
+
+    # -- the tick --------------------------------------------------------------------------------
+    def step(self, target: float, measured: float) -> float:
+        """Check sample ``measured`` (mbar) of this tick, step the controller, return the command.
+
+        Returns 0.0 in the safe state (and from then on), the standby pressure during a
+        disconnection, otherwise the controller's command.
+        """
+        lim = self.limits
+        k = self.k
+        y = measured
+        if self.fault is not None:
+            self.k = k + 1
+            self.frozen_ticks += self._frozen
+            if self.on_fault == "end":
+                raise self.fault
+            return 0.0
+
+        if not self._armed and k >= lim.startup_timeout_samples:
+            self._armed = True
+            self._standby = True
+            self._alarm_start(
+                "disconnection",
+                f"measured {y:.2f} mbar never reached {self.p_reconnect:.2f} mbar in "
+                f"{k * self.ts:.2f} s; standby at {self.p_standby:.2f} mbar",
+                threshold=self.p_reconnect,
+                measured=y,
+            )
+
+        # 1. Sensor plausibility: replace a bad sample by the last good one (bridge).
+        bits = self._sensor_status() if self._sensor_status is not None else 0
+        y_good = self._y_good
+        bad = ""
+        if y != y:
+            bad = "NaN sample"
+        elif not lim.sensor_min_mbar <= y <= lim.sensor_max_mbar:
+            bad = (
+                f"sample {y:.2f} mbar outside the sensor range "
+                f"[{lim.sensor_min_mbar:g}, {lim.sensor_max_mbar:g}] mbar"
+            )
+        elif bits & _BAD_SENSOR_BITS:
+            bad = f"sensor status {SensorStatus(bits & 0xFF)!r}"
+        elif y_good == y_good:
+            n = self._rejected + 1
+            if y - y_good > lim.max_rise_step_mbar * n:
+                bad = (
+                    f"rise {y - y_good:.2f} mbar in {n} sample(s) > "
+                    f"{lim.max_rise_step_mbar * n:.2f} mbar physics allows"
+                )
+            elif y < y_good * (1.0 - lim.max_fall_fraction) ** n - lim.step_noise_mbar:
+                bad = (
+                    f"fall from {y_good:.2f} to {y:.2f} mbar in {n} sample(s), faster than the "
+                    f"pilot line allows (to >= {y_good * (1.0 - lim.max_fall_fraction) ** n:.2f}"
+                    f" - {lim.step_noise_mbar:g} mbar)"
+                )
+        if bad:
+            self._rejected += 1
+            self._alarm_start(
+                "sensor_invalid", f"{bad}; bridged with the last good sample", measured=y
+            )
+            if self._rejected > lim.sensor_bridge_samples:
+                self.k = k + 1
+                return self._safe_state(
+                    "sensor_lost",
+                    f"{self._rejected} implausible samples in a row (> "
+                    f"{lim.sensor_bridge_samples}); last: {bad}",
+                    measured=y,
+                )
+            y = y_good if y_good == y_good else target
+        else:
+            if self._rejected:
+                self._rejected = 0
+                self._alarm_end("sensor_invalid", f"sensor plausible again ({y:.2f} mbar)")
+            self._y_good = y
+
+        u_hist = self._u_hist
+        u_prev = self._u
+        if not bad:
+            # 2. High pressure: cut at the first sample above the limit.
+            if y > self.p_high:
+                self.k = k + 1
+                return self._safe_state(
+                    "high_pressure",
+                    f"measured {y:.2f} mbar > limit {self.p_high:.2f} mbar",
+                    threshold=self.p_high,
+                    measured=y,
+                )
+            # 3. Stuck sensor: identical samples while the (delayed) command moved.
+            if y == self._y_prev:
+                self._same += 1
+                c = u_hist[(k - lim.response_delay_samples) % _HISTORY]
+                if c < self._same_cmd_lo:
+                    self._same_cmd_lo = c
+                if c > self._same_cmd_hi:
+                    self._same_cmd_hi = c
+                span = self._same_cmd_hi - self._same_cmd_lo
+                if self._same + 1 >= lim.stuck_samples and span > lim.stuck_command_span_mbar:
+                    self.k = k + 1
+                    return self._safe_state(
+                        "sensor_stuck",
+                        f"{self._same + 1} identical samples ({y:.2f} mbar) while the command "
+                        f"moved {span:.2f} mbar (> {lim.stuck_command_span_mbar:g})",
+                        measured=y,
+                        command_span=span,
+                    )
+            else:
+                self._same = 0
+                self._same_cmd_lo = math.inf
+                self._same_cmd_hi = -math.inf
+            self._y_prev = y
+            # 4. Disconnection / occlusion from measured vs command (armed once pressurised).
+            excess = u_prev - y
+            if not self._armed:
+                if y >= self.p_reconnect:
+                    self._armed = True
+                    self._event(
+                        "armed",
+                        "info",
+                        f"pressurised (measured {y:.2f} mbar): disconnection check armed",
+                    )
+            elif y < lim.disconnect_fraction * u_prev and excess > lim.disconnect_excess_mbar:
+                self._low += 1
+                if self._low >= lim.disconnect_samples and not self._standby:
+                    self._standby = True
+                    self._reconnected = 0
+                    self._alarm_start(
+                        "disconnection",
+                        f"measured {y:.2f} mbar < {lim.disconnect_fraction:g} x command "
+                        f"{u_prev:.2f} mbar, for {self._low} samples; standby at "
+                        f"{self.p_standby:.2f} mbar",
+                        threshold=lim.disconnect_fraction * u_prev,
+                        measured=y,
+                    )
+            else:
+                self._low = 0
+            if excess > lim.occlusion_drop_mbar and y >= lim.disconnect_fraction * u_prev:
+                self._high_drop += 1
+                if self._high_drop >= lim.occlusion_samples:
+                    self.k = k + 1
+                    return self._safe_state(
+                        "occlusion",
+                        f"command {u_prev:.2f} mbar exceeds measured {y:.2f} mbar by more than "
+                        f"{lim.occlusion_drop_mbar:g} mbar for {self._high_drop} samples",
+                        threshold=lim.occlusion_drop_mbar,
+                        measured=y,
+                    )
+            else:
+                self._high_drop = 0
+
+        # 5. Blower status.
+        if self._blower_status is not None:
+            status = self._blower_status()
+            if status is not None:
+                outlet = status.outlet_pressure
+                if status.fault_bits & LATCHED_FAULTS:
+                    self.k = k + 1
+                    return self._safe_state(
+                        "blower_fault",
+                        f"blower reports {Fault.describe(status.fault_bits)}",
+                        fault_bits=status.fault_bits,
+                    )
+                if status.age_s > lim.status_max_age_s:
+                    self.k = k + 1
+                    return self._safe_state(
+                        "blower_fault",
+                        f"blower status {status.age_s * 1e3:.1f} ms old (> "
+                        f"{lim.status_max_age_s * 1e3:.0f} ms)",
+                        age_s=status.age_s,
+                    )
+                if outlet > self.p_outlet_high:
+                    self.k = k + 1
+                    return self._safe_state(
+                        "outlet_high_pressure",
+                        f"blower outlet {outlet:.2f} mbar > {self.p_outlet_high:.2f} mbar",
+                        threshold=self.p_outlet_high,
+                        measured=outlet,
+                    )
+                c = u_hist[(k - lim.blower_delay_samples) % _HISTORY]
+                if abs(outlet - c) > lim.blower_tracking_mbar:
+                    self._tracking += 1
+                    if self._tracking >= lim.blower_tracking_samples:
+                        self.k = k + 1
+                        return self._safe_state(
+                            "blower_fault",
+                            f"outlet {outlet:.2f} mbar does not follow the command {c:.2f} mbar "
+                            f"(> {lim.blower_tracking_mbar:g} mbar apart for {self._tracking} "
+                            "samples)",
+                            measured=outlet,
+                            command=c,
+                        )
+                else:
+                    self._tracking = 0
+
+        # 6. The controller, or standby during a disconnection.
+        u = self.controller.step(target, y)
+        if self._standby:
+            if not bad and y >= self.p_reconnect:
+                self._reconnected += 1
+            else:
+                self._reconnected = 0
+            if self._reconnected >= lim.reconnect_samples:
+                self._standby = False
+                self._low = 0
+                self._restart_controller()
+                self._alarm_end(
+                    "disconnection",
+                    f"reconnected: measured {y:.2f} mbar >= {self.p_reconnect:.2f} mbar for "
+                    f"{self._reconnected} samples; controller reset, restarting from "
+                    f"{self.p_standby:.2f} mbar",
+                    measured=y,
+                )
+                u = self.p_standby
+            else:
+                u = self.p_standby
+
+        # 7. Resume learning after the hold-off.
+        if self._frozen:
+            self.frozen_ticks += 1
+            if (
+                self._quiet_since >= 0
+                and k - self._quiet_since >= lim.recovery_hold_off_samples
+                and not self.active
+            ):
+                self._quiet_since = -1
+                self._frozen = False
+                if self._resume is not None:
+                    self._resume()
+                self._event(
+                    "learning_resumed",
+                    "info",
+                    f"learning resumed {lim.recovery_hold_off_samples * self.ts:.2f} s after the "
+                    "last alarm cleared",
+                )
+        u_hist[k % _HISTORY] = u
+        self._u = u
+        self.k = k + 1
+        return u
+
+    def _restart_controller(self) -> None:
+        """Reset the controller (memory cleared) with its integrator at the standby pressure, so
+        the command does not jump; learning stays frozen until the hold-off has passed."""
+        c = self.controller
+        initial = getattr(c, "initial_command", None)
+        if initial is not None:
+            c.initial_command = self.p_standby
+        c.reset()
+        if initial is not None:
+            c.initial_command = initial
+        if self._freeze is not None:
+            self._freeze()
+
+    def rearm(self) -> None:
+        """Leave the safe state (an operator acknowledged it): the controller is reset and the
+        alarms start afresh from the next tick."""
+        k = self.k
+        self.reset()
+        self.k = k
+        self.controller.reset()
+        self._event("rearm", "info", "safe state acknowledged; controller reset")

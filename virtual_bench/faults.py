@@ -1,0 +1,433 @@
+"""Fault injection on the plant, driven by data: :class:`FaultSchedule` and :class:`FaultyPlant`.
+
+A schedule is a list of faults, each with a kind, a start and an end (in seconds of run time or in
+breaths), and the few parameters its kind uses. It comes from a TOML file
+(:func:`load_fault_file`, strict: unknown keys, wrong types, a parameter the kind does not use, an
+end before the start are :class:`drivers.errors.ConfigError` naming file and key) or from
+command-line options (:func:`parse_fault_option`)::
+
+    name = "disconnect at breath 6"     # optional
+    scenario = "pediatric"              # optional, what the benchmark runs it on
+    breaths = 14                        # optional
+
+    [[fault]]
+    kind = "disconnect"
+    start_breath = 6.3                  # or start_s; end_breath / end_s (none: to the end)
+    end_breath = 8.0
+    leak_k = 5.0                        # a parameter of this kind (default shown in FAULT_KINDS)
+
+Kinds and what they do (sample j of the run is active when ``start <= j * ts < end``)
+-------------------------------------------------------------------------------------
+``disconnect``
+    The hose comes off the patient at the Y-piece: an orifice leak of ``leak_k`` [5.0
+    L/s/sqrt(mbar), 50 times the exhalation port] to ambient.
+``occlusion``
+    The inspiratory line is kinked: hose resistances times ``resistance_factor`` [30].
+``patient``
+    Another patient from the start on (R and C change mid-run, pressure in the lung
+    continuous): ``resistance`` (mbar*s/L), ``compliance`` (L/mbar); an end restores the old one.
+``sensor_stuck`` / ``sensor_offset`` / ``sensor_noise`` / ``sensor_nan`` / ``sensor_dead``
+    The pilot-line reading: holds the value it had at the start; adds ``offset_mbar`` [-5];
+    adds white noise of ``sigma_mbar`` [2] (seeded by ``seed`` [7]); is NaN; or stops converting
+    (repeats its last value flagged ``SensorStatus.STALE``, as the serial frame would say).
+``blower_stall``
+    The impeller stops: the outlet decays to 0 whatever the command.
+``blower_ignore``
+    The blower keeps applying the set-point it had at the start and ignores new ones (even the
+    safe state: only cutting its power helps, which the report says).
+``rate``
+    The clinician changes the rate to ``rate_per_min``: not a plant fault; the loop changes the
+    target and calls ``controller.set_period`` (:meth:`FaultSchedule.rate_changes`).
+
+Physical faults (disconnect, occlusion, patient) change the parameters of a
+:class:`virtual_bench.plant.SimulatedPlant` in place, keeping its state; sensor and blower faults
+work on any :class:`virtual_bench.protocol.Plant`. Wire-level faults (dropped, corrupted,
+duplicated, reordered sensor frames) are the virtual rig's (``virtual_bench.rig.SensorFaults``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import random
+import re
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from drivers.config import from_mapping, load_toml
+from drivers.errors import ConfigError
+from drivers.protocols import BlowerStatus
+from drivers.sensor_codec import SensorStatus
+from virtual_bench.plant import SimulatedPlant
+from virtual_bench.protocol import Plant, PlantTruth
+from virtual_bench.scenarios import Scenario
+
+# kind -> {parameter: default}; a parameter not listed for a kind is an error.
+FAULT_KINDS: dict[str, dict[str, Any]] = {
+    "disconnect": {"leak_k": 5.0},
+    "occlusion": {"resistance_factor": 30.0},
+    "patient": {"resistance": None, "compliance": None},
+    "sensor_stuck": {},
+    "sensor_offset": {"offset_mbar": -5.0},
+    "sensor_noise": {"sigma_mbar": 2.0, "seed": 7},
+    "sensor_nan": {},
+    "sensor_dead": {},
+    "blower_stall": {},
+    "blower_ignore": {},
+    "rate": {"rate_per_min": None},
+}
+PHYSICAL_KINDS = ("disconnect", "occlusion", "patient")
+SENSOR_KINDS = ("sensor_stuck", "sensor_offset", "sensor_noise", "sensor_nan", "sensor_dead")
+BLOWER_KINDS = ("blower_stall", "blower_ignore")
+_PARAMS = sorted({p for params in FAULT_KINDS.values() for p in params})
+
+# SimulatedPlant attributes that are parameters (derived from the scenario), not state: what a
+# physical fault swaps. tests/test_faults.py checks that this list is complete.
+_PARAMETER_SLOTS = (
+    "_a1",
+    "_a2",
+    "_c1",
+    "_c2",
+    "_g2",
+    "_kl",
+    "_leak_orifice",
+    "_p_laminar",
+    "_r1_eff",
+    "_r2_pat",
+    "_rh1",
+    "_rh2",
+)
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    """One fault: kind, when (s or breaths; end None = to the end of the run), parameters.
+
+    Parameters not used by ``kind`` must stay None; see :data:`FAULT_KINDS` for their defaults.
+    """
+
+    kind: str
+    start_s: float | None = None
+    end_s: float | None = None
+    start_breath: float | None = None
+    end_breath: float | None = None
+    leak_k: float | None = None
+    resistance_factor: float | None = None
+    resistance: float | None = None
+    compliance: float | None = None
+    offset_mbar: float | None = None
+    sigma_mbar: float | None = None
+    seed: int | None = None
+    rate_per_min: float | None = None
+
+    def __post_init__(self) -> None:
+        where = f"fault {self.kind!r}"
+        if self.kind not in FAULT_KINDS:
+            raise ConfigError(
+                f"unknown fault kind {self.kind!r}",
+                where="fault.kind",
+                accepted=", ".join(FAULT_KINDS),
+            )
+        if (self.start_s is None) == (self.start_breath is None):
+            raise ConfigError(
+                "give exactly one of start_s and start_breath", where=where, accepted="one start"
+            )
+        if self.end_s is not None and self.end_breath is not None:
+            raise ConfigError("give at most one of end_s and end_breath", where=where)
+        for name in ("start_s", "end_s", "start_breath", "end_breath"):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"{value!r} is not a time >= 0", where=f"{where}.{name}")
+        allowed = FAULT_KINDS[self.kind]
+        for name in _PARAMS:
+            if getattr(self, name) is not None and name not in allowed:
+                raise ConfigError(
+                    f"{name} is not a parameter of a {self.kind} fault",
+                    where=f"{where}.{name}",
+                    accepted=", ".join(allowed) or "no parameters",
+                )
+        for name in allowed:
+            if allowed[name] is None and getattr(self, name) is None:
+                if self.kind == "patient" and (self.resistance or self.compliance):
+                    continue  # one of R and C is enough
+                raise ConfigError(f"a {self.kind} fault needs {name}", where=f"{where}.{name}")
+        for name in ("leak_k", "resistance_factor", "resistance", "compliance", "rate_per_min"):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"{value!r} is not > 0", where=f"{where}.{name}", accepted="> 0")
+        if self.sigma_mbar is not None and not (self.sigma_mbar >= 0):
+            raise ConfigError(f"{self.sigma_mbar!r} is not >= 0", where=f"{where}.sigma_mbar")
+
+    def param(self, name: str) -> Any:
+        """A parameter, or its kind's default."""
+        value = getattr(self, name)
+        return FAULT_KINDS[self.kind][name] if value is None else value
+
+    def window(self, period_s: float) -> tuple[float, float]:
+        """``(start, end)`` in s of run time for a breath period of ``period_s`` s."""
+        start = self.start_s if self.start_s is not None else self.start_breath * period_s
+        if self.end_s is not None:
+            end = self.end_s
+        elif self.end_breath is not None:
+            end = self.end_breath * period_s
+        else:
+            end = math.inf
+        if end <= start:
+            raise ConfigError(
+                f"ends at {end:g} s, not after its start at {start:g} s",
+                where=f"fault {self.kind!r}",
+                accepted="end after start",
+            )
+        return start, end
+
+
+@dataclass(frozen=True)
+class FaultSchedule:
+    """A named list of faults, optionally with the scenario and length to run it on."""
+
+    name: str = "faults"
+    scenario: str | None = None
+    breaths: int | None = None
+    fault: tuple[FaultSpec, ...] = field(default_factory=tuple)
+
+    def __post_init__(self) -> None:
+        if self.breaths is not None and self.breaths < 1:
+            raise ConfigError(f"{self.breaths} breaths", where="breaths", accepted=">= 1")
+        rates = [f for f in self.fault if f.kind == "rate"]
+        if any(f.end_s is not None or f.end_breath is not None for f in rates):
+            raise ConfigError("a rate change has no end (add another rate change)", where="rate")
+
+    def rate_changes(self, period_s: float) -> list[tuple[float, float]]:
+        """``[(time_s, rate_per_min), ...]`` of the rate changes, in time order."""
+        return sorted(
+            (f.window(period_s)[0], float(f.rate_per_min)) for f in self.fault if f.kind == "rate"
+        )
+
+
+def schedule_from_mapping(data: Mapping[str, Any], where: str = "<faults>") -> FaultSchedule:
+    """A :class:`FaultSchedule` from a mapping (a TOML document), strictly."""
+    faults = data.get("fault", [])
+    if not isinstance(faults, list):
+        raise ConfigError("expected [[fault]] tables", where=f"{where}:fault")
+    specs = tuple(from_mapping(FaultSpec, f, f"{where}:fault[{i}]") for i, f in enumerate(faults))
+    rest = {k: v for k, v in data.items() if k != "fault"}
+    return dataclasses.replace(from_mapping(FaultSchedule, rest, where), fault=specs)
+
+
+def load_fault_file(path: str | Path) -> FaultSchedule:
+    """Read a fault schedule TOML file (see the module docstring)."""
+    schedule = schedule_from_mapping(load_toml(path), str(path))
+    if schedule.name == "faults":
+        schedule = dataclasses.replace(schedule, name=Path(path).stem)
+    return schedule
+
+
+_OPTION = re.compile(
+    r"^(?P<kind>[a-z_]+)@(?P<start>[0-9.]+)(?P<su>s|b)?(-(?P<end>[0-9.]+)(?P<eu>s|b)?)?$"
+)
+
+
+def parse_fault_option(text: str) -> FaultSpec:
+    """A fault from a command-line option ``KIND@START[-END][,param=value...]``.
+
+    START and END are breaths (``6``, ``6.5b``) or seconds (``12s``), e.g.
+    ``disconnect@6.3-8``, ``sensor_offset@10s-14s,offset_mbar=-3``, ``rate@10,rate_per_min=30``.
+    """
+    head, *params = text.strip().split(",")
+    m = _OPTION.match(head)
+    if m is None:
+        raise ConfigError(
+            f"cannot read fault option {text!r}",
+            where="--fault",
+            accepted="KIND@START[-END][,param=value...], START/END in breaths or with 's'",
+        )
+    values: dict[str, Any] = {"kind": m["kind"]}
+    values["start_s" if m["su"] == "s" else "start_breath"] = float(m["start"])
+    if m["end"] is not None:
+        values["end_s" if m["eu"] == "s" else "end_breath"] = float(m["end"])
+    for item in params:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise ConfigError(f"parameter {item!r} is not key=value", where="--fault")
+        key = key.strip()
+        try:
+            values[key] = int(raw) if key == "seed" else float(raw)
+        except ValueError:
+            raise ConfigError(f"{raw!r} is not a number", where=f"--fault:{key}") from None
+    return from_mapping(FaultSpec, values, "--fault")
+
+
+def _retuned_parameters(scenario: Scenario) -> dict[str, Any]:
+    """The parameter attributes of a SimulatedPlant built for ``scenario``."""
+    fresh = SimulatedPlant(scenario)
+    return {name: getattr(fresh, name) for name in _PARAMETER_SLOTS}
+
+
+class FaultyPlant:
+    """A :class:`virtual_bench.protocol.Plant` that injects the faults of a schedule.
+
+    Parameters
+    ----------
+    plant
+        The healthy plant. Physical faults need a :class:`SimulatedPlant` (its parameters are
+        swapped in place at the start and end of the fault; its state is kept).
+    schedule
+        The faults; times in breaths are converted with ``period_s``.
+    period_s
+        Breath period, s (the scenario's ``60 / rate``).
+
+    Attributes
+    ----------
+    sensor_status
+        Status bits of the sample last returned (:class:`drivers.sensor_codec.SensorStatus`).
+    active
+        Kinds active at the sample last returned.
+    """
+
+    def __init__(self, plant: Plant, schedule: FaultSchedule, period_s: float) -> None:
+        self.inner = plant
+        self.ts = plant.ts
+        self.schedule = schedule
+        self._faults = [f for f in schedule.fault if f.kind != "rate"]
+        self._windows = [f.window(period_s) for f in self._faults]
+        if any(f.kind in PHYSICAL_KINDS for f in self._faults):
+            if not isinstance(plant, SimulatedPlant):
+                raise ConfigError(
+                    f"physical faults need the built-in plant, not a {type(plant).__name__}",
+                    where="faults",
+                    accepted="sensor_* and blower_* faults on any plant",
+                )
+            self._base = plant.scenario
+        self._rng = random.Random()
+        self.reset()
+
+    # -- Plant protocol --------------------------------------------------------------------------
+    def reset(self, seed: int | None = None) -> float:
+        y = self.inner.reset(seed)
+        self._j = 0
+        self._on = [False] * len(self._faults)
+        self.active: tuple[str, ...] = ()
+        self._sensor: tuple[FaultSpec, ...] = ()
+        self._stuck_value = math.nan
+        self._held_command = 0.0
+        self._last_command = 0.0
+        self._last_y = y
+        self.sensor_status = 0
+        self._counter = 0
+        self._blower_kind = ""
+        if any(f.kind in PHYSICAL_KINDS for f in self._faults):
+            self._apply_physics()  # back to the healthy parameters
+        self._update()  # faults that start at 0
+        return self._measure(y)
+
+    def step(self, command: float) -> float:
+        self._j += 1
+        if self._j >= self._next_change:
+            self._update()
+        if self._blower_kind == "blower_stall":
+            applied = 0.0
+        elif self._blower_kind == "blower_ignore":
+            applied = self._held_command
+        else:
+            applied = command
+        self._last_command = command
+        return self._measure(self.inner.step(applied))
+
+    def truth(self) -> PlantTruth:
+        return self.inner.truth()
+
+    # -- what a status frame would say -------------------------------------------------------------
+    def blower_status(self) -> BlowerStatus:
+        """The blower's status as its CAN status frame would report it (outlet pressure from the
+        plant, speed by the fan law of the virtual blower node, no fault bits: a stalled or
+        deaf blower does not know it)."""
+        p_out = self.inner.truth().p_out
+        speed = 0.0 if self._blower_kind == "blower_stall" else 30000.0 * math.sqrt(p_out / 40.0)
+        self._counter = (self._counter + 1) & 0xF
+        return BlowerStatus(p_out, speed, 0, self._counter, 0.0)
+
+    # -- internals -------------------------------------------------------------------------------
+    def _next_transition(self) -> float:
+        t = self._j * self.ts
+        times = [w for pair in self._windows for w in pair if t + 1e-12 < w < math.inf]
+        return math.ceil(min(times) / self.ts - 1e-9) if times else math.inf
+
+    def _update(self) -> None:
+        t = self._j * self.ts + 1e-12
+        on = [start <= t < end for start, end in self._windows]
+        changed = [i for i in range(len(on)) if on[i] != self._on[i]]
+        self._on = on
+        active = [f for f, a in zip(self._faults, on, strict=True) if a]
+        self.active = tuple(f.kind for f in active)
+        newly = {self._faults[i].kind for i in changed if on[i]}
+        if "sensor_stuck" in newly:
+            self._stuck_value = self._last_y
+        if "blower_ignore" in newly:
+            self._held_command = self._last_command
+        if "sensor_noise" in newly:
+            spec = next(f for f in active if f.kind == "sensor_noise")
+            self._rng.seed(spec.param("seed"))
+        self._sensor = tuple(f for f in active if f.kind in SENSOR_KINDS)
+        blower = [f.kind for f in active if f.kind in BLOWER_KINDS]
+        self._blower_kind = blower[0] if blower else ""
+        if any(self._faults[i].kind in PHYSICAL_KINDS for i in changed):
+            self._apply_physics()
+        self._next_change = self._next_transition()
+
+    def _apply_physics(self) -> None:
+        """Swap the SimulatedPlant's parameters for the scenario the active faults make."""
+        base = self._base
+        hose, patient = base.hose, base.patient
+        disconnect_k = None
+        for f, on in zip(self._faults, self._on, strict=True):
+            if not on:
+                continue
+            if f.kind == "disconnect":
+                disconnect_k = f.param("leak_k")
+            elif f.kind == "occlusion":
+                factor = f.param("resistance_factor")
+                hose = dataclasses.replace(
+                    hose,
+                    resistance=hose.resistance * factor,
+                    resistance_quadratic=hose.resistance_quadratic * factor,
+                )
+            elif f.kind == "patient":
+                patient = dataclasses.replace(
+                    patient,
+                    resistance=f.resistance or patient.resistance,
+                    compliance=f.compliance or patient.compliance,
+                )
+        scenario = dataclasses.replace(base, hose=hose, patient=patient)
+        params = _retuned_parameters(scenario)
+        if disconnect_k is not None:
+            # The open Y-piece: beyond a scenario's leak range (its validation stops at 2).
+            params["_kl"], params["_leak_orifice"] = float(disconnect_k), True
+        # The state (lung pressures, flows, delay lines) stays: the lung pressure is continuous.
+        for name, value in params.items():
+            setattr(self.inner, name, value)
+
+    def _measure(self, y: float) -> float:
+        self.sensor_status = 0
+        for f in self._sensor:
+            kind = f.kind
+            if kind == "sensor_stuck":
+                y = self._stuck_value
+            elif kind == "sensor_offset":
+                y = y + f.param("offset_mbar")
+            elif kind == "sensor_noise":
+                y = y + self._rng.gauss(0.0, f.param("sigma_mbar"))
+            elif kind == "sensor_nan":
+                y = math.nan
+            elif kind == "sensor_dead":
+                y = self._last_y
+                self.sensor_status = int(SensorStatus.STALE)
+        if y == y:
+            self._last_y = y
+        return y
+
+
+def schedules_from_options(options: Iterable[str], name: str = "command line") -> FaultSchedule:
+    """A schedule from several ``--fault`` options."""
+    return FaultSchedule(name=name, fault=tuple(parse_fault_option(o) for o in options))
