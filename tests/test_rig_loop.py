@@ -203,3 +203,18 @@ def test_standalone_rig_is_driven_like_hardware():
         stop.set()
         server.join(5)
         rig_bus.shutdown()
+
+
+def test_realtime_bridges_lost_samples_and_records_them():
+    faults = SensorFaults(drop_rate=0.01, seed=4)
+    config = RigConfig(clock="realtime", virtual=VirtualConfig(sensor_faults=faults))
+    controller = make_controller("integral", SCENARIO, PROFILE, None)
+    result = run_on_rig(
+        config, controller, PROFILE, 1, controller_name="integral", plant=FirstOrderPlant()
+    )
+    assert result.data.shape[1] == PROFILE.period_samples  # the breath is whole
+    lost_events = [e for e in result.events if e.kind == "samples_lost"]
+    lost = sum(e.detail["lost"] for e in lost_events)
+    assert lost > 0
+    assert lost == result.events[-1].detail["sensor"]["lost"]  # the driver counted the same
+    assert np.isnan(result.channel("latency_s")).sum() == lost  # bridged ticks sent nothing

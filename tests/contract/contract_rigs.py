@@ -95,15 +95,18 @@ def rig_params():
 def rig_config(kind: str, sensor_faults: SensorFaults | None = None, **blower: Any) -> RigConfig:
     if kind == "hardware":
         return load_rig_config(os.environ[HARDWARE_ENV])
+    # Under software emulation (the vcan guest) Python runs many times slower: a watchdog of
+    # 50 ms would trip while the test itself is still sending.
+    watchdog_s = 0.5 if kind == "vcan" else 0.05
     virtual = VirtualConfig(
         scenario="pediatric",
         seed=3,
-        blower=BlowerNodeParams(**blower) if blower else BlowerNodeParams(watchdog_s=0.05),
+        blower=BlowerNodeParams(**blower) if blower else BlowerNodeParams(watchdog_s=watchdog_s),
         sensor_faults=sensor_faults or SensorFaults(),
     )
     can_config = CanConfig(interface="socketcan", channel=VCAN) if kind == "vcan" else CanConfig()
     config = RigConfig(kind="embedded", clock="realtime", can=can_config, virtual=virtual)
-    return replace(config, blower=replace(config.blower, status_timeout_s=0.5))
+    return replace(config, blower=replace(config.blower, status_timeout_s=WAIT_S))
 
 
 def open_contract_rig(kind: str, config: RigConfig) -> Iterator[ContractRig]:
