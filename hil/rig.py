@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -222,10 +221,14 @@ def rig_config_from_mapping(data: dict[str, Any], where: str) -> RigConfig:
     """Strictly build a :class:`RigConfig` from a TOML table (``where`` names the file)."""
     try:
         config = from_mapping(RigConfig, data, where)
-    except ConfigError as exc:  # __post_init__ ran before the source was known: name the file
+    except ConfigError as exc:  # checks that ran before the source was known: name the file
         if exc.where and exc.where.startswith("<defaults>"):
             exc = ConfigError(
                 exc.message, where=where + exc.where[len("<defaults>") :], accepted=exc.accepted
+            )
+        elif not exc.where or not exc.where.startswith(where):
+            exc = ConfigError(
+                exc.message, where=f"{where}:{exc.where or ''}", accepted=exc.accepted
             )
         raise exc from None
     object.__setattr__(config, "source", where)
@@ -313,7 +316,7 @@ def open_port(url: str, baudrate: int):
         raise DriverIOError(f"cannot open serial port: {exc}", where=url) from exc
 
 
-def build_virtual_plant(virtual: VirtualConfig, where: str) -> Plant:
+def build_virtual_plant(virtual: VirtualConfig) -> Plant:
     """The plant of an embedded rig, from its scenario and optional factory."""
     from virtual_bench.plant import build_plant, load_plant_factory, make_plant
     from virtual_bench.scenarios import get_scenario
@@ -349,7 +352,7 @@ def open_rig(config: RigConfig, *, plant: Plant | None = None) -> Iterator[Rig]:
             from virtual_bench.rig import EmbeddedRig
 
             if plant is None:
-                plant = build_virtual_plant(config.virtual, config.source)
+                plant = build_virtual_plant(config.virtual)
             # python-can's virtual bus by default; [can] may name another (socketcan vcan0).
             interface = config.can.interface
             virtual = stack.enter_context(
@@ -436,5 +439,4 @@ def describe_rig(config: RigConfig) -> dict[str, Any]:
         else "virtual (embedded)",
         "serial": config.serial.port if config.kind != EMBEDDED else "pty (embedded)",
         "scenario": config.virtual.scenario if config.kind == EMBEDDED else None,
-        "pid": os.getpid(),
     }

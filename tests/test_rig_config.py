@@ -84,3 +84,10 @@ def test_a_port_that_cannot_be_opened_is_a_driver_error():
     )
     with pytest.raises(DriverIOError, match="/dev/does-not-exist"), open_rig(config):
         pass
+
+
+def test_a_bad_device_parameter_names_the_file_and_the_key(tmp_path):
+    path = write(tmp_path, "[virtual.sensor_faults]\ndrop_rate = 1.5\n")
+    with pytest.raises(ConfigError) as info:
+        load_rig_config(path)
+    assert str(path) in str(info.value) and "virtual.sensor_faults.drop_rate" in str(info.value)

@@ -77,7 +77,7 @@ def serve_command(args: argparse.Namespace) -> int:
         blower=config.virtual.blower,
         sensor_faults=config.virtual.sensor_faults,
     )
-    plant = build_virtual_plant(virtual, "hil bench serve")
+    plant = build_virtual_plant(virtual)
     codec = BlowerCodec(config.blower.dbc or None, config.blower.signals)
     bus = open_bus(CanConfig(interface=interface, channel=channel, bitrate=0))
 

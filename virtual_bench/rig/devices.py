@@ -50,7 +50,9 @@ class BlowerNodeParams:
     def __post_init__(self) -> None:
         for name in ("watchdog_s", "lockstep_watchdog_s", "over_pressure_mbar"):
             if not getattr(self, name) > 0:
-                raise ConfigError(f"{getattr(self, name)!r} is not > 0", where=f"blower.{name}")
+                raise ConfigError(
+                    f"{getattr(self, name)!r} is not > 0", where=f"virtual.blower.{name}"
+                )
 
 
 class BlowerNode:
@@ -194,7 +196,7 @@ class SensorFaults:
             if not 0.0 <= value <= 1.0:
                 raise ConfigError(
                     f"{value!r} is not a probability",
-                    where=f"sensor_faults.{name}",
+                    where=f"virtual.sensor_faults.{name}",
                     accepted="0 <= rate <= 1",
                 )
 
