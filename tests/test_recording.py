@@ -84,9 +84,10 @@ def write_synthetic_run(
     controllers=("integral", "rc"),
     truth: bool = True,
     design_plots: dict | None = None,
+    **recorder_options,
 ) -> dict:
     """Record a synthetic two-controller run; return what was written, for the checks."""
-    recorder = McapRecorder(path, block_when_full=True)
+    recorder = McapRecorder(path, block_when_full=True, **recorder_options)
     metadata = {
         "scenario": "pediatric",
         "seed": 3,
@@ -124,7 +125,8 @@ def write_synthetic_run(
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     path = tmp_path_factory.mktemp("rec") / "run.mcap"
-    return path, write_synthetic_run(path)
+    # Small chunks, as in a real-time run (a chunk closes every 0.5 s), so a cut file keeps some.
+    return path, write_synthetic_run(path, chunk_size=64 * 1024)
 
 
 def test_every_topic_and_count_through_the_mcap_reader(recorded):
@@ -372,3 +374,75 @@ def test_design_plots_round_trip(tmp_path):
     np.testing.assert_allclose(got["fit"]["response"], t)
     np.testing.assert_allclose(got["stability"][0]["with_q"], 0.5 * np.abs(1 - t))
     assert got["q_cutoff_hz"] == 23.0
+
+
+def _all_messages(path):
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        return [
+            (channel.topic, schema.name, m.log_time, m.publish_time, m.sequence, m.data)
+            for schema, channel, m in reader.iter_messages(log_time_order=False)
+        ]
+
+
+def test_batch_writer_matches_the_mcap_library_writer_message_for_message(tmp_path):
+    """Two independent writers (the library's add_message and the batch writer) give the same
+    messages, statistics and metadata through the library's seeking reader."""
+    files = {}
+    for writer in ("mcap", "batch"):
+        files[writer] = tmp_path / f"{writer}.mcap"
+        write_synthetic_run(
+            files[writer], breaths=3, writer=writer, chunk_size=64 * 1024,
+            wall_clock_ns=lambda: 1_700_000_000_000_000_000,
+        )  # fmt: skip
+    lib, batch = (_all_messages(files[w]) for w in ("mcap", "batch"))
+    assert len(batch) == len(lib) > 4 * 2 * 3 * PERIOD
+    assert sorted(batch) == sorted(lib)
+    summaries = {}
+    for writer, path in files.items():
+        with open(path, "rb") as fh:
+            reader = make_reader(fh)
+            summary = reader.get_summary()
+            topics = {c.id: c.topic for c in summary.channels.values()}
+            summaries[writer] = (
+                {topics[k]: v for k, v in summary.statistics.channel_message_counts.items()},
+                summary.statistics.message_start_time,
+                summary.statistics.message_end_time,
+                {m.name: m.metadata for m in reader.iter_metadata() if m.name != "recorder"},
+            )
+            assert summary.statistics.chunk_count == len(summary.chunk_indexes) > 1
+    assert summaries["batch"][:3] == summaries["mcap"][:3]
+    assert summaries["batch"][3].keys() == summaries["mcap"][3].keys()
+
+
+def test_batch_writer_message_indexes_point_at_their_messages(tmp_path):
+    """Every message index entry (log time, offset) names a message record in its chunk."""
+    from mcap.records import Chunk, MessageIndex
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    path = tmp_path / "idx.mcap"
+    write_synthetic_run(path, breaths=2, chunk_size=32 * 1024)
+    checked = 0
+    with open(path, "rb") as fh:
+        chunk = None
+        for record in StreamReader(fh, emit_chunks=True, validate_crcs=True).records:
+            if isinstance(record, Chunk):
+                chunk = record
+                raw = __import__("zstandard").decompress(chunk.data, chunk.uncompressed_size)
+                by_offset = {}
+                offset = 0
+                for inner in breakup_chunk(chunk, validate_crc=True):
+                    length = 9 + 22 + len(inner.data)
+                    by_offset[offset] = inner
+                    assert raw[offset] == 0x05
+                    offset += length
+                assert offset == len(raw)
+            elif isinstance(record, MessageIndex):
+                times = [t for t, _ in record.records]
+                assert times == sorted(times)
+                for log_time, offset in record.records:
+                    message = by_offset[offset]
+                    assert message.channel_id == record.channel_id
+                    assert message.log_time == log_time
+                    checked += 1
+    assert checked >= 2 * 4 * 2 * PERIOD
