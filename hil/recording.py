@@ -1110,36 +1110,142 @@ class RunRecording:
 
 
 class _SampleAccumulator:
-    """Collects one controller's sample messages, indexed by their sequence (sample index)."""
+    """Collects one controller's sample messages and decodes them per topic in one go.
+
+    Messages are placed by their sequence (the sample index), so topics line up even where a
+    truncated file lost the last messages of some topics, or drops left gaps (NaN there).
+    """
 
     def __init__(self):
-        self.columns: dict[str, dict[int, float]] = {}
-        self.pressure_sequences: set[int] = set()
+        self.sequences: dict[str, list[int]] = {kind: [] for kind in SAMPLE_TOPICS}
+        self.payloads: dict[str, list[bytes]] = {kind: [] for kind in SAMPLE_TOPICS}
 
-    def add(self, kind: str, sequence: int, message: dict[str, Any]) -> None:
-        if kind == "pressure":
-            self.pressure_sequences.add(sequence)
-        for name, value in message.items():
-            if name in CHANNEL_INDEX:
-                self.columns.setdefault(name, {})[sequence] = (
-                    math.nan if value is None else float(value)
-                )
+    def add(self, kind: str, sequence: int, data: bytes) -> None:
+        self.sequences[kind].append(sequence)
+        self.payloads[kind].append(data)
 
     def arrays(self) -> dict[str, np.ndarray]:
-        # The pressure topic defines the samples: a truncated file may end mid-way through a
-        # block, with some topics of the last samples lost.
-        n = max(self.pressure_sequences) + 1 if self.pressure_sequences else 0
-        out = {}
-        for name in SAMPLE_CHANNELS:
-            arr = np.full(n, np.nan)
-            values = self.columns.get(name, {})
-            if values:
-                idx = np.fromiter(values.keys(), dtype=np.int64, count=len(values))
-                val = np.fromiter(values.values(), dtype=float, count=len(values))
-                keep = idx < n
-                arr[idx[keep]] = val[keep]
-            out[name] = arr
+        # The pressure topic defines the samples.
+        pressure = self.sequences["pressure"]
+        n = max(pressure) + 1 if pressure else 0
+        out = {name: np.full(n, np.nan) for name in SAMPLE_CHANNELS}
+        for kind, fields in SAMPLE_TOPICS.items():
+            if not self.payloads[kind]:
+                continue
+            # One json.loads for the whole topic: the C decoder instead of a call per message.
+            messages = json.loads(b"[" + b",".join(self.payloads[kind]) + b"]")
+            idx = np.asarray(self.sequences[kind], dtype=np.int64)
+            keep = idx < n
+            for name in fields:
+                values = [m.get(name) for m in messages]
+                try:
+                    column = np.array(values, dtype=float)
+                except TypeError:  # None (null) or a missing field
+                    column = np.array([math.nan if v is None else v for v in values], dtype=float)
+                out[name][idx[keep]] = column[keep]
         return out
+
+
+def _chunk_records(chunk) -> list:
+    """The records of a chunk: message records parsed directly (mcap's record-by-record stream
+    reader costs ~10 us a message), anything else by the mcap library."""
+    from mcap.records import Message
+    from mcap.stream_reader import breakup_chunk
+
+    if chunk.compression == "zstd":
+        import zstandard
+
+        data = zstandard.ZstdDecompressor().decompress(chunk.data, chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        import lz4.frame
+
+        data = lz4.frame.decompress(chunk.data)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        return breakup_chunk(chunk, validate_crc=True)  # let mcap say what it cannot read
+    if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise ValueError("chunk CRC mismatch")
+    records = []
+    pos, end = 0, len(data)
+    unpack = struct.unpack_from
+    while pos < end:
+        op, length = unpack("<BQ", data, pos)
+        body = pos + 9
+        if body + length > end:
+            raise ValueError("record runs past the end of its chunk")
+        if op == _OP_MESSAGE:
+            channel_id, sequence, log_time, publish_time = unpack("<HIQQ", data, body)
+            records.append(
+                Message(
+                    channel_id=channel_id, sequence=sequence, log_time=log_time,
+                    publish_time=publish_time, data=data[body + 22 : body + length],
+                )
+            )  # fmt: skip
+        else:
+            single = type(chunk)(
+                compression="", data=data[pos : body + length], message_start_time=0,
+                message_end_time=0, uncompressed_crc=0, uncompressed_size=length + 9,
+            )  # fmt: skip
+            records += breakup_chunk(single, validate_crc=False)
+        pos = body + length
+    return records
+
+
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def _iter_records(fh, size: int):
+    """The top-level records of an MCAP file, parsed with mcap.records; index records (which
+    the reader does not need, and which mcap parses entry by entry) are skipped unread.
+
+    Raises EOFError / ValueError / struct.error where the file is cut or damaged.
+    """
+    from io import BytesIO
+
+    from mcap.data_stream import ReadDataStream
+    from mcap.opcode import Opcode
+    from mcap.records import (
+        Attachment,
+        Channel,
+        Chunk,
+        DataEnd,
+        Footer,
+        Header,
+        Message,
+        Metadata,
+        Schema,
+    )
+
+    parsers = {
+        Opcode.HEADER: Header, Opcode.FOOTER: Footer, Opcode.SCHEMA: Schema,
+        Opcode.CHANNEL: Channel, Opcode.CHUNK: Chunk, Opcode.ATTACHMENT: Attachment,
+        Opcode.METADATA: Metadata, Opcode.DATA_END: DataEnd,
+    }  # fmt: skip
+    magic = fh.read(len(_MCAP_MAGIC))
+    if magic != _MCAP_MAGIC:
+        raise ValueError(f"no MCAP magic at the start (found {magic[:8]!r})")
+    while True:
+        head = fh.read(9)
+        if not head:
+            return
+        if len(head) < 9:
+            raise EOFError("a record header cut short")
+        op, length = struct.unpack("<BQ", head)
+        if length > size:
+            raise ValueError(f"a record of {length} bytes in a file of {size}")
+        parser = parsers.get(op)
+        if parser is None and op != Opcode.MESSAGE:
+            fh.seek(length, 1)
+            continue
+        body = fh.read(length)
+        if len(body) < length:
+            raise EOFError(f"a record cut short ({len(body)} of {length} bytes)")
+        stream = ReadDataStream(BytesIO(body))
+        record = Message.read(stream, length) if op == Opcode.MESSAGE else parser.read(stream)
+        yield record
+        if op == Opcode.FOOTER:
+            return
 
 
 def read_run(path: str | Path) -> RunRecording:
@@ -1155,7 +1261,6 @@ def read_run(path: str | Path) -> RunRecording:
     """
     from mcap.exceptions import McapError
     from mcap.records import Attachment, Channel, Chunk, Footer, Message, Metadata
-    from mcap.stream_reader import StreamReader, breakup_chunk
 
     path = Path(path)
     try:
@@ -1173,6 +1278,7 @@ def read_run(path: str | Path) -> RunRecording:
     records_metadata: dict[str, dict[str, str]] = {}
     footer_seen = False
     records_read = 0
+    topic_parts: dict[str, list[str]] = {}
 
     def handle(record) -> None:
         if isinstance(record, Channel):
@@ -1182,10 +1288,14 @@ def read_run(path: str | Path) -> RunRecording:
             if name is None:
                 return
             result.message_counts[name] = result.message_counts.get(name, 0) + 1
-            parts = name.strip("/").split("/")
+            parts = topic_parts.get(name)
+            if parts is None:
+                parts = topic_parts[name] = name.strip("/").split("/")
             if len(parts) == 2 and parts[1] in SAMPLE_TOPICS:
-                acc = accumulators.setdefault(parts[0], _SampleAccumulator())
-                acc.add(parts[1], record.sequence, json.loads(record.data))
+                acc = accumulators.get(parts[0])
+                if acc is None:
+                    acc = accumulators[parts[0]] = _SampleAccumulator()
+                acc.add(parts[1], record.sequence, record.data)
             elif len(parts) == 2 and parts[1] == "breath":
                 metrics = json.loads(record.data)
                 metrics.pop("controller", None)
@@ -1209,8 +1319,7 @@ def read_run(path: str | Path) -> RunRecording:
             records_metadata[record.name] = dict(record.metadata)
 
     with fh:
-        reader = StreamReader(fh, emit_chunks=True, record_size_limit=max(size, 1))
-        records = reader.records
+        records = _iter_records(fh, size)
         while True:
             try:
                 record = next(records)
@@ -1232,7 +1341,7 @@ def read_run(path: str | Path) -> RunRecording:
                 break
             if isinstance(record, Chunk):
                 try:
-                    inner = breakup_chunk(record, validate_crc=True)
+                    inner = _chunk_records(record)
                 except Exception as exc:  # a torn or corrupt chunk: keep what came before
                     result.truncated = True
                     result.damage = f"a damaged chunk at the end: {_describe(exc)}"
