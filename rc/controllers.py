@@ -44,6 +44,11 @@ TS = 0.002
 """Sample time of the paper's controllers, s."""
 
 DEFAULT_U_MAX = 60.0
+# mbar the RC's integrator state may run beyond the command limits (see RepetitiveController):
+# wide enough that it stays linear on every shipped scenario at every rise time (iso-3 with a
+# 0 ms rise, the worst, reaches -230 mbar in 150 breaths), narrow enough to catch within tens of
+# breaths a target the rig can never reach.
+DEFAULT_WINDUP_BAND = 300.0
 """Default upper command limit, mbar (the blower cannot push air out: the lower limit is 0)."""
 
 
@@ -165,14 +170,23 @@ class RepetitiveController:
         Command limits, mbar (default 0 and 60).
     initial_command
         ``u[-1]``, mbar (default 0).
+    windup_band
+        How far the integrator state may run beyond the command limits, mbar (default 300).
 
     Notes
     -----
-    - Anti-windup: the integrator is clamped as in :class:`IntegralController`. The memory does
-      not learn through saturation: the entry ``s[i]`` whose correction reaches the blower through
-      the command ``u[i+1]`` is, if that command was saturated, not updated from the error but
-      replayed from one period before (``s[i] = s[i-N]``), so the memory output repeats its last
-      period there instead of winding up.
+    - Saturation. The command is clamped to [u_min, u_max]; the integrator state (the command
+      before the clamp) may run up to ``windup_band`` beyond the limits before it is clamped too.
+      Inside that band the memory acts on the command through a linear integrator, as the
+      design (|Q(1 - T L)| < 1 on the unsaturated loop) assumes, so the memory keeps learning
+      while the blower saturates: it converges to the unsaturated command whose clamp serves the
+      target best (on a fall the blower cannot follow because it cannot push air out). Clamping
+      the integrator at the limits instead, as :class:`IntegralController` does, makes the
+      memory's effect depend on where each saturation ends; the learning then turns erratic
+      (``hil benchmark tracking``: iso-3, rise time 0). Beyond the band (a fault, a target the
+      rig cannot reach) the state is clamped and the memory does not learn: the entry ``s[i]``
+      whose correction reaches the blower through ``u[i+1]`` is, if that state was clamped,
+      replayed from one period before (``s[i] = s[i-N]``) instead of winding up.
     - :meth:`freeze` stops learning the same way for every sample: no new error enters the memory,
       ``s`` is replayed period by period, and ``w`` is exactly N-periodic from
       ``max(0, p_q - P)`` samples after the freeze (the last errors seen before the freeze are
@@ -191,6 +205,7 @@ class RepetitiveController:
         u_min: float = 0.0,
         u_max: float = DEFAULT_U_MAX,
         initial_command: float = 0.0,
+        windup_band: float = DEFAULT_WINDUP_BAND,
     ):
         if gain is None:  # the gain the FRFs were measured with, so L inverts the right loop
             gain = getattr(design, "integral_gain", INTEGRAL_GAIN)
@@ -201,6 +216,11 @@ class RepetitiveController:
         self.initial_command = min(
             max(finite_number("initial_command", initial_command), self.u_min), self.u_max
         )
+        self.windup_band = finite_number("windup_band", windup_band)
+        if self.windup_band < 0:
+            raise RCParameterError("windup_band", windup_band, "a number of mbar >= 0")
+        self._state_min = self.u_min - self.windup_band
+        self._state_max = self.u_max + self.windup_band
         b = np.asarray(design.learning_b, dtype=float)
         a = np.asarray(design.learning_a, dtype=float)
         if a.ndim != 1 or b.ndim != 1 or a.size < 1 or b.size < 1 or a[0] == 0.0:
@@ -221,7 +241,7 @@ class RepetitiveController:
         self._n_state = n_state
         self._q_rev = np.ascontiguousarray(q[::-1])
         self._w_len = self.preview + 1
-        self._sat_len = self.preview + 2
+        self._clamp_len = self.preview + 2
         self._learning_enabled = True
         self.rc_output = 0.0
         self.learning = True
@@ -259,7 +279,7 @@ class RepetitiveController:
         self._state = [0.0] * self._n_state
         self._s[:] = 0.0
         self._w_hist = [0.0] * self._w_len
-        self._sat_hist = [False] * self._sat_len
+        self._clamp_hist = [False] * self._clamp_len
         self._k = 0
         self._learning_enabled = True
         self.saturated = False
@@ -328,18 +348,19 @@ class RepetitiveController:
     def step(self, target: float, measured: float) -> float:
         """One control tick: return the blower command ``u[k]``, mbar, clamped to the limits."""
         e = target - measured
-        # Integral feedback with conditional integration (clamped state).
-        u = self._u + self.gain * self._ec_prev
-        if u > self.u_max:
-            u = self.u_max
-            sat = True
-        elif u < self.u_min:
-            u = self.u_min
-            sat = True
+        # Integral feedback; its state may leave the command limits by the windup band.
+        v = self._u + self.gain * self._ec_prev
+        if v > self._state_max:
+            v = self._state_max
+            clamped = True  # beyond the band: the memory must not learn from this command
+        elif v < self._state_min:
+            v = self._state_min
+            clamped = True
         else:
-            sat = False
-        self._u = u
-        self.saturated = sat
+            clamped = False
+        self._u = v
+        u = self.u_max if v > self.u_max else (self.u_min if v < self.u_min else v)
+        self.saturated = u != v
 
         # x[k] = (L_c e)[k], direct form II transposed.
         b, a, z = self._b, self._a, self._state
@@ -353,12 +374,12 @@ class RepetitiveController:
         preview = self.preview
         m = self._m
         n = self.period_samples
-        sat_hist = self._sat_hist
-        sat_hist[k % self._sat_len] = sat
+        clamp_hist = self._clamp_hist
+        clamp_hist[k % self._clamp_len] = clamped
         # s[i] with i = k - P. Its correction reaches the blower through u[i+1]: learn only if
-        # that command was not saturated (u[i+1] is known here when P >= 1).
+        # that command's integrator state was inside the band (known here when P >= 1).
         i = k - preview
-        gate = sat_hist[(i + 1) % self._sat_len] if preview >= 1 else sat
+        gate = clamp_hist[(i + 1) % self._clamp_len] if preview >= 1 else clamped
         learn = self._learning_enabled and not gate
         s = self._s
         start = (k - n - self.p_q) % m

@@ -169,19 +169,34 @@ def test_resume_learns_again_without_a_jump():
     assert not np.allclose(w_after, w_free[6 * n :])  # it did miss what came during the freeze
 
 
-def test_memory_does_not_learn_through_saturation():
+def test_memory_stops_learning_once_the_integrator_leaves_the_windup_band():
     f, n = sample_filters(), 60
     e = np.full(40 * n, 3.0)  # a constant positive error the command can never remove
-    ctl = RepetitiveController(f, n, u_min=0.0, u_max=1.0)
+    ctl = RepetitiveController(f, n, u_min=0.0, u_max=1.0, windup_band=5.0)
     u, w = run_open_loop(ctl, e)
-    assert np.all(u[200:] == 1.0)
+    assert np.all(u[200:] == 1.0) and ctl.saturated
+    # inside the band (state up to u_max + 5) the memory learns; beyond it, it replays:
     assert not ctl.learning
     # w stays bounded and periodic instead of growing by ~3 per period (a wound-up memory)
-    assert np.abs(w).max() < 10.0
     np.testing.assert_allclose(w[-n:], w[-2 * n : -n], atol=1e-12)
+    np.testing.assert_allclose(np.abs(w[-10 * n :]).max(), np.abs(w[-20 * n : -10 * n]).max())
     free = RepetitiveController(f, n, u_min=-INF, u_max=INF)
     _, w_free = run_open_loop(free, e)
-    assert np.abs(w_free).max() > 50.0  # the same memory without saturation does wind up
+    assert np.abs(w_free).max() > 5 * np.abs(w).max()  # without limits the memory winds up
+
+
+def test_inside_the_windup_band_saturation_leaves_the_memory_linear():
+    # While the integrator state stays inside the band, the memory output is exactly that of
+    # an unlimited controller: saturation only clamps what is sent.
+    f, n = sample_filters(), 60
+    e = 0.5 * np.cos(2 * np.pi * np.arange(8 * n) / n)
+    limited = RepetitiveController(f, n, u_min=0.0, u_max=0.05, windup_band=1e3)
+    free = RepetitiveController(f, n, u_min=-INF, u_max=INF)
+    u_l, w_l = run_open_loop(limited, e)
+    u_f, w_f = run_open_loop(free, e)
+    assert np.any(u_f < 0.0) and np.any(u_f > 0.05)  # the free command leaves the limits
+    np.testing.assert_allclose(w_l, w_f, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(u_l, np.clip(u_f, 0.0, 0.05), rtol=0, atol=1e-12)
 
 
 def test_reset_gives_the_same_run_twice():
