@@ -162,26 +162,27 @@ def test_rate_change_keeps_the_closed_loop_bounded_and_relearns(design):
 
 
 def test_saturation_does_not_wind_up_the_memory(design):
-    # a fall the blower cannot follow (commands below 0 saturate): memory must stay bounded
+    # a fall the blower cannot follow (commands below 0 saturate): the memory learns through the
+    # saturation while the integrator state is inside the windup band, and replays once it leaves
+    # it: it must end bounded and periodic
     b, a = plant(0.2, 0.005, 0.8)  # slow lung: cannot exhale fast enough
     prof = BreathProfile(0.0, 20.0, 0.5, 0.5, rise_time_s=0.0, fall_time_s=0.0)
-    n = prof.period_samples
+    n, n_breaths = prof.period_samples, 200
     ctl = RepetitiveController(design, n)
     lin = LinearPlant(b, a)
     y_k = lin.reset()
-    err = np.empty(60 * n)
-    w = np.empty(60 * n)
-    sat = np.empty(60 * n, bool)
-    for k, r_k in enumerate(prof.target(60 * n)):
+    err = np.empty(n_breaths * n)
+    w = np.empty(n_breaths * n)
+    sat = np.empty(n_breaths * n, bool)
+    for k, r_k in enumerate(prof.target(n_breaths * n)):
         err[k] = r_k - y_k
         u_k = ctl.step(r_k, y_k)
         w[k], sat[k] = ctl.rc_output, ctl.saturated
         y_k = lin.step(u_k)
     assert sat[-n:].any()
-    peak = np.abs(w.reshape(60, n)).max(axis=1)
+    peak = np.abs(w.reshape(n_breaths, n)).max(axis=1)
     # bounded: the memory settles to a periodic state instead of growing breath after breath
-    # (learning through the saturated samples would add the error there every breath)
-    assert peak[-1] <= 1.001 * peak[40]
+    assert peak[-1] <= 1.001 * peak[150]
     np.testing.assert_allclose(w[-n:], w[-2 * n : -n], rtol=1e-3, atol=1e-3 * peak[-1])
     err_i, _ = simulate(IntegralController(), b, a, prof.target(20 * n))
     assert breath_norms(err, n)[-1] < breath_norms(err_i, n)[-1]  # still better than integral
