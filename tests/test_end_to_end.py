@@ -99,3 +99,20 @@ def test_design_refuses_a_design_that_breaks_the_stability_check(tmp_path, capsy
     assert "pediatric-" in err and "Hz" in err and not out.exists()
     assert main(["design", "--frfs", str(path), "--out", str(out)]) == 0
     assert load_run_design(out).stable
+
+
+@pytest.mark.parametrize(("name", "rise_time_s"), [("iso-3", 0.05), ("adult", 0.0)])
+def test_rc_converges_where_the_blower_saturates_on_the_fall(name, rise_time_s):
+    # Large expiratory flows: the blower would have to push air out to follow the fall, so the
+    # command sits at 0 for tens of samples every breath. The RC must still settle (no growth
+    # of the error or of the saturated stretch) and beat the integral controller.
+    design = load_run_design(None)
+    run = DirectRun(get_scenario(name), n_breaths=40, rise_time_s=rise_time_s)
+    rc = run_controller(run, "rc", design)
+    integral = run_controller(run, "integral", None)
+    e2 = rc.metric("e2_sensor")
+    saturated = rc.channel("saturated").reshape(40, -1).sum(axis=1)
+    assert saturated[-1] > 0
+    assert e2[-10:].max() <= 1.1 * e2[20:30].mean()
+    assert saturated[-5:].max() <= 1.2 * saturated[20:30].mean() + 2
+    assert integral.metric("e2_sensor")[-1] / e2[-1] >= 5.0
