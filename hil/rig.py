@@ -120,13 +120,17 @@ class VirtualConfig:
 
     ``scenario`` is a scenario name or file (see ``hil scenarios``), ``plant`` an optional
     ``package.module:factory``; ``seed`` the plant noise seed; ``priority`` the SCHED_FIFO
-    priority of the rig's thread on the real-time clock (0: normal scheduling).
+    priority of the rig's thread on the real-time clock (0: normal scheduling); ``serial`` the
+    sensor's line: ``"pty"`` (a pseudo-terminal) or ``"socket"`` (TCP on 127.0.0.1, as a sensor
+    behind a serial device server; delivery does not wait for a kernel worker thread, see
+    :class:`virtual_bench.rig.EmbeddedRig`).
     """
 
     scenario: str = "pediatric"
     plant: str = ""
     seed: int = 0
     priority: int = 0
+    serial: str = "pty"
     blower: BlowerNodeParams = field(default_factory=BlowerNodeParams)
     sensor_faults: SensorFaults = field(default_factory=SensorFaults)
 
@@ -194,6 +198,12 @@ class RigConfig:
                 f"a {self.kind} rig needs a serial port",
                 where=f"{where}:serial.port",
                 accepted="a device path or pyserial URL",
+            )
+        if self.virtual.serial not in ("pty", "socket"):
+            raise ConfigError(
+                f"unknown serial transport {self.virtual.serial!r}",
+                where=f"{where}:virtual.serial",
+                accepted="pty, socket",
             )
         if not 0 <= self.realtime.priority <= 99:
             raise ConfigError(
@@ -366,6 +376,7 @@ def open_rig(config: RigConfig, *, plant: Plant | None = None) -> Iterator[Rig]:
                     interface=interface,
                     channel=None if interface == "virtual" else config.can.channel,
                     priority=config.virtual.priority,
+                    serial=config.virtual.serial,
                 )
             )
             bus_config = CanConfig(interface=interface, channel=virtual.channel, bitrate=0)
@@ -437,6 +448,8 @@ def describe_rig(config: RigConfig) -> dict[str, Any]:
         "can": f"{config.can.interface}:{config.can.channel}"
         if config.kind != EMBEDDED
         else "virtual (embedded)",
-        "serial": config.serial.port if config.kind != EMBEDDED else "pty (embedded)",
+        "serial": config.serial.port
+        if config.kind != EMBEDDED
+        else f"{config.virtual.serial} (embedded)",
         "scenario": config.virtual.scenario if config.kind == EMBEDDED else None,
     }

@@ -64,6 +64,13 @@ def register(subparsers) -> None:
         "real-time run (default 50; 0: normal scheduling, as the rig file says). Where the "
         "system refuses it the run goes on and the table says so",
     )
+    parser.add_argument(
+        "--serial",
+        choices=("pty", "socket"),
+        default=None,
+        help="the embedded rig's sensor line: a pty (the rig file's default) or a TCP loopback "
+        "socket (socket://): a pty's delivery waits for a kernel worker at normal priority",
+    )
     parser.add_argument("--no-realtime", action="store_true", help="only direct and lockstep")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(handler=loop_command)
@@ -82,6 +89,7 @@ def run_benchmark(
     rig_file: str | None = None,
     realtime: bool = True,
     priority: int = 0,
+    serial: str | None = None,
 ) -> dict:
     """All three runs; returns the JSON-ready result (see the module docstring)."""
     from drivers.errors import ConfigError
@@ -107,6 +115,8 @@ def run_benchmark(
             accepted="an embedded rig (the benchmark needs its lockstep clock)",
         )
 
+    if serial is not None:
+        base = dataclasses.replace(base, virtual=dataclasses.replace(base.virtual, serial=serial))
     direct = run_controller(run, controller, design)
     result: dict = {
         "scenario": scenario.name,
@@ -116,6 +126,7 @@ def run_benchmark(
         "simulated_s": n_breaths * profile.period_samples * profile.ts,
         "rig": base.source,
         "priority": priority,
+        "serial": base.virtual.serial,
         "direct": {
             "speed_x_realtime": direct.speed_vs_real_time,
             "e2_sensor": direct.metric("e2_sensor").tolist(),
@@ -253,6 +264,7 @@ def loop_command(args: argparse.Namespace) -> int:
         args.rig,
         realtime=not args.no_realtime,
         priority=args.priority,
+        serial=args.serial,
     )
     if args.json:
         print(json.dumps(result))
@@ -264,7 +276,8 @@ def loop_command(args: argparse.Namespace) -> int:
     lock = result["lockstep"]
     console.print(
         f"[bold]hil benchmark loop[/]: {result['controller']} on {result['scenario']}, seed "
-        f"{result['seed']}, {result['n_breaths']} breaths ({result['simulated_s']:.0f} s simulated)"
+        f"{result['seed']}, {result['n_breaths']} breaths ({result['simulated_s']:.0f} s "
+        f"simulated), sensor line {result['serial']}"
     )
     table = Table("run", "figure", "value")
     table.add_row("direct", "speed", f"{result['direct']['speed_x_realtime']:.0f} x real time")

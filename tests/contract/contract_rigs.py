@@ -1,6 +1,7 @@
 """The rigs the contract suites run against (fixtures in ``conftest.py``).
 
 - ``embedded``: the virtual rig in this process on python-can's ``virtual`` bus and a pty. Always.
+- ``embedded-socket``: the same with the sensor on a TCP loopback line (``socket://``). Always.
 - ``vcan``: the same virtual devices, but the CAN traffic crosses the kernel on SocketCAN
   ``vcan0`` (inside the virtme-ng guest; skipped where ``vcan0`` does not exist).
 - ``hardware``: the rig file named by ``VENT_RC_HARDWARE_RIG`` (skipped unless set). Tests that
@@ -66,7 +67,10 @@ class ContractRig:
 
 
 def rig_params():
-    params = [pytest.param("embedded", id="embedded")]
+    params = [
+        pytest.param("embedded", id="embedded"),
+        pytest.param("embedded-socket", id="embedded-socket"),  # the sensor on socket://
+    ]
     params.append(
         pytest.param(
             "vcan",
@@ -105,6 +109,8 @@ def rig_config(kind: str, sensor_faults: SensorFaults | None = None, **blower: A
         sensor_faults=sensor_faults or SensorFaults(),
     )
     can_config = CanConfig(interface="socketcan", channel=VCAN) if kind == "vcan" else CanConfig()
+    if kind == "embedded-socket":
+        virtual = replace(virtual, serial="socket")
     config = RigConfig(kind="embedded", clock="realtime", can=can_config, virtual=virtual)
     return replace(config, blower=replace(config.blower, status_timeout_s=WAIT_S))
 

@@ -6,26 +6,40 @@ of ``hil run``.
 from __future__ import annotations
 
 import os
+import socket
+import threading
 import uuid
 
 import can
 
 from drivers.blower_codec import BlowerCodec
-from drivers.errors import DriverIOError
+from drivers.errors import ConfigError, DriverIOError
 from virtual_bench.protocol import Plant
 from virtual_bench.rig.devices import BlowerNodeParams, SensorFaults
 from virtual_bench.rig.rig import Clock, VirtualRig, open_pty_pair
 
+SERIAL_TRANSPORTS = ("pty", "socket")
+
 
 class EmbeddedRig:
-    """Context manager: a running :class:`VirtualRig` on a private virtual CAN channel and a pty.
+    """Context manager: a running :class:`VirtualRig` on a private virtual CAN channel and a
+    serial line.
 
-    The host opens its ends with ``can.Bus(interface="virtual", channel=rig.channel)`` and
+    The host opens its ends with ``can.Bus(interface=rig.interface, channel=rig.channel)`` and
     ``serial.serial_for_url(rig.serial_path)``, exactly as it would open hardware.
 
-    Parameters are those of :class:`VirtualRig`, plus the rig's bus: ``interface`` (python-can
-    name, default ``"virtual"``) and ``channel`` (for ``virtual`` a fresh unique name by default,
-    so that rigs in one process never hear each other).
+    Parameters are those of :class:`VirtualRig`, plus the rig's transports:
+
+    interface, channel
+        The CAN bus (python-can name, default ``"virtual"``; for ``virtual`` the channel is a
+        fresh unique name by default, so that rigs in one process never hear each other).
+    serial
+        ``"pty"`` (default): a pseudo-terminal pair, the host opens the slave's path. ``"socket"``:
+        a TCP connection on 127.0.0.1, the host opens ``socket://127.0.0.1:PORT`` (a sensor
+        behind a serial device server). A pty hands every write to a kernel worker thread
+        (the tty flip buffer) that runs at normal priority: on a loaded machine delivery then
+        takes tens of milliseconds, whatever the priority of the two ends; a loopback socket
+        wakes the reader directly.
     """
 
     def __init__(
@@ -40,13 +54,21 @@ class EmbeddedRig:
         interface: str = "virtual",
         channel: str | None = None,
         priority: int = 0,
+        serial: str = "pty",
     ) -> None:
         if channel is None:
             if interface != "virtual":
                 raise ValueError(f"interface {interface!r} needs a channel")
             channel = f"vent-rc-{uuid.uuid4().hex[:12]}"
+        if serial not in SERIAL_TRANSPORTS:
+            raise ConfigError(
+                f"unknown serial transport {serial!r}",
+                where="virtual.serial",
+                accepted=", ".join(SERIAL_TRANSPORTS),
+            )
         self.interface = interface
         self.channel = channel
+        self.serial = serial
         self._kwargs = dict(
             clock=clock,
             seed=seed,
@@ -59,7 +81,10 @@ class EmbeddedRig:
         self.rig: VirtualRig | None = None
         self.serial_path = ""
         self._bus: can.BusABC | None = None
-        self._master = self._slave = -1
+        self._master = self._slave = -1  # pty ends, or the accepted socket's fd as master
+        self._listener: socket.socket | None = None
+        self._conn: socket.socket | None = None
+        self._accepter: threading.Thread | None = None
 
     def __enter__(self) -> EmbeddedRig:
         try:
@@ -68,28 +93,56 @@ class EmbeddedRig:
             raise DriverIOError(
                 f"cannot open the rig's CAN bus: {exc}", where=f"{self.interface}:{self.channel}"
             ) from exc
-        self._master, self._slave, self.serial_path = open_pty_pair()
         try:
-            self.rig = VirtualRig(self.plant, self._bus, self._master, **self._kwargs).start()
+            if self.serial == "pty":
+                self._master, self._slave, self.serial_path = open_pty_pair()
+                fd = self._master
+            else:
+                self._listener = socket.create_server(("127.0.0.1", 0))
+                host, port = self._listener.getsockname()[:2]
+                self.serial_path = f"socket://{host}:{port}"
+                fd = -1  # no reader yet: the sensor's frames are dropped until one connects
+            self.rig = VirtualRig(self.plant, self._bus, fd, **self._kwargs)
+            if self._listener is not None:
+                self._accepter = threading.Thread(
+                    target=self._accept, name="virtual-rig-accept", daemon=True
+                )
+                self._accepter.start()
+            self.rig.start()
         except BaseException:
             self.close()
             raise
         return self
 
+    def _accept(self) -> None:
+        try:
+            conn, _ = self._listener.accept()
+        except OSError:
+            return  # closed before anyone connected
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        conn.setblocking(False)
+        self._conn = conn
+        self._master = conn.fileno()
+        if self.rig is not None:
+            self.rig.sensor_fd = self._master
+
     def __exit__(self, *exc) -> None:
         self.close()
 
     def close(self) -> None:
-        """Stop the rig thread, then release the bus and both pty ends."""
+        """Stop the rig thread, then release the bus and the serial line."""
         if self.rig is not None:
             self.rig.stop()
         if self._bus is not None:
             self._bus.shutdown()
             self._bus = None
         self.vanish_sensor()
-        if self._slave >= 0:
-            os.close(self._slave)
-            self._slave = -1
+        if self._listener is not None:
+            self._listener.close()
+            self._listener = None
+        if self._accepter is not None:
+            self._accepter.join(1.0)
+            self._accepter = None
 
     def inject_serial(self, data: bytes) -> None:
         """Put raw bytes on the sensor line (between the rig's frames): garbage, forged frames."""
@@ -99,14 +152,19 @@ class EmbeddedRig:
     def vanish_sensor(self) -> None:
         """Close the sensor's end of the line (stops the rig first): the host's port fails, as
         when a USB-serial adapter is unplugged."""
+        if self.rig is not None:
+            self.rig.stop()
+            self.rig.sensor_fd = -1
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+            self._master = -1
         if self._master >= 0:
-            if self.rig is not None:
-                self.rig.stop()
             os.close(self._master)
             self._master = -1
-            if self._slave >= 0:
-                os.close(self._slave)
-                self._slave = -1
+        if self._slave >= 0:
+            os.close(self._slave)
+            self._slave = -1
 
     def vanish_bus(self) -> None:
         """Shut the rig's end of the CAN bus down: the blower falls silent."""

@@ -106,8 +106,8 @@ class VirtualRig:
         The rig's end of the CAN bus (python-can ``virtual`` or socketcan vcan0). Not shut down
         by the rig.
     sensor_fd
-        Master fd of the pseudo-terminal the sensor streams on (non-blocking; not closed by the
-        rig).
+        Non-blocking fd the sensor streams on: the master of a pseudo-terminal, or a connected
+        socket; -1 while nobody is connected (frames are dropped). Not closed by the rig.
     clock
         ``"lockstep"`` or ``"realtime"``.
     seed
@@ -220,7 +220,9 @@ class VirtualRig:
         except can.CanError:
             pass  # a full transmit queue drops the frame, as a controller would
         data = self.sensor.frame_bytes(self._measured)
-        if data:
+        if data and self.sensor_fd < 0:  # nobody connected to the line yet
+            self.stats.sensor_bytes_dropped += len(data)
+        elif data:
             try:
                 written = os.write(self.sensor_fd, data)
             except BlockingIOError:
