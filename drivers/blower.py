@@ -112,6 +112,9 @@ class CanBlower:
         self.status_timeout_s = float(status_timeout_s)
         self.stats = BlowerLinkStats()
         self.safe_state_reason: str | None = None
+        # OR of every fault bit any status frame reported: a one-frame fault (a refused command)
+        # is not lost when the next frame overwrites it before the loop looks.
+        self.fault_history = 0
         self._counter = 0
         self._status = None  # codec Status of the latest valid frame
         self._status_time = 0.0  # monotonic arrival time of it
@@ -220,6 +223,7 @@ class CanBlower:
         elif status.fault_bits:
             stats.fault_changes += 1
         self._status = status
+        self.fault_history |= status.fault_bits
         now = time.monotonic()
         # Age from the frame's receive timestamp (epoch seconds on socketcan and virtual) when
         # it is plausible: a frame that waited in the queue is as old as it is, not as fresh

@@ -31,9 +31,13 @@ def drive(blower, setpoint: float, seconds: float) -> None:
             time.sleep(delay)
 
 
-def wait_for(blower, predicate, seconds: float = WAIT_S):
+def wait_for(blower, predicate, seconds: float = WAIT_S, keep_sending: float | None = None):
+    """Poll the status until ``predicate`` holds; with ``keep_sending`` (mbar) keep commanding
+    meanwhile, so the device watchdog cannot trip however slow the machine is."""
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
+        if keep_sending is not None:
+            blower.send_command(keep_sending)
         status = blower.status()
         if status is not None and predicate(status):
             return status
@@ -113,7 +117,7 @@ def test_commands_with_bad_checksums_are_refused_by_the_device(contract_rig):
     bad = bytearray(codec.encode_command(40.0, Mode.PRESSURE, 7))
     bad[7] ^= 0x5A
     injector.send(can.Message(arbitration_id=codec.command_id, is_extended_id=False, data=bad))
-    wait_for(blower, lambda s: s.fault_bits & Fault.COMMAND_CHECKSUM)
+    wait_for(blower, lambda _: blower.fault_history & Fault.COMMAND_CHECKSUM, keep_sending=12.0)
     node = contract_rig.virtual.rig.node
     assert node.setpoint == pytest.approx(12.0, abs=1e-3)  # the forged 40 mbar was not applied
     assert node.commands_rejected >= 1
