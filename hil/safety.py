@@ -24,9 +24,17 @@ Alarms, their thresholds (:class:`SafetyLimits` defaults) and reactions
     sample (the blower slews at most 5 mbar per sample and the pilot line smooths it), or down
     below ``(1 - max_fall_fraction)`` [0.6] of the last good value minus ``step_noise_mbar`` [1]
     (the 3 ms pilot-line lag passes at most 49 % of a sudden drop, e.g. a disconnection, per
-    sample). A rejected sample is replaced by the last good one (the controller is bridged, as
-    the rig loop bridges a lost frame) and learning freezes at once; more than
+    sample). A rejected sample is replaced by
+    the last good one (the controller is bridged, as the rig loop bridges a lost frame) and
+    learning stops at once; more than
     ``sensor_bridge_samples`` [10 = 20 ms] rejected in a row is ``sensor_lost``: safe state.
+``sensor_noisy`` (learning stops; safe state ``sensor_lost`` after ``noisy_max_samples`` [250 =
+0.5 s])
+    ``noisy_count`` [8] of the last 32 samples have a second difference
+    ``|y[k] - 2 y[k-1] + y[k-2]|`` above ``max_curvature_mbar`` [3]: a pressure through a 3 ms
+    pilot line is smooth (the shipped scenarios: none above 3 mbar), an abrupt physical change
+    such as a disconnection gives 2 or 3 such samples, white noise of 2 mbar one in two. Ends when
+    none of the last 32 is rough.
 ``sensor_stuck`` (safe state)
     the same value ``stuck_samples`` [20 = 40 ms] times in a row while the command, taken
     ``response_delay_samples`` [12] earlier (the loop's delay), moved by more than
@@ -34,14 +42,20 @@ Alarms, their thresholds (:class:`SafetyLimits` defaults) and reactions
     sensor on a flat plateau does not trip it: the command does not move there.)
 ``disconnection`` (standby: freeze learning, command held at PEEP; automatic recovery)
     measured < ``disconnect_fraction`` [0.2] of the command (an open Y-piece holds a few mbar
-    however hard the blower pushes: 2 mbar at 35, 3.7 at 60 in the model) while the command
-    exceeds the measured pressure by more than
+    however hard the blower pushes: 2 mbar at 35, 3.7 at 60 in the model) and below
+    ``disconnect_target_fraction`` [0.5] of the target, while the command exceeds it by more than
     ``disconnect_excess_mbar`` [3], for ``disconnect_samples`` [25 = 50 ms]. While it lasts the
     blower gets PEEP (``max(PEEP, 2 mbar)``) and the RC does not learn. Reconnection: measured
     >= ``reconnect_fraction`` [0.6] of that standby pressure for ``reconnect_samples``
-    [50 = 100 ms]; then the controller is *reset* (a reconnection may be a new patient; its memory
-    holds up to 50 ms of errors from before the detection) with its integrator started at the
-    standby command, so the restart is bumpless, and learning starts afresh.
+    [50 = 100 ms]. Control is handed back at the same phase of the breath at which the alarm began
+    (``period_samples`` given; a whole number of periods later): the controller was stepped on a
+    zero error throughout, so its integrator still holds the command of that phase and its
+    memory is as it was, and the hand-over is bumpless. Learning stays off while the pressure
+    re-rises, until |target - measured| < ``settle_error_mbar`` [2] for ``settle_samples`` [25]
+    (at most ``settle_timeout_samples`` [250]): an RC that learns the one-off re-inflation
+    replays it, as a 12 mbar overshoot, a breath later. (Resetting the RC instead is worse with the
+    shipped design: relearning from a settled integral loop overshoots IPAP by 19 mbar on
+    ``pediatric`` in the first learned breath.)
 ``occlusion`` (safe state)
     command - measured > ``occlusion_drop_mbar`` [15] while measured >= ``disconnect_fraction``
     of the command, for ``occlusion_samples`` [100 = 200 ms]: the blower pushes and the airway
@@ -59,8 +73,25 @@ reconnection pressure (pressurising from ambient is not a disconnection); not pr
 start-up: the shipped RC learns from tick 0, and starting it later from a settled integral loop
 makes its first learned breath overshoot more (see the report of ``hil benchmark faults``).
 
-Learning is frozen (``controller.freeze()``) from the first tick of any alarm and resumed
-``recovery_hold_off_samples`` [250 = 0.5 s] after the last alarm cleared. Every alarm start and
+Learning stops while a sample is rejected, while a disconnection is pending (its condition holds
+but not yet for ``disconnect_samples``) and during the disconnection standby; it resumes on the
+first good sample after. How (``learning_stop``):
+
+``"mute"`` (default)
+    the controller is stepped on a zero error (measured := target): no error reaches the memory,
+    and the memory loop stays linear. The integrator then integrates only the memory output w,
+    so it drifts by ``gain * sum(w)`` over the stop (0.3 mbar for 10 samples of w = 2 mbar);
+    its output is overridden anyway during a standby.
+``"freeze"``
+    ``controller.freeze()`` / ``resume()``: the RC replays its memory a period back. With the
+    shipped design this is *not* benign: the memory ``s`` carries sensor noise amplified by the
+    learning filter (|s| up to 1.6e4 mbar on ``pediatric``; the Q filter removes it from the
+    output only while consecutive entries belong to the same period), so replaying even 5 samples
+    puts a 95 mbar spike into w one period later and the measured pressure overshoots IPAP by
+    9.7 mbar (by 16 mbar after a 0.5 s freeze). Kept to compare; see ``hil benchmark faults
+    --learning-stop freeze``.
+
+Every alarm start and
 end is a :class:`hil.records.RunEvent` (kind = alarm name, severity ``warning`` or ``fault``, the
 message naming threshold and measured value); entering the safe state adds a ``safe_state`` event
 and a :class:`drivers.errors.SafetyFault` (:attr:`SafetyMonitor.fault`), which :meth:`step` raises
@@ -86,6 +117,7 @@ from drivers.sensor_codec import SensorStatus
 from hil.records import RunEvent
 
 _BAD_SENSOR_BITS = int(SensorStatus.SENSOR_FAULT | SensorStatus.OVER_RANGE | SensorStatus.STALE)
+ROUGH_WINDOW = 32  # samples over which rough (large second difference) samples are counted
 _HISTORY = 64  # command history ring (>= every delay used below), power of two
 SAFE_STATE_ALARMS = (
     "high_pressure",
@@ -95,7 +127,7 @@ SAFE_STATE_ALARMS = (
     "occlusion",
     "blower_fault",
 )
-ALARMS = (*SAFE_STATE_ALARMS, "sensor_invalid", "disconnection")
+ALARMS = (*SAFE_STATE_ALARMS, "sensor_invalid", "sensor_noisy", "disconnection")
 
 
 @dataclass(frozen=True)
@@ -115,23 +147,29 @@ class SafetyLimits:
     max_rise_step_mbar: float = 6.0
     max_fall_fraction: float = 0.6
     step_noise_mbar: float = 1.0
+    max_curvature_mbar: float = 3.0
+    noisy_count: int = 8
+    noisy_max_samples: int = 250
     sensor_bridge_samples: int = 10
     stuck_samples: int = 20
     stuck_command_span_mbar: float = 2.0
     response_delay_samples: int = 12
     disconnect_fraction: float = 0.2
+    disconnect_target_fraction: float = 0.5
     disconnect_excess_mbar: float = 3.0
     disconnect_samples: int = 25
     standby_min_mbar: float = 2.0
     reconnect_fraction: float = 0.6
     reconnect_samples: int = 50
+    settle_error_mbar: float = 2.0
+    settle_samples: int = 25
+    settle_timeout_samples: int = 250
     occlusion_drop_mbar: float = 15.0
     occlusion_samples: int = 100
     blower_delay_samples: int = 1
     blower_tracking_mbar: float = 10.0
     blower_tracking_samples: int = 40
     status_max_age_s: float = 0.05
-    recovery_hold_off_samples: int = 250
     startup_timeout_samples: int = 500
 
     def __post_init__(self) -> None:
@@ -149,7 +187,12 @@ class SafetyLimits:
                 raise ConfigError(
                     f"{value!r} is negative", where=f"safety.{f.name}", accepted=">= 0"
                 )
-        for name in ("max_fall_fraction", "disconnect_fraction", "reconnect_fraction"):
+        for name in (
+            "max_fall_fraction",
+            "disconnect_fraction",
+            "disconnect_target_fraction",
+            "reconnect_fraction",
+        ):
             if not 0.0 < getattr(self, name) < 1.0:
                 raise ConfigError(
                     f"{getattr(self, name)!r} is not a fraction",
@@ -199,6 +242,11 @@ class SafetyMonitor:
         (:class:`drivers.sensor_codec.SensorStatus`), called once per tick.
     emit
         Optional callable receiving every :class:`RunEvent` (e.g. ``RunLog.event``).
+    period_samples
+        N of the breath, samples: the disconnection hand-over waits for the alarm's phase. None:
+        hand over as soon as the reconnection is confirmed.
+    learning_stop
+        ``"mute"`` (default) or ``"freeze"``, see the module docstring.
     on_fault
         ``"hold"`` (default): after the safe state the command stays 0 to the end of the run;
         ``"end"``: :meth:`step` raises the :class:`SafetyFault`.
@@ -227,10 +275,18 @@ class SafetyMonitor:
         sensor_status: Callable[[], int] | None = None,
         emit: Callable[[RunEvent], None] | None = None,
         on_fault: Literal["hold", "end"] = "hold",
+        period_samples: int | None = None,
+        learning_stop: Literal["mute", "freeze"] = "mute",
         controller_name: str = "",
     ) -> None:
         if on_fault not in ("hold", "end"):
             raise ConfigError(f"{on_fault!r}", where="on_fault", accepted="'hold' or 'end'")
+        if learning_stop not in ("mute", "freeze"):
+            raise ConfigError(
+                f"{learning_stop!r}", where="learning_stop", accepted="'mute' or 'freeze'"
+            )
+        self.learning_stop = learning_stop
+        self.period_samples = period_samples
         self.controller = controller
         self.limits = lim = limits or SafetyLimits()
         self.ts = float(ts)
@@ -257,12 +313,16 @@ class SafetyMonitor:
         self.safe_state_reason: str | None = None
         self.active: dict[str, float] = {}  # alarm -> start time, s
         self.frozen_ticks = 0
-        self._frozen = False
-        self._quiet_since = -1  # tick the last alarm cleared (-1: none pending)
+        self._stopped = False
         self._u_hist = [0.0] * _HISTORY
         self._u = 0.0
         self._y_good = math.nan
+        self._y_good_prev = math.nan
         self._rejected = 0
+        self._gap = 0
+        self._rough = [False] * ROUGH_WINDOW
+        self._rough_count = 0
+        self._noisy = 0  # tick the noise alarm started (0: none)
         self._y_prev = math.nan
         self._same = 0
         self._same_cmd_lo = math.inf
@@ -272,6 +332,10 @@ class SafetyMonitor:
         self._tracking = 0
         self._standby = False
         self._reconnected = 0
+        self._alarm_k = 0
+        self._settling = False
+        self._settled = 0
+        self._settle_deadline = 0
         self._armed = False
 
     # -- events ----------------------------------------------------------------------------------
@@ -287,11 +351,6 @@ class SafetyMonitor:
         severity = severity or ("fault" if kind in SAFE_STATE_ALARMS else "warning")
         self.active[kind] = self.k * self.ts
         self._event(kind, severity, message, state="start", **detail)
-        self._quiet_since = -1
-        if not self._frozen and self._freeze is not None:
-            self._freeze()
-            self._frozen = True
-            self._event("learning_frozen", "info", f"learning frozen: {kind} alarm")
 
     def _alarm_end(self, kind: str, message: str, **detail) -> None:
         start = self.active.pop(kind, None)
@@ -300,11 +359,10 @@ class SafetyMonitor:
         self._event(
             kind, "info", message, state="end", duration_s=self.k * self.ts - start, **detail
         )
-        if not self.active:
-            self._quiet_since = self.k
 
     def _safe_state(self, kind: str, message: str, **detail) -> float:
         self._alarm_start(kind, message, **detail)
+        self.controller.learning = False  # not stepped from now on: it learns nothing
         if self.fault is None:
             self.safe_state_reason = f"{kind}: {message}"
             self.fault = SafetyFault(f"safe state (blower off) after {kind}: {message}")
@@ -330,7 +388,7 @@ class SafetyMonitor:
         y = measured
         if self.fault is not None:
             self.k = k + 1
-            self.frozen_ticks += self._frozen
+            self.frozen_ticks += 1
             if self.on_fault == "end":
                 raise self.fault
             return 0.0
@@ -360,7 +418,7 @@ class SafetyMonitor:
         elif bits & _BAD_SENSOR_BITS:
             bad = f"sensor status {SensorStatus(bits & 0xFF)!r}"
         elif y_good == y_good:
-            n = self._rejected + 1
+            n = self._gap + 1  # samples since y_good that carried no value (NaN, flagged)
             if y - y_good > lim.max_rise_step_mbar * n:
                 bad = (
                     f"rise {y - y_good:.2f} mbar in {n} sample(s) > "
@@ -373,6 +431,12 @@ class SafetyMonitor:
                     f" - {lim.step_noise_mbar:g} mbar)"
                 )
         if bad:
+            if (
+                y != y
+                or bits & _BAD_SENSOR_BITS
+                or not (lim.sensor_min_mbar <= y <= lim.sensor_max_mbar)
+            ):
+                self._gap += 1
             self._rejected += 1
             self._alarm_start(
                 "sensor_invalid", f"{bad}; bridged with the last good sample", measured=y
@@ -389,7 +453,36 @@ class SafetyMonitor:
         else:
             if self._rejected:
                 self._rejected = 0
+                self._gap = 0
                 self._alarm_end("sensor_invalid", f"sensor plausible again ({y:.2f} mbar)")
+            # Roughness: a pressure through the pilot line is smooth; count the samples of the
+            # last ROUGH_WINDOW whose second difference is large (an abrupt but physical change,
+            # e.g. a disconnection, gives 2 or 3 of them; a noisy sensor gives one in two).
+            prev2 = self._y_good_prev
+            rough = prev2 == prev2 and abs(y - 2.0 * y_good + prev2) > lim.max_curvature_mbar
+            slot = k % ROUGH_WINDOW
+            self._rough_count += rough - self._rough[slot]
+            self._rough[slot] = rough
+            if self._rough_count >= lim.noisy_count:
+                if not self._noisy:
+                    self._noisy = k
+                    self._alarm_start(
+                        "sensor_noisy",
+                        f"{self._rough_count} of the last {ROUGH_WINDOW} samples with a second "
+                        f"difference > {lim.max_curvature_mbar:g} mbar (>= {lim.noisy_count})",
+                        measured=y,
+                    )
+                elif k - self._noisy > lim.noisy_max_samples:
+                    self.k = k + 1
+                    return self._safe_state(
+                        "sensor_lost",
+                        f"sensor noisy for more than {lim.noisy_max_samples * self.ts:.2f} s",
+                        measured=y,
+                    )
+            elif self._noisy and self._rough_count == 0:
+                self._noisy = 0
+                self._alarm_end("sensor_noisy", f"sensor smooth again ({y:.2f} mbar)")
+            self._y_good_prev = y_good
             self._y_good = y
 
         u_hist = self._u_hist
@@ -437,11 +530,17 @@ class SafetyMonitor:
                         "info",
                         f"pressurised (measured {y:.2f} mbar): disconnection check armed",
                     )
-            elif y < lim.disconnect_fraction * u_prev and excess > lim.disconnect_excess_mbar:
+            elif (
+                y < lim.disconnect_fraction * u_prev
+                and y < lim.disconnect_target_fraction * target
+                and excess > lim.disconnect_excess_mbar
+            ):
                 self._low += 1
                 if self._low >= lim.disconnect_samples and not self._standby:
                     self._standby = True
+                    self._settling = False
                     self._reconnected = 0
+                    self._alarm_k = k
                     self._alarm_start(
                         "disconnection",
                         f"measured {y:.2f} mbar < {lim.disconnect_fraction:g} x command "
@@ -510,63 +609,83 @@ class SafetyMonitor:
                 else:
                     self._tracking = 0
 
-        # 6. The controller, or standby during a disconnection.
-        u = self.controller.step(target, y)
+        # 6. The controller. While a sample is bad, a disconnection is pending or in standby,
+        # it learns nothing: "mute" steps it on a zero error (measured := target), "freeze" on
+        # the (bridged) sample with controller.freeze().
+        if self._settling:
+            if not bad and abs(target - y) < lim.settle_error_mbar:
+                self._settled += 1
+            else:
+                self._settled = 0
+            if self._settled >= lim.settle_samples or k >= self._settle_deadline:
+                self._settling = False
+                self._event(
+                    "settled",
+                    "info",
+                    f"after the reconnection: |error| < {lim.settle_error_mbar:g} mbar for "
+                    f"{self._settled} samples"
+                    if self._settled >= lim.settle_samples
+                    else f"after the reconnection: not settled in {lim.settle_timeout_samples} "
+                    "samples; learning anyway",
+                )
+        stop = bool(bad) or self._standby or self._low > 0 or self._noisy > 0 or self._settling
+        if stop != self._stopped:
+            self._stopped = stop
+            if stop:
+                reason = bad or (
+                    "disconnection"
+                    if self._standby
+                    else "settling after a reconnection"
+                    if self._settling
+                    else "noisy sensor"
+                    if self._noisy
+                    else "pressure far below command"
+                )
+                self._event(
+                    "learning_stopped", "info", f"learning stopped ({self.learning_stop}): {reason}"
+                )
+            else:
+                self._event("learning_resumed", "info", "learning resumed: samples plausible again")
+            if self.learning_stop == "freeze":
+                action = self._freeze if stop else self._resume
+                if action is not None:
+                    action()
+        controller = self.controller
+        if stop:
+            self.frozen_ticks += 1
+            if self.learning_stop == "mute":
+                u = controller.step(target, target)
+            else:
+                u = controller.step(target, y)
+            controller.learning = False
+        else:
+            u = controller.step(target, y)
         if self._standby:
             if not bad and y >= self.p_reconnect:
                 self._reconnected += 1
             else:
                 self._reconnected = 0
-            if self._reconnected >= lim.reconnect_samples:
+            n = self.period_samples
+            in_phase = n is None or (k - self._alarm_k) % n == 0
+            if self._reconnected >= lim.reconnect_samples and in_phase:
                 self._standby = False
                 self._low = 0
-                self._restart_controller()
+                self._settling = True
+                self._settled = 0
+                self._settle_deadline = k + lim.settle_timeout_samples
                 self._alarm_end(
                     "disconnection",
                     f"reconnected: measured {y:.2f} mbar >= {self.p_reconnect:.2f} mbar for "
-                    f"{self._reconnected} samples; controller reset, restarting from "
-                    f"{self.p_standby:.2f} mbar",
+                    f"{self._reconnected} samples; back to closed-loop control at the breath "
+                    "phase of the alarm (memory and integrator as they were)",
                     measured=y,
                 )
-                u = self.p_standby
             else:
                 u = self.p_standby
-
-        # 7. Resume learning after the hold-off.
-        if self._frozen:
-            self.frozen_ticks += 1
-            if (
-                self._quiet_since >= 0
-                and k - self._quiet_since >= lim.recovery_hold_off_samples
-                and not self.active
-            ):
-                self._quiet_since = -1
-                self._frozen = False
-                if self._resume is not None:
-                    self._resume()
-                self._event(
-                    "learning_resumed",
-                    "info",
-                    f"learning resumed {lim.recovery_hold_off_samples * self.ts:.2f} s after the "
-                    "last alarm cleared",
-                )
         u_hist[k % _HISTORY] = u
         self._u = u
         self.k = k + 1
         return u
-
-    def _restart_controller(self) -> None:
-        """Reset the controller (memory cleared) with its integrator at the standby pressure, so
-        the command does not jump; learning stays frozen until the hold-off has passed."""
-        c = self.controller
-        initial = getattr(c, "initial_command", None)
-        if initial is not None:
-            c.initial_command = self.p_standby
-        c.reset()
-        if initial is not None:
-            c.initial_command = initial
-        if self._freeze is not None:
-            self._freeze()
 
     def rearm(self) -> None:
         """Leave the safe state (an operator acknowledged it): the controller is reset and the

@@ -58,6 +58,7 @@ DETECTION_TARGET_MS = {
     "high_pressure": 2.0,  # from the sample above the limit
     "outlet_high_pressure": 2.0,
     "sensor_invalid": 2.0,
+    "sensor_noisy": 60.0,
     "sensor_lost": 25.0,
     "sensor_stuck": 150.0,
     "disconnection": 100.0,
@@ -113,14 +114,12 @@ def default_cases() -> list[FaultCase]:
             expect=("sensor_invalid",),
             recoverable=False,
         ),
-        _case(
-            "sensor noise burst", "sensor_noise@6.1-6.2,sigma_mbar=2", expect=("sensor_invalid",)
-        ),
+        _case("sensor noise burst", "sensor_noise@6.1-6.2,sigma_mbar=2", expect=("sensor_noisy",)),
         _case("sensor NaN burst", "sensor_nan@6.1-6.103", expect=("sensor_invalid",)),
         _case("sensor NaN", "sensor_nan@6.1", expect=("sensor_lost",), recoverable=False),
         _case("sensor dead", "sensor_dead@6.1", expect=("sensor_lost",), recoverable=False),
         _case("blower stall", "blower_stall@6.1", expect=("blower_fault",), recoverable=False),
-        _case("blower ignores", "blower_ignore@6.1", expect=("blower_fault",), recoverable=False),
+        _case("blower ignores", "blower_ignore@6.32", expect=("blower_fault",), recoverable=False),
         _case("rate 20 -> 24 /min", "rate@6,rate_per_min=24", recoverable=True),
     ]
 
@@ -150,6 +149,12 @@ def register(subparsers) -> None:
         default=[],
         metavar="KIND@START[-END][,k=v]",
         help="run this one fault instead of the shipped cases (repeatable: one case each)",
+    )
+    parser.add_argument(
+        "--learning-stop",
+        choices=("mute", "freeze"),
+        default="mute",
+        help="how the monitor stops learning (default mute; see hil.safety)",
     )
     parser.add_argument("--no-record", action="store_true", help="skip the MCAP record check")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -228,6 +233,7 @@ def run_case(
     seed: int = 0,
     limits: SafetyLimits | None = None,
     record_path: Path | None = None,
+    learning_stop: str = "mute",
 ) -> dict[str, Any]:
     """Run one case and return its figures (see the module docstring), plus ``_data`` (the
     recorded samples, shape (channels, n)) and ``_monitor`` for tests."""
@@ -262,6 +268,8 @@ def run_case(
         blower_status=plant.blower_status,
         sensor_status=lambda: plant.sensor_status,
         emit=emit,
+        learning_stop=learning_stop,
+        period_samples=profile.period_samples,
         controller_name="rc",
     )
     rates = case.schedule.rate_changes(period_s)
@@ -355,6 +363,12 @@ def _figures(case, profile, monitor, events, data, breaths, breath_starts, perio
     open_alarms = sorted(started - ended - ({safe.detail.get("cause")} if safe else set()))
     detection_ms = (detection.t - t_fault) * 1e3 if detection else None
     target_ms = DETECTION_TARGET_MS.get(detection.kind) if detection else None
+    cause_t = None
+    if safe is not None:
+        cause = safe.detail.get("cause")
+        cause_t = next(
+            (e.t for e in events if e.kind == cause and e.detail.get("state") == "start"), safe.t
+        )
     p_out = data[ci["p_out"]]
     blower_off_ms = None
     if safe is not None:
@@ -373,7 +387,9 @@ def _figures(case, profile, monitor, events, data, breaths, breath_starts, perio
         "detection_ms": detection_ms,
         "detection_target_ms": target_ms,
         "safe_state": safe is not None,
-        "safe_state_after_detection_ms": (safe.t - detection.t) * 1e3 if safe else None,
+        "safe_state_cause": safe.detail.get("cause") if safe else None,
+        "safe_state_after_cause_ms": (safe.t - cause_t) * 1e3 if safe else None,
+        "safe_state_after_fault_ms": (safe.t - t_fault) * 1e3 if safe else None,
         "outlet_below_1mbar_after_safe_state_ms": blower_off_ms,
         "peak_p_aw_mbar": peak,
         "high_pressure_limit_mbar": limit,
@@ -421,7 +437,9 @@ def _check_record(path: Path, events: list[RunEvent], n_samples: int, n_breaths:
     return not notes, "; ".join(notes) or f"{len(want)} events, {samples} samples read back"
 
 
-def run_cases(cases, scenario, design, n_breaths, *, seed=0, record=True) -> dict[str, Any]:
+def run_cases(
+    cases, scenario, design, n_breaths, *, seed=0, record=True, learning_stop="mute"
+) -> dict[str, Any]:
     """Run the fault-free reference and every case; the benchmark's JSON object."""
     nominal = FaultCase("no fault", FaultSchedule(name="none", fault=()))
     _REFERENCE.clear()
@@ -431,7 +449,15 @@ def run_cases(cases, scenario, design, n_breaths, *, seed=0, record=True) -> dic
     with tempfile.TemporaryDirectory(prefix="hil-faults-") as tmp:
         for i, case in enumerate(cases):
             path = Path(tmp) / f"case{i}.mcap" if record else None
-            fig = run_case(case, scenario, design, n_breaths, seed=seed, record_path=path)
+            fig = run_case(
+                case,
+                scenario,
+                design,
+                n_breaths,
+                seed=seed,
+                record_path=path,
+                learning_stop=learning_stop,
+            )
             fig.pop("_data")
             fig.pop("_monitor")
             fig["pass"] = _passes(fig)
@@ -440,6 +466,7 @@ def run_cases(cases, scenario, design, n_breaths, *, seed=0, record=True) -> dic
         "scenario": scenario.name,
         "breaths": n_breaths,
         "seed": seed,
+        "learning_stop": learning_stop,
         "p_aw_margin_mbar": P_AW_MARGIN_MBAR,
         "reconverge_target_breaths": TARGET_RECONVERGE_BREATHS,
         "nominal_alarms": ref["alarms"],
@@ -464,7 +491,7 @@ def _passes(fig: dict[str, Any]) -> bool:
         if fig["detection_target_ms"] is not None and fig["detection_ms"] is not None:
             ok &= fig["detection_ms"] <= fig["detection_target_ms"]
     if fig["safe_state"]:
-        ok &= fig["safe_state_after_detection_ms"] <= 0.0 + 1e-9
+        ok &= fig["safe_state_after_cause_ms"] <= 1e-9
         ok &= not fig["recoverable"]
     if fig["recoverable"]:
         ok &= not fig["safe_state"]
@@ -550,7 +577,7 @@ def _print_table(out: dict[str, Any]) -> None:
             ", ".join(c["alarms"]) or "none",
             _fmt(c["detection_ms"]),
             _fmt(c["detection_target_ms"], "{:.0f}"),
-            _fmt(c["safe_state_after_detection_ms"], "{:.0f}"),
+            _fmt(c["safe_state_after_cause_ms"], "{:.0f}"),
             _fmt(c["peak_p_aw_mbar"]),
             _fmt(c["high_pressure_limit_mbar"]),
             _fmt(c["learning_froze"]),
