@@ -53,7 +53,7 @@ def test_shipped_design_is_what_identify_and_design_produce_on_the_paper_patient
 
 
 def test_hil_run_json(capsys):
-    assert main(["run", "--breaths", "4", "--no-record", "--json"]) == 0
+    assert main(["run", "--rig", "direct", "--breaths", "4", "--no-record", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["scenario"] == "pediatric" and out["breaths"] == 4
     assert len(out["per_breath"]["rc"]) == len(out["per_breath"]["integral"]) == 4
