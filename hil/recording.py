@@ -604,6 +604,21 @@ class BatchMcapWriter:
         self._stream.flush()
 
 
+def lower_thread_priority(increment: int) -> str:
+    """Raise the calling thread's nice value by ``increment`` (Linux: per thread; threads it
+    starts later, e.g. an SDK's, inherit it), so the scheduler prefers the control thread on a
+    busy machine. Unprivileged, as raising niceness always is. Returns what happened, in words.
+    """
+    if increment <= 0 or not hasattr(os, "setpriority"):
+        return "priority unchanged"
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + increment)
+        return f"nice +{increment}"
+    except OSError as exc:
+        return f"priority unchanged ({exc.strerror})"
+
+
 class Mailbox:
     """Bounded hand-off from the control thread to a sink's thread, without locks or wake-ups.
 
@@ -692,6 +707,8 @@ class McapRecorder:
         Give the GIL back to the control thread every 32 samples encoded (``time.sleep(0)``,
         which also yields the CPU: ~0.1-0.3 ms each on a busy machine). Default: on unless
         ``block_when_full`` (a run with no deadlines has nobody to yield to).
+    nice
+        Nice increment of the logger thread, so the control thread wins the CPU (0: unchanged).
     writer
         ``"batch"`` (default): :class:`BatchMcapWriter`, about 3x the samples per second;
         ``"mcap"``: the mcap library's ``Writer``, one ``add_message`` per message (the reference).
@@ -712,6 +729,7 @@ class McapRecorder:
         significant_digits: int | None = 7,
         writer: str = "batch",
         yield_gil: bool | None = None,
+        nice: int = 5,
         wall_clock_ns=time.time_ns,
     ):
         from mcap.writer import CompressionType, Writer
@@ -752,6 +770,7 @@ class McapRecorder:
         self._fsync = fsync
         self._block_when_full = block_when_full
         self._yield_gil = (not block_when_full) if yield_gil is None else yield_gil
+        self._nice = nice
         if significant_digits is not None and not 3 <= significant_digits <= 17:
             raise ConfigError(
                 f"significant_digits {significant_digits} out of range", accepted="3..17 or None"
@@ -830,6 +849,7 @@ class McapRecorder:
 
     # ----- logger thread ------------------------------------------------------------------------
     def _run(self) -> None:
+        lower_thread_priority(self._nice)
         try:
             self._writer.start(
                 profile=MCAP_PROFILE, library=f"hil-recorder/{RECORDING_FORMAT_VERSION}"
@@ -927,6 +947,8 @@ class McapRecorder:
         self._flush()  # the file explains itself from its first second
 
     def _write_block(self, block: SampleBlock) -> None:
+        if not self._start_ns:  # start() never called: the file still gets a start and versions
+            self._write_start({}, {})
         t0 = time.perf_counter()
         controller = _controller_name(block.controller)
         data = block.data

@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from drivers.errors import BenchError, ConfigError
-from hil.recording import Mailbox
+from hil.recording import Mailbox, lower_thread_priority
 from hil.records import CHANNEL_INDEX, RunEvent, SampleBlock
 
 DEFAULT_PORT = 9876
@@ -363,6 +363,8 @@ class RerunSink:
         also taken from a ``design_plots.json`` attachment given to ``start``.
     name
         The recording's name in the viewer (the command: ``run``, ``identify``, ...).
+    nice
+        Nice increment of the sink's thread and the Rerun SDK threads it starts (0: unchanged).
     """
 
     def __init__(
@@ -377,16 +379,8 @@ class RerunSink:
         block_when_full: bool = False,
         recording_id: str | None = None,
         name: str | None = None,
+        nice: int = 10,
     ):
-        self.rec = open_recording(
-            spawn=spawn,
-            connect_url=connect_url,
-            rrd_path=rrd_path,
-            port=port,
-            recording_id=recording_id,
-            name=name,
-        )
-        self._logger = RerunLogger(self.rec, yield_gil=True)
         self._design_plots = design_plots
         self._queue = Mailbox(queue_items)
         self._block_when_full = block_when_full
@@ -394,8 +388,25 @@ class RerunSink:
         self._closed = False
         self.dropped_items = 0
         self.error: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, name="rerun-sink", daemon=True)
+        self.rec = None
+        # The recording stream is made on the sink's own thread, after lowering that thread's
+        # priority: the SDK's worker threads (batching, encoding, network) inherit it, so on a
+        # busy machine the scheduler prefers the control thread to them.
+        destination = dict(
+            spawn=spawn, connect_url=connect_url, rrd_path=rrd_path, port=port,
+            recording_id=recording_id, name=name,
+        )  # fmt: skip
+        ready = threading.Event()
+        failure: list[BaseException] = []
+        self._thread = threading.Thread(
+            target=self._run, args=(destination, nice, ready, failure), name="rerun-sink",
+            daemon=True,
+        )  # fmt: skip
         self._thread.start()
+        ready.wait()
+        if failure:
+            self._thread.join()
+            raise failure[0]
 
     def _put(self, item) -> None:
         if self._closed:
@@ -428,7 +439,16 @@ class RerunSink:
         if self.error is not None:
             raise BenchError(f"Rerun logging failed: {self.error}") from self.error
 
-    def _run(self) -> None:
+    def _run(self, destination, nice, ready, failure) -> None:
+        lower_thread_priority(nice)
+        try:
+            self.rec = open_recording(**destination)
+            self._logger = RerunLogger(self.rec, yield_gil=True)
+        except BaseException as exc:
+            failure.append(exc)
+            return
+        finally:
+            ready.set()
         while True:
             item = self._queue.get(1.0)
             if item is None:

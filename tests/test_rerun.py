@@ -89,6 +89,33 @@ def test_live_sink_saves_an_rrd_with_the_expected_entities_and_values(tmp_path):
         assert entities[entity]["static"], entity
     assert "EncodedImage:blob" in entities["/design/frf"]["static"]
     assert "/events" in entities
+    # The layout travels with the file: its views, by name and origin.
+    views = blueprint_views(path)
+    assert views["Airway pressure, mbar"] == "/pressure"
+    assert views["Error 2-norm per breath, mbar"] == "/breath_e2"
+    assert views["|Q(1 - T_i L)|"] == "/design/stability"
+    assert {"Tracking error, mbar", "Flow, L/s", "Volume, L", "FRFs and fit", "Events"} <= set(views)
+
+
+def blueprint_views(path) -> dict[str, str]:
+    """View display name -> origin entity, from the blueprint store of an .rrd file."""
+    reader = RrdReader(path)
+    (store,) = reader.blueprints()
+    views = {}
+    for chunk in reader.stream(store=store).collect().stream():
+        batch = chunk.to_record_batch()
+        if "ViewBlueprint:display_name" in batch.schema.names:
+            names = batch.column("ViewBlueprint:display_name").to_pylist()
+            origins = batch.column("ViewBlueprint:space_origin").to_pylist()
+            for name, origin in zip(names, origins, strict=True):
+                views[_flat(name)] = _flat(origin)
+    return views
+
+
+def _flat(value):
+    while isinstance(value, list):
+        value = value[0]
+    return value
 
 
 def test_hardware_run_has_no_truth_series(tmp_path):
