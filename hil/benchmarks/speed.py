@@ -33,6 +33,7 @@ def register(subparsers) -> None:
     parser.add_argument("--scenario", default="pediatric", help="scenario (default pediatric)")
     parser.add_argument("--breaths", type=int, default=10, help="breaths per loop run (default 10)")
     parser.add_argument("--repeats", type=int, default=5, help="repeats per figure (default 5)")
+    parser.add_argument("--plant", metavar="MODULE:FACTORY", help="your own plant model")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(handler=speed_command)
 
@@ -53,15 +54,17 @@ def _step_costs_us(step, args_list, repeats: int) -> np.ndarray:
 
 
 def speed_command(args: argparse.Namespace) -> int:
+    from hil.commands._options import resolve_plant_factory
     from hil.identify import identify
     from hil.session import DirectRun, load_run_design, make_controller, run_controller
     from rc.design import design_rc
-    from virtual_bench.plant import make_plant
+    from virtual_bench.plant import build_plant
     from virtual_bench.scenarios import get_scenario
 
     design = load_run_design(None)
     scenario = get_scenario(args.scenario)
-    run = DirectRun(scenario, args.breaths)
+    factory = resolve_plant_factory(args.plant)
+    run = DirectRun(scenario, args.breaths, plant_factory=factory)
     profile = run.profile
     loop = {}
     for kind in ("integral", "rc"):
@@ -84,7 +87,7 @@ def speed_command(args: argparse.Namespace) -> int:
             controller.step, list(zip(targets, measured, strict=True)), args.repeats
         )
         steps[kind] = costs
-    plant = make_plant(scenario)
+    plant = build_plant(scenario, factory)
     plant.reset(0)
     steps["plant"] = _step_costs_us(plant.step, [(u,) for u in commands], args.repeats)
     step_table = {
@@ -97,7 +100,9 @@ def speed_command(args: argparse.Namespace) -> int:
     }
 
     started = time.perf_counter()
-    frfs = identify([get_scenario(n) for n in ("adult", "pediatric", "baby")])
+    frfs = identify(
+        [get_scenario(n) for n in ("adult", "pediatric", "baby")], plant_factory=factory
+    )
     identified = time.perf_counter() - started
     design_rc(frfs)
     designed = time.perf_counter() - started
