@@ -27,6 +27,8 @@ from virtual_bench.plant import PlantFactory, build_plant, make_plant
 from virtual_bench.scenarios import Scenario
 
 PAPER_PATIENTS = ("adult", "pediatric", "baby")
+# Largest fraction of the excitation's samples whose command may saturate.
+MAX_SATURATED_FRACTION = 0.001
 
 
 @dataclass(frozen=True)
@@ -81,11 +83,23 @@ def identify_level(
     )
     controller = IntegralController(u_max=scenario.blower.p_max_mbar)
     y = np.empty_like(r)
+    saturated = 0
     y_k = plant.reset(settings.seed)
     step_controller, step_plant = controller.step, plant.step
     for k, r_k in enumerate(r.tolist()):
         y[k] = y_k
         y_k = step_plant(step_controller(r_k, y_k))
+        saturated += controller.saturated and k >= n_settle
+    # A saturated loop is not the linear T the FRF stands for: refuse rather than mislead.
+    if saturated > MAX_SATURATED_FRACTION * (r.size - n_settle):
+        raise ConfigError(
+            f"the blower command saturated in {saturated} of {r.size - n_settle} samples while "
+            f"identifying {scenario.name} at {level_mbar:g} mbar: the loop cannot hold this "
+            "operating point, so its FRF would be meaningless",
+            where=f"identify {scenario.name}",
+            accepted=f"an operating point the blower reaches within [0, "
+            f"{scenario.blower.p_max_mbar:g}] mbar, and a smaller --rms",
+        )
     return estimate_frf(
         r[n_settle:],
         y[n_settle:],

@@ -116,3 +116,73 @@ def test_rc_converges_where_the_blower_saturates_on_the_fall(name, rise_time_s):
     assert e2[-10:].max() <= 1.1 * e2[20:30].mean()
     assert saturated[-5:].max() <= 1.2 * saturated[20:30].mean() + 2
     assert integral.metric("e2_sensor")[-1] / e2[-1] >= 5.0
+
+
+USER_PLANT = '''
+from virtual_bench.plant import SimulatedPlant
+
+
+class WeakBlowerPlant:
+    """A user's model: the shipped plant behind a blower with 80 % of the gain."""
+
+    def __init__(self, scenario):
+        self._plant = SimulatedPlant(scenario)
+        self.ts = self._plant.ts
+        self.commands = 0
+
+    def reset(self, seed=None):
+        return self._plant.reset(seed)
+
+    def step(self, command):
+        self.commands += 1
+        return self._plant.step(0.8 * command)
+
+    def truth(self):
+        return self._plant.truth()
+
+
+def factory(scenario):
+    return WeakBlowerPlant(scenario)
+
+
+def half_gain(scenario):
+    plant = WeakBlowerPlant(scenario)
+    plant.step = lambda command: plant._plant.step(0.5 * command)
+    return plant
+'''
+
+
+def test_a_users_plant_runs_through_identify_design_and_run(tmp_path, monkeypatch, capsys):
+    (tmp_path / "my_lab_plant.py").write_text(USER_PLANT)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    plant = ["--plant", "my_lab_plant:factory"]
+    frfs = tmp_path / "frfs.json"
+    assert (
+        main(
+            ["identify", "--scenarios", "pediatric", "--periods", "12", "--out", str(frfs), *plant]
+        )
+        == 0
+    )
+    # less loop gain: T at 1 Hz is clearly below the shipped plant's
+    weak = load_frfs(frfs)[0]
+    shipped = identify([get_scenario("pediatric")], IdentificationSettings(n_periods=12))[0]
+    i = int(np.argmin(np.abs(weak.freq_hz - 1.0)))
+    assert abs(weak.response[i]) < 0.95 * abs(shipped.response[i])
+    design = tmp_path / "design.json"
+    assert main(["design", "--frfs", str(frfs), "--out", str(design)]) == 0
+    capsys.readouterr()
+    argv = ["run", "--rig", "direct", "--breaths", "6", "--design", str(design), "--no-record"]
+    assert main([*argv, "--json", *plant]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["ratio_final"] > 10
+
+
+def test_identification_where_the_blower_saturates_is_refused(tmp_path, monkeypatch, capsys):
+    # half the blower gain: 35 mbar at the patient needs a command above p_max = 60 mbar
+    (tmp_path / "my_lab_plant.py").write_text(USER_PLANT)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    argv = ["identify", "--scenarios", "pediatric", "--periods", "6", "--out", str(tmp_path / "f")]
+    assert main([*argv, "--plant", "my_lab_plant:half_gain"]) == 2
+    err = capsys.readouterr().err
+    assert "saturated" in err and "pediatric at 35 mbar" in err
+    assert not (tmp_path / "f").exists()
