@@ -417,6 +417,16 @@ class SafetyMonitor:
             )
         elif bits & _BAD_SENSOR_BITS:
             bad = f"sensor status {SensorStatus(bits & 0xFF)!r}"
+        elif y > self.p_high:
+            # 2. High pressure, on any in-range sample (plausible or not: a spike this high is
+            # not worth the risk of being real): cut at the first sample above the limit.
+            self.k = k + 1
+            return self._safe_state(
+                "high_pressure",
+                f"measured {y:.2f} mbar > limit {self.p_high:.2f} mbar",
+                threshold=self.p_high,
+                measured=y,
+            )
         elif y_good == y_good:
             n = self._gap + 1  # samples since y_good that carried no value (NaN, flagged)
             if y - y_good > lim.max_rise_step_mbar * n:
@@ -488,15 +498,6 @@ class SafetyMonitor:
         u_hist = self._u_hist
         u_prev = self._u
         if not bad:
-            # 2. High pressure: cut at the first sample above the limit.
-            if y > self.p_high:
-                self.k = k + 1
-                return self._safe_state(
-                    "high_pressure",
-                    f"measured {y:.2f} mbar > limit {self.p_high:.2f} mbar",
-                    threshold=self.p_high,
-                    measured=y,
-                )
             # 3. Stuck sensor: identical samples while the (delayed) command moved.
             if y == self._y_prev:
                 self._same += 1
