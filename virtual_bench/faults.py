@@ -9,6 +9,8 @@ command-line options (:func:`parse_fault_option`)::
     name = "disconnect at breath 6"     # optional
     scenario = "pediatric"              # optional, what the benchmark runs it on
     breaths = 14                        # optional
+    expect = ["disconnection"]          # optional: alarms of which one must be raised
+    recoverable = true                  # optional: no safe state expected (default true)
 
     [[fault]]
     kind = "disconnect"
@@ -185,11 +187,15 @@ class FaultSpec:
 
 @dataclass(frozen=True)
 class FaultSchedule:
-    """A named list of faults, optionally with the scenario and length to run it on."""
+    """A named list of faults, optionally with the scenario and length to run it on, and what a
+    safety monitor is expected to do about them (``expect``: alarm kinds of which one must be
+    raised; ``recoverable``: whether the run should end in normal control, not a safe state)."""
 
     name: str = "faults"
     scenario: str | None = None
     breaths: int | None = None
+    expect: tuple[str, ...] = ()
+    recoverable: bool = True
     fault: tuple[FaultSpec, ...] = field(default_factory=tuple)
 
     def __post_init__(self) -> None:

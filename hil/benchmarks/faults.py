@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from drivers.errors import ConfigError
 from hil.loop import RunLog, RunResult, run_direct
 from hil.records import RunEvent
 from hil.safety import SafetyLimits, SafetyMonitor
@@ -89,6 +90,10 @@ class FaultCase:
     expect: tuple[str, ...] = ()
     recoverable: bool = True
 
+    @classmethod
+    def from_schedule(cls, schedule: FaultSchedule) -> FaultCase:
+        return cls(schedule.name, schedule, tuple(schedule.expect), schedule.recoverable)
+
 
 def _case(name: str, *specs: str, expect=(), recoverable=True) -> FaultCase:
     faults = tuple(parse_fault_option(s) for s in specs)
@@ -96,8 +101,8 @@ def _case(name: str, *specs: str, expect=(), recoverable=True) -> FaultCase:
 
 
 def default_cases() -> list[FaultCase]:
-    """The shipped cases (examples/faults/*.toml hold the same as files). Faults start 0.3 s
-    into breath 6 (mid-inspiration) unless said otherwise."""
+    """The shipped cases (``examples/faults/*.toml`` show the file format with some of them).
+    Faults start 0.3 s into breath 6 (mid-inspiration) unless said otherwise."""
     return [
         _case("disconnect", "disconnect@6.1-7", expect=("disconnection",)),
         _case("occlusion", "occlusion@6.1", expect=("occlusion",), recoverable=False),
@@ -449,11 +454,20 @@ def run_cases(
     with tempfile.TemporaryDirectory(prefix="hil-faults-") as tmp:
         for i, case in enumerate(cases):
             path = Path(tmp) / f"case{i}.mcap" if record else None
+            case_scenario, case_breaths = scenario, n_breaths
+            if case.schedule.scenario is not None and case.schedule.scenario != scenario.name:
+                raise ConfigError(
+                    f"fault file {case.name!r} is for scenario {case.schedule.scenario!r}",
+                    where="--scenario",
+                    accepted=f"--scenario {case.schedule.scenario}",
+                )
+            if case.schedule.breaths is not None:
+                case_breaths = case.schedule.breaths
             fig = run_case(
                 case,
-                scenario,
+                case_scenario,
                 design,
-                n_breaths,
+                case_breaths,
                 seed=seed,
                 record_path=path,
                 learning_stop=learning_stop,
@@ -507,7 +521,6 @@ def _passes(fig: dict[str, Any]) -> bool:
 
 # -- the command -----------------------------------------------------------------------------------
 def faults_command(args: argparse.Namespace) -> int:
-    from drivers.errors import ConfigError
     from hil.session import load_run_design
     from virtual_bench.scenarios import get_scenario
 
@@ -515,8 +528,7 @@ def faults_command(args: argparse.Namespace) -> int:
         scenario = get_scenario(args.scenario)
         cases: list[FaultCase] = []
         for path in args.fault_files:
-            schedule = load_fault_file(path)
-            cases.append(FaultCase(schedule.name, schedule, (), True))
+            cases.append(FaultCase.from_schedule(load_fault_file(path)))
         for text in args.fault_options:
             cases.append(_case(text, text))
         if args.breaths < 8:
@@ -528,9 +540,19 @@ def faults_command(args: argparse.Namespace) -> int:
         cases = default_cases()
     design = load_run_design(None)
     t0 = time.perf_counter()
-    out = run_cases(
-        cases, scenario, design, args.breaths, seed=args.seed, record=not args.no_record
-    )
+    try:
+        out = run_cases(
+            cases,
+            scenario,
+            design,
+            args.breaths,
+            seed=args.seed,
+            record=not args.no_record,
+            learning_stop=args.learning_stop,
+        )
+    except ConfigError as exc:
+        print(f"hil benchmark faults: {exc}")
+        return 2
     out["wall_time_s"] = time.perf_counter() - t0
     if args.json:
         print(json.dumps(out))
