@@ -91,8 +91,8 @@ def figure_stability(plots: Mapping[str, Any]):
     plt = _pyplot()
     fig, (ax1, ax2) = plt.subplots(1, 2, sharey=True, figsize=(9.0, 4.0))
     for s in plots.get("stability", []):
-        ax1.semilogx(s["freq_hz"], s["without_q"], lw=1.0, label=s["name"])
-        ax2.semilogx(s["freq_hz"], s["with_q"], lw=1.0, label=s["name"])
+        ax1.loglog(s["freq_hz"], s["without_q"], lw=1.0, label=s["name"])
+        ax2.loglog(s["freq_hz"], s["with_q"], lw=1.0, label=s["name"])
     cutoff = plots.get("q_cutoff_hz")
     for ax, title in ((ax1, "Q = 1: |1 - T_i L|"), (ax2, "designed Q: |Q (1 - T_i L)|")):
         ax.axhline(1.0, color="k", ls="--", lw=1.0)
@@ -181,7 +181,7 @@ def figure_breath(recording, breath: int | None = None):
         t = columns["t"][idx] - columns["t"][idx[0]]
         shown[controller] = b
         if not ax_p.lines:
-            ax_p.plot(t, columns["target"][idx], color="0.5", lw=1.5, label="target")
+            ax_p.plot(t, columns["target"][idx], "k:", lw=1.5, label="target", zorder=5)
         ax_p.plot(t, columns["measured"][idx], lw=1.2, label=f"{controller} measured")
         if np.isfinite(columns["p_aw"][idx]).any():
             ax_p.plot(t, columns["p_aw"][idx], lw=1.0, ls="--", label=f"{controller} at patient")
@@ -216,6 +216,9 @@ def figure_error_norms(recording):
         if np.isfinite(norms["patient"]).any():
             ax.semilogy(x, norms["patient"], "s--", ms=3, color=line.get_color(),
                         alpha=0.7, label=f"{controller}, patient")  # fmt: skip
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("breath")
     ax.set_ylabel("||e||_2 per breath (mbar)")
     ax.set_title("Error 2-norm per breath: integral against RC")
@@ -336,9 +339,20 @@ def _summary_rows(recording, report: Report) -> list[tuple[str, str]]:
     n = report.numbers
     rows = []
     meta = recording.metadata
-    for key in ("scenario", "controller", "breaths", "seed", "rig", "rise_time_s"):
-        if key in meta:
-            rows.append((key, _fmt(meta[key])))
+    for key in ("scenario", "controller", "breaths", "seed", "rig", "plant"):
+        value = meta.get(key)
+        if isinstance(value, Mapping):
+            value = value.get("name")  # a whole scenario table: its name here, all in metadata
+        if value is not None:
+            rows.append((key, _fmt(value)))
+    profile = meta.get("profile") if isinstance(meta.get("profile"), Mapping) else {}
+    rise = profile.get("rise_time_s", meta.get("rise_time_s"))
+    if rise is not None:
+        # The RC's gain over the integral depends strongly on it: always state it.
+        rows.append(("target rise time (s)", _fmt(rise)))
+    for key, label in (("peep_mbar", "PEEP (mbar)"), ("ipap_mbar", "IPAP (mbar)")):
+        if key in profile:
+            rows.append((label, _fmt(profile[key])))
     for c in recording.controllers:
         if c in n:
             e = n[c]
