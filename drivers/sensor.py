@@ -159,16 +159,10 @@ class SerialPressureSensor:
         p, s = self._parser, self.stats
         s.crc_errors, s.garbage_bytes, s.resyncs = p.crc_errors, p.garbage_bytes, p.resyncs
 
-    def read_sample(self, timeout_s: float) -> PressureSample:
-        """The next sample in sequence order (duplicates and older frames are dropped).
-
-        Raises
-        ------
-        BenchTimeoutError
-            No valid sample within ``timeout_s`` (the message says what did arrive instead).
-        DriverIOError
-            The port failed or vanished.
-        """
+    def poll_sample(self, timeout_s: float) -> PressureSample | None:
+        """The next sample in sequence order, or None if none arrives within ``timeout_s``
+        (granularity ``poll_s``). Not a fault by itself: a real-time loop that holds its last
+        measurement for a late sample uses this; ``read_sample`` is the one that raises."""
         if self._closed:
             raise DriverIOError("sensor driver is closed", where=self.name)
         deadline = time.monotonic() + timeout_s
@@ -181,15 +175,30 @@ class SerialPressureSensor:
                     return sample
             if time.monotonic() >= deadline:
                 self._sync_parser_stats()
-                self.stats.timeouts += 1
-                s = self.stats
-                raise BenchTimeoutError(
-                    f"no pressure sample within {timeout_s * 1e3:.0f} ms (so far: "
-                    f"{s.crc_errors} CRC errors, {s.garbage_bytes} garbage bytes, "
-                    f"{s.duplicates} duplicates, {s.out_of_order} out of order)",
-                    where=self.name,
-                )
+                return None
             self._fill()
+
+    def read_sample(self, timeout_s: float) -> PressureSample:
+        """The next sample in sequence order (duplicates and older frames are dropped).
+
+        Raises
+        ------
+        BenchTimeoutError
+            No valid sample within ``timeout_s`` (the message says what did arrive instead).
+        DriverIOError
+            The port failed or vanished.
+        """
+        sample = self.poll_sample(timeout_s)
+        if sample is None:
+            self.stats.timeouts += 1
+            s = self.stats
+            raise BenchTimeoutError(
+                f"no pressure sample within {timeout_s * 1e3:.0f} ms (so far: "
+                f"{s.crc_errors} CRC errors, {s.garbage_bytes} garbage bytes, "
+                f"{s.duplicates} duplicates, {s.out_of_order} out of order)",
+                where=self.name,
+            )
+        return sample
 
     def read_latest(self, timeout_s: float) -> tuple[PressureSample, int]:
         """The newest sample available (waiting up to ``timeout_s`` if there is none), and how

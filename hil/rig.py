@@ -406,6 +406,8 @@ def open_rig(config: RigConfig, *, plant: Plant | None = None) -> Iterator[Rig]:
             port,
             gain=config.sensor.gain,
             offset=config.sensor.offset_mbar,
+            # Real time waits for a late sample only until a fraction of a tick is left.
+            poll_s=0.0005 if config.clock == "realtime" else 0.005,
             name=f"sensor on {port_url}",
         )
         if config.kind != "hardware" and codec.sim_control_id is not None:

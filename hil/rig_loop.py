@@ -13,9 +13,13 @@ Real time
     Tick k is due at ``start + k * Ts`` (absolute deadlines, :class:`hil.realtime.DeadlineClock`),
     with ``start`` = arrival of sample 0 + a phase margin. The latency of every tick (command sent
     minus deadline) is recorded in the ``latency_s`` channel and overruns (latency >= Ts) are
-    counted. A lost sample is bridged: the controller steps on the last measurement for the
-    missing ticks (so its memory stays aligned with the breath) and the loop carries on at the
-    tick of the sample that did arrive.
+    counted. A sample not there shortly before the plant's next sample is taken is waited for
+    no longer: the controller steps on the last measurement and the command goes out anyway (the
+    blower's watchdog stays fed; ``sample_late`` event, ``held_ticks``), and a sample arriving
+    after its tick was held is dropped (``late_samples``). A lost sample is bridged: the
+    controller steps on the last measurement for the missing ticks (so its memory stays aligned
+    with the breath) and the loop carries on at the tick of the sample that did arrive. Only
+    silence longer than the sensor timeout is a fault.
 
 On every exit path (normal end, exception, Ctrl-C, sensor or blower timeout, safety limit) the
 blower gets its safe state, and the reason is recorded as a :class:`hil.records.RunEvent`; the
@@ -32,7 +36,7 @@ from typing import Any
 
 from drivers.blower_codec import LATCHED_FAULTS, Fault
 from drivers.errors import BenchError, BenchTimeoutError, SafetyFault
-from drivers.sensor_codec import SEQUENCE_MODULO, SensorStatus
+from drivers.sensor_codec import SEQUENCE_MODULO, SensorStatus, sequence_delta
 from hil.loop import Controller, RunLog, RunResult
 from hil.realtime import DeadlineClock, LatencyRecord, realtime_thread
 from hil.records import RecordSink, RunEvent
@@ -40,6 +44,10 @@ from hil.rig import Rig, RigConfig, open_rig, resolve_rig
 from virtual_bench.protocol import Plant
 
 _NAN_TRUTH = (math.nan,) * 6
+# A late sample is waited for until this long before the plant's next sample is taken.
+HOLD_GUARD_S = 0.0002
+# Shortest sample timeout in lockstep, s.
+LOCKSTEP_TIMEOUT_S = 2.0
 _SENSOR_FAULT = int(SensorStatus.SENSOR_FAULT)
 
 
@@ -84,7 +92,13 @@ def run_rig_loop(
     ts = log.ts
     realtime = rig.clock == "realtime"
     blower, sensor = rig.blower, rig.sensor
-    timeout = cfg.sensor.sample_timeout_s
+    # Lockstep: the virtual rig answers every command, so a long wait only means a loaded
+    # machine, and a hung rig is still caught within LOCKSTEP_TIMEOUT_S.
+    timeout = (
+        cfg.sensor.sample_timeout_s
+        if realtime
+        else max(cfg.sensor.sample_timeout_s, LOCKSTEP_TIMEOUT_S)
+    )
     p_min, p_max = cfg.limits.min_pressure_mbar, cfg.limits.max_pressure_mbar
     latency = LatencyRecord(n_samples, ts)
     notes: list[str] = []
@@ -92,6 +106,7 @@ def run_rig_loop(
     severity = "info"
     error: BaseException | None = None
     k = 0
+    held_ticks = late_samples = 0  # real time: ticks run on a held measurement, samples too late
     start_wall = time.perf_counter()
     rt = cfg.realtime
     try:
@@ -117,22 +132,61 @@ def run_rig_loop(
                 blower.check,
                 log.record,
             )
-            read = sensor.read_sample
+            read, poll = sensor.read_sample, sensor.poll_sample
+            hold_after_ns = round((ts - rt.phase_margin_s - HOLD_GUARD_S) * 1e9)
+            holding = False
             # Lockstep: the status of each command arrives before the next sample, so a stall of
             # this process (not of the blower) is what ages it; allow it the sample timeout.
             status_age = None if realtime else cfg.blower.status_timeout_s + timeout
             now_ns = time.perf_counter_ns
+            last_sample_ns = now_ns()
             y = sample.pressure
             while k < n_samples:
                 deadline = clock.wait(k) if realtime else 0
-                if k:
+                held = False
+                if k and not realtime:
                     sample = read(timeout)
-                    behind = (sample.sequence - seq0 - k) % SEQUENCE_MODULO
-                    if behind and realtime:
-                        k = _bridge(log, controller, target, k, behind, y, n_samples)
-                        if k >= n_samples:
-                            break
                     y = sample.pressure
+                elif k:
+                    # Sample k is due before its deadline. Wait for it until the last moment a
+                    # command still reaches the plant's next sample; then hold the last
+                    # measurement and send anyway (the blower's watchdog stays fed).
+                    hold_ns = deadline + hold_after_ns
+                    while True:
+                        new = poll(max(0.0, (hold_ns - now_ns()) * 1e-9))
+                        if new is None:
+                            held = True
+                            break
+                        ahead = sequence_delta((seq0 + k) % SEQUENCE_MODULO, new.sequence)
+                        if ahead < 0:  # its tick was already held: too late to use
+                            late_samples += 1
+                            continue
+                        if ahead:  # samples lost on the line: bridge their ticks
+                            k = _bridge(log, controller, target, k, ahead, y, n_samples)
+                        sample, y = new, new.pressure
+                        last_sample_ns = now_ns()
+                        break
+                    if k >= n_samples:
+                        break
+                    if held:
+                        held_ticks += 1
+                        if not holding:
+                            log.event(
+                                RunEvent(
+                                    k * ts,
+                                    "sample_late",
+                                    "warning",
+                                    f"sensor sample of tick {k} late: holding the last measurement",
+                                    log.controller,
+                                    detail={"tick": k},
+                                )
+                            )
+                        if (now_ns() - last_sample_ns) * 1e-9 > timeout:
+                            raise BenchTimeoutError(
+                                f"no pressure sample for {timeout * 1e3:.0f} ms",
+                                where=sensor.name,
+                            )
+                    holding = held
                 if not p_min <= y <= p_max or sample.status & _SENSOR_FAULT:
                     raise SafetyFault(
                         _pressure_fault(y, sample.status, p_min, p_max), where=sensor.name
@@ -143,7 +197,7 @@ def run_rig_loop(
                 lat = (now_ns() - deadline) * 1e-9 if realtime else 0.0
                 if realtime:
                     latency.add(lat)
-                truth = truth_of(sample.sequence) if truth_of is not None else None
+                truth = truth_of(sample.sequence) if truth_of is not None and not held else None
                 record(
                     (
                         k * ts,
@@ -190,7 +244,15 @@ def run_rig_loop(
             "info",
             "frame and timing counters of the run",
             log.controller,
-            detail=link_stats(rig, latency, notes, ticks=k, wall_s=wall),
+            detail=link_stats(
+                rig,
+                latency,
+                notes,
+                ticks=k,
+                wall_s=wall,
+                held_ticks=held_ticks,
+                late_samples=late_samples,
+            ),
         )
     )
     result = log.result(wall)
@@ -287,7 +349,14 @@ def _pressure_fault(y: float, status: int, p_min: float, p_max: float) -> str:
 
 
 def link_stats(
-    rig: Rig, latency: LatencyRecord, notes: Sequence[str], *, ticks: int, wall_s: float
+    rig: Rig,
+    latency: LatencyRecord,
+    notes: Sequence[str],
+    *,
+    ticks: int,
+    wall_s: float,
+    held_ticks: int = 0,
+    late_samples: int = 0,
 ) -> dict[str, Any]:
     """Counters of one run (JSON-serialisable): latency summary, both links, the virtual rig."""
     detail: dict[str, Any] = {
@@ -295,6 +364,8 @@ def link_stats(
         "rig": rig.name,
         "ticks": ticks,
         "wall_s": wall_s,
+        "held_ticks": held_ticks,
+        "late_samples": late_samples,
         "sensor": rig.sensor.stats.as_dict(),
         "blower": rig.blower.stats.as_dict(),
         "realtime_notes": list(notes),

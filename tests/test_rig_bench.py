@@ -73,7 +73,8 @@ def test_serve_refuses_a_bad_bus_with_exit_code_2():
 
 
 def test_benchmark_loop_reports_every_figure():
-    result = run_benchmark(2.0, controller="integral", priority=0)
+    result = run_benchmark(2.0, controller="integral", priority=20)  # FIFO where permitted
+    assert "error" not in result["lockstep"] and "error" not in result["realtime"]
     lock, rt = result["lockstep"], result["realtime"]
     assert lock["max_rel_diff_vs_direct"] < 1e-3  # same per-breath errors as the direct loop
     assert lock["speed_x_realtime"] > 1.0
@@ -87,7 +88,8 @@ def test_benchmark_loop_reports_every_figure():
         "frames_per_s_rig_to_host",
     ):
         assert key in rt
-    assert rt["ticks"] == result["n_breaths"] * 1500
+    n = result["n_breaths"] * 1500
+    assert 0.95 * n <= rt["ticks"] <= n  # latency of every tick that sent a command on time
     assert 400 < rt["frames_per_s_host_to_rig"] < 600  # 500 Hz
     assert set(result["targets"]) >= {"lockstep_speed", "realtime_p99", "realtime_overruns"}
     json.dumps(result)  # --json must be able to print it

@@ -3,6 +3,7 @@ and says why, real time records latencies, the standalone rig works like the emb
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 import uuid
@@ -20,11 +21,53 @@ from hil.rig_loop import run_on_rig, run_rig_loop
 from hil.session import DirectRun, load_run_design, make_controller, profile_for, run_controller
 from virtual_bench.plant import make_plant
 from virtual_bench.protocol import PlantTruth
-from virtual_bench.rig.devices import SensorFaults
+from virtual_bench.rig.devices import BlowerNodeParams, SensorFaults
 from virtual_bench.rig.standalone import serve
 from virtual_bench.scenarios import get_scenario
 
 pytestmark = pytest.mark.timeout(120)
+
+
+def _fifo_allowed() -> bool:
+    """Whether this process may give a thread SCHED_FIFO (tried on a throw-away thread)."""
+    allowed = []
+
+    def probe():
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+            allowed.append(True)
+        except (PermissionError, OSError, AttributeError):
+            pass
+
+    thread = threading.Thread(target=probe)
+    thread.start()
+    thread.join()
+    return bool(allowed)
+
+
+FIFO = _fifo_allowed()
+
+
+def realtime_config(faults: SensorFaults | None = None, watchdog_s: float = 0.5) -> RigConfig:
+    """A real-time embedded rig for tests: SCHED_FIFO for the loop and the rig thread where
+    permitted (on a loaded 2-core machine a normal-priority thread can wait 70 ms for a CPU),
+    and a device watchdog / status timeout that such a wait does not trip unless a test wants
+    it to."""
+    priority = 20 if FIFO else 0
+    config = RigConfig(
+        clock="realtime",
+        virtual=VirtualConfig(
+            sensor_faults=faults or SensorFaults(),
+            blower=BlowerNodeParams(watchdog_s=watchdog_s),
+            priority=priority,
+        ),
+    )
+    return replace(
+        config,
+        realtime=replace(config.realtime, priority=priority),
+        blower=replace(config.blower, status_timeout_s=max(0.05, watchdog_s)),
+    )
+
 
 SCENARIO = get_scenario("pediatric")
 PROFILE = profile_for(SCENARIO)
@@ -153,7 +196,7 @@ def test_pressure_above_the_limit_is_a_safety_fault():
 
 
 def test_realtime_records_every_tick_latency_and_loses_nothing():
-    config = RigConfig(clock="realtime")
+    config = realtime_config()
     controller = make_controller("integral", SCENARIO, PROFILE, None)
     start = time.monotonic()
     result = run_on_rig(
@@ -205,16 +248,52 @@ def test_standalone_rig_is_driven_like_hardware():
         rig_bus.shutdown()
 
 
-def test_realtime_bridges_lost_samples_and_records_them():
-    faults = SensorFaults(drop_rate=0.01, seed=4)
-    config = RigConfig(clock="realtime", virtual=VirtualConfig(sensor_faults=faults))
+def test_realtime_meets_lost_samples_by_holding_or_bridging():
+    config = realtime_config(SensorFaults(drop_rate=0.01, seed=4))
     controller = make_controller("integral", SCENARIO, PROFILE, None)
     result = run_on_rig(
         config, controller, PROFILE, 1, controller_name="integral", plant=FirstOrderPlant()
     )
     assert result.data.shape[1] == PROFILE.period_samples  # the breath is whole
-    lost_events = [e for e in result.events if e.kind == "samples_lost"]
-    lost = sum(e.detail["lost"] for e in lost_events)
+    stats = result.events[-1].detail
+    bridged = sum(e.detail["lost"] for e in result.events if e.kind == "samples_lost")
+    lost = stats["sensor"]["lost"]
     assert lost > 0
-    assert lost == result.events[-1].detail["sensor"]["lost"]  # the driver counted the same
-    assert np.isnan(result.channel("latency_s")).sum() == lost  # bridged ticks sent nothing
+    # A dropped sample is met either at its own tick (held: the command still goes out) or,
+    # when the next one is already there, bridged; each tick is accounted for exactly once.
+    assert lost + stats["late_samples"] == bridged + stats["held_ticks"]
+    assert np.isnan(result.channel("latency_s")).sum() == bridged  # bridged ticks sent nothing
+
+
+@pytest.mark.skipif(
+    not FIFO,
+    reason="needs SCHED_FIFO: the 50 ms watchdog must not trip on a "
+    "busy machine for reasons other than the stall",
+)
+def test_realtime_holds_through_a_stalled_line_and_keeps_the_blower_alive():
+    # 40 samples (80 ms) held back then delivered at once: longer than the 50 ms device watchdog.
+    faults = SensorFaults(stall_after_samples=300, stall_samples=40)
+    config = realtime_config(faults, watchdog_s=0.05)
+    controller = make_controller("integral", SCENARIO, PROFILE, None)
+    result = run_on_rig(
+        config, controller, PROFILE, 1, controller_name="integral", plant=FirstOrderPlant()
+    )
+    stats = result.events[-1].detail
+    assert result.data.shape[1] == PROFILE.period_samples  # the run went on
+    assert stats["held_ticks"] >= 30 and stats["late_samples"] >= 30
+    assert stats["virtual_rig"]["watchdog_trips"] == 0  # commands kept flowing
+    assert any(e.kind == "sample_late" for e in result.events)
+    assert stats["sensor"]["lost"] == 0  # late is not lost: every frame arrived
+
+
+def test_realtime_sensor_that_stops_is_a_timeout_after_holding():
+    config = realtime_config(SensorFaults(stop_after_samples=200))
+    config = replace(config, sensor=replace(config.sensor, sample_timeout_s=0.05))
+    controller = make_controller("integral", SCENARIO, PROFILE, None)
+    with pytest.raises(BenchTimeoutError, match="no pressure sample for 50 ms") as info:
+        run_on_rig(
+            config, controller, PROFILE, 1, controller_name="integral", plant=FirstOrderPlant()
+        )
+    result = info.value.run_result
+    assert 200 <= result.data.shape[1] <= 240  # ~25 held ticks, then the fault
+    assert next(e for e in result.events if e.kind == "safe_state").severity == "fault"

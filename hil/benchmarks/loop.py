@@ -92,7 +92,7 @@ def run_benchmark(
     serial: str | None = None,
 ) -> dict:
     """All three runs; returns the JSON-ready result (see the module docstring)."""
-    from drivers.errors import ConfigError
+    from drivers.errors import BenchError, ConfigError
     from hil.rig import resolve_rig
     from hil.rig_loop import run_on_rig
     from hil.session import DirectRun, load_run_design, make_controller, run_controller
@@ -133,26 +133,32 @@ def run_benchmark(
         },
     }
 
-    lock_cfg = dataclasses.replace(base, clock="lockstep")
-    lock = run_on_rig(
-        lock_cfg,
-        make_controller(controller, scenario, profile, design),
-        profile,
-        n_breaths,
-        controller_name=controller,
-        seed=seed,
-        plant=make_plant(scenario),
-    )
-    lock_stats = lock.events[-1].detail
-    le, de = lock.metric("e2_sensor"), direct.metric("e2_sensor")
-    result["lockstep"] = {
-        "speed_x_realtime": lock.speed_vs_real_time,
-        "wall_s": lock.wall_time_s,
-        "e2_sensor": le.tolist(),
-        "e2_patient": lock.metric("e2_patient").tolist(),
-        "max_rel_diff_vs_direct": _rel_diff(le, de),
-        "frame_errors": _frame_errors(lock_stats),
-    }
+    def on_rig(config):
+        return run_on_rig(
+            config,
+            make_controller(controller, scenario, profile, design),
+            profile,
+            n_breaths,
+            controller_name=controller,
+            seed=seed,
+            plant=make_plant(scenario),
+        )
+
+    le = np.full(n_breaths, math.nan)
+    try:
+        lock = on_rig(dataclasses.replace(base, clock="lockstep"))
+    except BenchError as exc:  # a run that faults is a result: say which and why
+        result["lockstep"] = {"error": f"{type(exc).__name__}: {exc}"}
+    else:
+        le = lock.metric("e2_sensor")
+        result["lockstep"] = {
+            "speed_x_realtime": lock.speed_vs_real_time,
+            "wall_s": lock.wall_time_s,
+            "e2_sensor": le.tolist(),
+            "e2_patient": lock.metric("e2_patient").tolist(),
+            "max_rel_diff_vs_direct": _rel_diff(le, direct.metric("e2_sensor")),
+            "frame_errors": _frame_errors(lock.events[-1].detail),
+        }
     if realtime:
         rt_cfg = dataclasses.replace(base, clock="realtime")
         if priority:
@@ -161,38 +167,38 @@ def run_benchmark(
                 realtime=dataclasses.replace(rt_cfg.realtime, priority=priority),
                 virtual=dataclasses.replace(rt_cfg.virtual, priority=priority),
             )
-        rt = run_on_rig(
-            rt_cfg,
-            make_controller(controller, scenario, profile, design),
-            profile,
-            n_breaths,
-            controller_name=controller,
-            seed=seed,
-            plant=make_plant(scenario),
-        )
-        stats = rt.events[-1].detail
-        wall = stats["wall_s"]
-        lat = stats["latency"]
-        re_ = rt.metric("e2_sensor")
-        result["realtime"] = {
-            **lat,
-            "wall_s": wall,
-            "frames_per_s_host_to_rig": stats["blower"]["commands_sent"] / wall,
-            "frames_per_s_rig_to_host": (
-                stats["blower"]["status_frames"] + stats["sensor"]["samples"]
-            )
-            / wall,
-            "frame_errors": _frame_errors(stats),
-            "frames_lost": stats["sensor"]["lost"] + stats["blower"]["counter_gaps"],
-            "rig_overruns": stats.get("virtual_rig", {}).get("overruns", 0),
-            "realtime_notes": stats["realtime_notes"],
-            "e2_sensor": re_.tolist(),
-            "final_e2": float(re_[-1]),
-            "lockstep_final_e2": float(le[-1]),
-            "final_rel_diff_vs_lockstep": abs(float(re_[-1]) - float(le[-1])) / float(le[-1]),
-        }
+        try:
+            rt = on_rig(rt_cfg)
+        except BenchError as exc:
+            result["realtime"] = {"error": f"{type(exc).__name__}: {exc}"}
+        else:
+            result["realtime"] = _realtime_figures(rt, le)
     result["targets"] = _targets(result)
     return result
+
+
+def _realtime_figures(rt, lockstep_e2: np.ndarray) -> dict:
+    stats = rt.events[-1].detail
+    wall = stats["wall_s"]
+    re_ = rt.metric("e2_sensor")
+    final, lock_final = float(re_[-1]), float(lockstep_e2[-1])
+    return {
+        **stats["latency"],
+        "wall_s": wall,
+        "frames_per_s_host_to_rig": stats["blower"]["commands_sent"] / wall,
+        "frames_per_s_rig_to_host": (stats["blower"]["status_frames"] + stats["sensor"]["samples"])
+        / wall,
+        "frame_errors": _frame_errors(stats),
+        "frames_lost": stats["sensor"]["lost"] + stats["blower"]["counter_gaps"],
+        "held_ticks": stats["held_ticks"],
+        "late_samples": stats["late_samples"],
+        "rig_overruns": stats.get("virtual_rig", {}).get("overruns", 0),
+        "realtime_notes": stats["realtime_notes"],
+        "e2_sensor": re_.tolist(),
+        "final_e2": final,
+        "lockstep_final_e2": lock_final,
+        "final_rel_diff_vs_lockstep": abs(final - lock_final) / lock_final,
+    }
 
 
 def _frame_errors(stats: dict) -> dict[str, int]:
@@ -212,43 +218,47 @@ def _frame_errors(stats: dict) -> dict[str, int]:
 
 
 def _targets(result: dict) -> dict[str, dict]:
-    lock = result["lockstep"]
+    """Each target: its value, the target in words, and whether it was met (a phase that
+    faulted meets none of its targets)."""
+    lock, rt = result["lockstep"], result.get("realtime")
+
+    def target(phase: dict | None, key: str, text: str, ok) -> dict:
+        value = math.nan if phase is None else phase.get(key, math.nan)
+        return {"value": value, "target": text, "met": bool(value == value and ok(value))}
+
     targets = {
-        "lockstep_speed": {
-            "value": lock["speed_x_realtime"],
-            "target": f">= {TARGET_LOCKSTEP_SPEED:g}",
-            "met": lock["speed_x_realtime"] >= TARGET_LOCKSTEP_SPEED,
-        },
-        "lockstep_same_errors_as_direct": {
-            "value": lock["max_rel_diff_vs_direct"],
-            "target": f"rel diff <= {SAME_ERRORS_RTOL:g}",
-            "met": lock["max_rel_diff_vs_direct"] <= SAME_ERRORS_RTOL,
-        },
+        "lockstep_speed": target(
+            lock,
+            "speed_x_realtime",
+            f">= {TARGET_LOCKSTEP_SPEED:g}",
+            lambda v: v >= TARGET_LOCKSTEP_SPEED,
+        ),
+        "lockstep_same_errors_as_direct": target(
+            lock,
+            "max_rel_diff_vs_direct",
+            f"rel diff <= {SAME_ERRORS_RTOL:g}",
+            lambda v: v <= SAME_ERRORS_RTOL,
+        ),
     }
-    rt = result.get("realtime")
-    if rt:
+    if rt is not None:
         targets.update(
             {
-                "realtime_p99": {
-                    "value": rt["latency_p99_s"],
-                    "target": f"< {TARGET_P99_S * 1e3:g} ms",
-                    "met": rt["latency_p99_s"] < TARGET_P99_S,
-                },
-                "realtime_overruns": {
-                    "value": rt["overrun_fraction"],
-                    "target": f"< {TARGET_OVERRUN_FRACTION:.1%}",
-                    "met": rt["overrun_fraction"] < TARGET_OVERRUN_FRACTION,
-                },
-                "realtime_no_frame_lost": {
-                    "value": rt["frames_lost"],
-                    "target": "0",
-                    "met": rt["frames_lost"] == 0,
-                },
-                "realtime_final_error": {
-                    "value": rt["final_rel_diff_vs_lockstep"],
-                    "target": f"within {TARGET_FINAL_ERROR_REL:.0%} of lockstep",
-                    "met": rt["final_rel_diff_vs_lockstep"] <= TARGET_FINAL_ERROR_REL,
-                },
+                "realtime_p99": target(
+                    rt, "latency_p99_s", f"< {TARGET_P99_S * 1e3:g} ms", lambda v: v < TARGET_P99_S
+                ),
+                "realtime_overruns": target(
+                    rt,
+                    "overrun_fraction",
+                    f"< {TARGET_OVERRUN_FRACTION:.1%}",
+                    lambda v: v < TARGET_OVERRUN_FRACTION,
+                ),
+                "realtime_no_frame_lost": target(rt, "frames_lost", "0", lambda v: v == 0),
+                "realtime_final_error": target(
+                    rt,
+                    "final_rel_diff_vs_lockstep",
+                    f"within {TARGET_FINAL_ERROR_REL:.0%} of lockstep",
+                    lambda v: v <= TARGET_FINAL_ERROR_REL,
+                ),
             }
         )
     return targets
@@ -266,14 +276,14 @@ def loop_command(args: argparse.Namespace) -> int:
         priority=args.priority,
         serial=args.serial,
     )
+    faulted = any("error" in result.get(p, {}) for p in ("lockstep", "realtime"))
     if args.json:
         print(json.dumps(result))
-        return 0
+        return 3 if faulted else 0
     from rich.console import Console
     from rich.table import Table
 
     console = Console()
-    lock = result["lockstep"]
     console.print(
         f"[bold]hil benchmark loop[/]: {result['controller']} on {result['scenario']}, seed "
         f"{result['seed']}, {result['n_breaths']} breaths ({result['simulated_s']:.0f} s "
@@ -281,13 +291,21 @@ def loop_command(args: argparse.Namespace) -> int:
     )
     table = Table("run", "figure", "value")
     table.add_row("direct", "speed", f"{result['direct']['speed_x_realtime']:.0f} x real time")
-    table.add_row("lockstep", "speed", f"{lock['speed_x_realtime']:.1f} x real time")
-    table.add_row(
-        "lockstep", "max rel. diff of e2/breath vs direct", f"{lock['max_rel_diff_vs_direct']:.2e}"
-    )
-    table.add_row("lockstep", "final e2 (sensor)", f"{lock['e2_sensor'][-1]:.3f} mbar")
+    lock = result["lockstep"]
+    if "error" in lock:
+        table.add_row("lockstep", "FAULT", lock["error"])
+    else:
+        table.add_row("lockstep", "speed", f"{lock['speed_x_realtime']:.1f} x real time")
+        table.add_row(
+            "lockstep",
+            "max rel. diff of e2/breath vs direct",
+            f"{lock['max_rel_diff_vs_direct']:.2e}",
+        )
+        table.add_row("lockstep", "final e2 (sensor)", f"{lock['e2_sensor'][-1]:.3f} mbar")
     rt = result.get("realtime")
-    if rt:
+    if rt and "error" in rt:
+        table.add_row("real time", "FAULT", rt["error"])
+    elif rt:
         table.add_row("real time", "ticks", f"{rt['ticks']} in {rt['wall_s']:.1f} s")
         for key, label in (
             ("latency_p50_s", "latency p50"),
@@ -307,6 +325,11 @@ def loop_command(args: argparse.Namespace) -> int:
         table.add_row(
             "real time", "frame errors", ", ".join(f"{k} {v}" for k, v in errors.items()) or "none"
         )
+        table.add_row(
+            "real time",
+            "late samples (tick held)",
+            f"{rt['held_ticks']} ticks held, {rt['late_samples']} samples too late",
+        )
         table.add_row("real time", "rig overruns", str(rt["rig_overruns"]))
         table.add_row(
             "real time",
@@ -321,4 +344,4 @@ def loop_command(args: argparse.Namespace) -> int:
         value = t["value"]
         shown = f"{value:.4g}" if isinstance(value, float) else str(value)
         console.print(f"  {name}: {shown} (target {t['target']}): {mark}")
-    return 0
+    return 3 if faulted else 0

@@ -99,9 +99,10 @@ def rig_params():
 def rig_config(kind: str, sensor_faults: SensorFaults | None = None, **blower: Any) -> RigConfig:
     if kind == "hardware":
         return load_rig_config(os.environ[HARDWARE_ENV])
-    # Under software emulation (the vcan guest) Python runs many times slower: a watchdog of
-    # 50 ms would trip while the test itself is still sending.
-    watchdog_s = 0.5 if kind == "vcan" else 0.05
+    # 0.5 s, not a real blower's 50 ms: on a loaded 2-core machine (or under software emulation
+    # in the vcan guest) the test's own normal-priority thread can wait ~70 ms for a CPU, and the
+    # watchdog must trip only when a test stops commanding on purpose.
+    watchdog_s = 0.5
     virtual = VirtualConfig(
         scenario="pediatric",
         seed=3,

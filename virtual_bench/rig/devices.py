@@ -172,6 +172,10 @@ class SensorFaults:
         Probability that a frame is not sent at all.
     stop_after_samples
         The sensor falls silent after this many frames (-1: never).
+    stall_after_samples, stall_samples
+        After ``stall_after_samples`` frames (-1: never) the line holds the next
+        ``stall_samples`` frames back and then delivers them all at once, late (a stuck
+        transport: a busy USB-serial adapter, a kernel worker that is not scheduled).
     seed
         Seed of the fault generator (independent of the plant's noise).
     """
@@ -182,6 +186,8 @@ class SensorFaults:
     reorder_rate: float = 0.0
     drop_rate: float = 0.0
     stop_after_samples: int = -1
+    stall_after_samples: int = -1
+    stall_samples: int = 0
     seed: int = 1
 
     def __post_init__(self) -> None:
@@ -209,6 +215,7 @@ class SensorFaults:
             or self.reorder_rate
             or self.drop_rate
             or self.stop_after_samples >= 0
+            or self.stall_after_samples >= 0
         ) != 0
 
 
@@ -237,6 +244,7 @@ class SensorStream:
         self.frames_sent = 0
         self.emitted = 0
         self._held: bytes | None = None
+        self._stalled = bytearray()
         self._rng = random.Random(self.faults.seed)
 
     def frame_bytes(self, pressure: float, status: int = 0) -> bytes:
@@ -252,6 +260,11 @@ class SensorStream:
             return frame
         if 0 <= f.stop_after_samples <= emitted:
             return b""
+        if 0 <= f.stall_after_samples <= emitted < f.stall_after_samples + f.stall_samples:
+            self._stalled += frame
+            return b""
+        if self._stalled:
+            frame, self._stalled = bytes(self._stalled) + frame, bytearray()
         rng = self._rng
         out = b""
         if rng.random() < f.garbage_rate:
