@@ -1,12 +1,16 @@
 """Check a ``candump -L`` capture of the bench's CAN traffic against the project's DBC.
 
     python check_capture.py CAPTURE.log [--dbc drivers/blower.dbc] [--min-frames N]
+                            [--expect NAME=COUNT ...]
 
 Each line of a ``candump -L`` log is ``(SECONDS.MICROS) IFACE ID#DATA``. The check decodes every
 frame whose id the DBC knows, verifies each frame's CRC-8/SAE-J1850 byte (bitwise here, independent
-of ``drivers.blower_codec``) and that each message's alive counter steps by one (mod 16), and fails
-unless at least ``--min-frames`` BlowerCommand and BlowerStatus frames were seen and every one of
-them decoded cleanly. Prints a one-screen summary; exit status 0 ok, 1 check failed, 2 bad input.
+of ``drivers.blower_codec``) and that each message's alive counter steps by one (mod 16) -- both
+counters restart after a SimControl reset, which starts a new segment -- and fails unless at least
+``--min-frames`` BlowerCommand and BlowerStatus frames were seen, every one of them decoded cleanly,
+and, for each ``--expect NAME=COUNT``, exactly COUNT frames of NAME were captured (the rig's own
+count of what it received and sent: no frame lost on the bus or by the capture).
+Prints a one-screen summary; exit status 0 ok, 1 check failed, 2 bad input.
 """
 
 from __future__ import annotations
@@ -53,11 +57,16 @@ class MessageStats:
 class CaptureReport:
     lines: int = 0
     unparsed: int = 0
+    resets: int = 0
     unknown_ids: Counter = field(default_factory=Counter)
     messages: dict[str, MessageStats] = field(default_factory=dict)
 
-    def problems(self, min_frames: int) -> list[str]:
+    def problems(self, min_frames: int, expected: dict[str, int] | None = None) -> list[str]:
         out = []
+        for name, count in (expected or {}).items():
+            seen = self.messages.get(name, MessageStats()).frames
+            if seen != count:
+                out.append(f"{name}: {seen} frame(s) captured, the rig counted {count}")
         if self.unparsed:
             out.append(f"{self.unparsed} line(s) are not candump -L frames")
         for name in REQUIRED:
@@ -107,6 +116,11 @@ def check_capture(lines: list[str], db: cantools.database.Database) -> CaptureRe
         for name, value in values.items():
             lo, hi = stats.ranges.get(name, (value, value))
             stats.ranges[name] = (min(lo, value), max(hi, value))
+        if message.name == "SimControl" and values.get("Action") == 1:
+            # A reset restarts the rig's devices and the host's driver: counters start again.
+            for other in report.messages.values():
+                other.last_counter = None
+            report.resets += 1
         if message.name in CHECKSUMMED:
             if len(data) != 8 or data[7] != crc8_sae_j1850(data[:7]):
                 stats.checksum_errors += 1
@@ -125,7 +139,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--min-frames", type=int, default=100, help="command and status frames each (default 100)"
     )
+    parser.add_argument(
+        "--expect",
+        action="append",
+        default=[],
+        metavar="NAME=COUNT",
+        help="exactly COUNT frames of message NAME (repeatable)",
+    )
     args = parser.parse_args(argv)
+    expected = {}
+    for item in args.expect:
+        name, sep, count = item.partition("=")
+        if not sep or not count.isdigit():
+            print(f"check_capture: error: --expect {item!r}: give NAME=COUNT", file=sys.stderr)
+            return 2
+        expected[name] = int(count)
     try:
         lines = args.capture.read_text().splitlines()
         db = cantools.database.load_file(args.dbc)
@@ -134,7 +162,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     report = check_capture(lines, db)
-    print(f"check_capture: {args.capture}: {report.lines} frame line(s)")
+    print(
+        f"check_capture: {args.capture}: {report.lines} frame line(s), "
+        f"{report.resets} SimControl reset(s)"
+    )
     for name, stats in sorted(report.messages.items()):
         span = (stats.last_t or 0.0) - (stats.first_t or 0.0)
         rate = (stats.frames - 1) / span if span > 0 else float("nan")
@@ -146,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     for frame_id, count in sorted(report.unknown_ids.items()):
         print(f"  id {frame_id} not in the DBC: {count} frame(s)")
-    problems = report.problems(args.min_frames)
+    problems = report.problems(args.min_frames, expected)
     for problem in problems:
         print(f"check_capture: FAILED: {problem}")
     if not problems:

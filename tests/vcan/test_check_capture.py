@@ -125,3 +125,36 @@ def test_cli_exit_status(db, tmp_path, capsys) -> None:
     assert checker.main([str(log), "--min-frames", "11"]) == 1
     assert checker.main([str(tmp_path / "missing.log")]) == 2
     assert "check_capture: ok" in capsys.readouterr().out
+
+
+def test_a_simcontrol_reset_restarts_the_counters_and_nothing_else_does(db) -> None:
+    first, second = _lockstep_log(db, 20), _lockstep_log(db, 7)  # second starts at counter 0
+    reset = _frame_plain(db, "SimControl", {"Action": 1, "Seed": 0}, 2000.0)
+    report = checker.check_capture([*first, reset, *second], db)
+    assert report.resets == 1
+    assert report.problems(min_frames=27) == []
+    # The same restart without the reset frame between is a gap in each counter.
+    problems = checker.check_capture([*first, *second], db).problems(min_frames=27)
+    assert problems == [
+        "BlowerCommand: 1 alive-counter gap(s)",
+        "BlowerStatus: 1 alive-counter gap(s)",
+    ]
+
+
+def test_expected_counts_must_match_exactly(db, tmp_path) -> None:
+    report = checker.check_capture(_lockstep_log(db, 30), db)
+    assert report.problems(10, {"BlowerCommand": 30, "BlowerStatus": 30}) == []
+    assert report.problems(10, {"BlowerCommand": 31}) == [
+        "BlowerCommand: 30 frame(s) captured, the rig counted 31"
+    ]
+    log = tmp_path / "capture.log"
+    log.write_text("\n".join(_lockstep_log(db, 30)) + "\n")
+    assert checker.main([str(log), "--min-frames", "1", "--expect", "BlowerStatus=30"]) == 0
+    assert checker.main([str(log), "--min-frames", "1", "--expect", "BlowerStatus=29"]) == 1
+    assert checker.main([str(log), "--expect", "BlowerStatus"]) == 2
+
+
+def _frame_plain(db, name: str, values: dict, t: float) -> str:
+    """A frame without a checksum byte of ours (SimControl has none)."""
+    message = db.get_message_by_name(name)
+    return f"({t:.6f}) vcan0 {message.frame_id:03X}#{message.encode(values).hex().upper()}"
