@@ -49,6 +49,7 @@ from hil.records import CHANNEL_INDEX, RunEvent, SampleBlock
 
 DEFAULT_PORT = 9876
 LOOPBACK = "127.0.0.1"
+WINDOW_S = 12.0  # s of samples the live plots show, back from the time cursor
 
 # entity group -> (series label, channel or derived name), in plotting order.
 _SERIES = {
@@ -60,20 +61,14 @@ _SERIES = {
     "timing": (("latency ms", "latency_ms"),),
 }
 _TRUTH_ONLY = {"p_aw", "error_patient", "q_patient", "q_leak", "volume"}
-_COLORS = {
-    "target": (150, 150, 150),
-    "measured": (31, 119, 180),
-    "p_aw": (255, 127, 14),
-    "error": (31, 119, 180),
-    "error_patient": (255, 127, 14),
-    "command": (44, 160, 44),
-    "rc_output": (214, 39, 40),
-    "q_patient": (148, 103, 189),
-    "q_leak": (140, 86, 75),
-    "volume": (23, 190, 207),
-    "latency_ms": (127, 127, 127),
+# Colour by controller (integral: blues, RC: oranges), then by the series' place in its entity;
+# the target is grey for both, so the two runs overlay on one plot and stay apart.
+_PALETTES = {
+    "integral": ((70, 130, 230), (150, 200, 255), (40, 80, 160)),
+    "rc": ((255, 127, 14), (255, 215, 90), (220, 50, 40)),
 }
-_CONTROLLER_SHADE = {"integral": 0.55, "rc": 1.0}
+_OTHER_PALETTE = ((60, 180, 90), (150, 230, 160), (30, 120, 60))
+_TARGET_COLOR = (170, 170, 170)
 _LEVELS = {"info": "INFO", "warning": "WARN", "fault": "ERROR"}
 
 
@@ -81,16 +76,27 @@ def blueprint():
     """Layout: tracking left, flow/volume/learning in the middle, design and log right."""
     import rerun.blueprint as rrb
 
+    # Sample plots follow the newest data over a window of a few breaths (a whole run at 500 Hz
+    # is a smear); the per-breath plot shows every breath.
+    window = rrb.VisibleTimeRange(
+        "time",
+        start=rrb.TimeRangeBoundary.cursor_relative(seconds=-WINDOW_S),
+        end=rrb.TimeRangeBoundary.cursor_relative(),
+    )
+
+    def samples(origin: str, name: str):
+        return rrb.TimeSeriesView(origin=origin, name=name, time_ranges=window)
+
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.TimeSeriesView(origin="/pressure", name="Airway pressure, mbar"),
-                rrb.TimeSeriesView(origin="/error", name="Tracking error, mbar"),
-                rrb.TimeSeriesView(origin="/command", name="Blower command and RC output, mbar"),
+                samples("/pressure", "Airway pressure, mbar"),
+                samples("/error", "Tracking error, mbar"),
+                samples("/command", "Blower command and RC output, mbar"),
             ),
             rrb.Vertical(
-                rrb.TimeSeriesView(origin="/flow", name="Flow, L/s"),
-                rrb.TimeSeriesView(origin="/volume", name="Volume, L"),
+                samples("/flow", "Flow, L/s"),
+                samples("/volume", "Volume, L"),
                 rrb.TimeSeriesView(origin="/breath_e2", name="Error 2-norm per breath, mbar"),
             ),
             rrb.Tabs(
@@ -99,17 +105,26 @@ def blueprint():
                 rrb.TextDocumentView(origin="/design/summary", name="Design"),
                 rrb.TextLogView(origin="/events", name="Events"),
                 rrb.TextDocumentView(origin="/run", name="Run"),
-                rrb.TimeSeriesView(origin="/timing", name="Tick latency, ms"),
+                samples("/timing", "Tick latency, ms"),
             ),
-            column_shares=[2, 2, 1.5],
+            column_shares=[2, 2, 1.6],
         ),
-        collapse_panels=False,
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed"),
     )
 
 
-def _shade(rgb: tuple[int, int, int], controller: str) -> list[int]:
-    f = _CONTROLLER_SHADE.get(controller, 0.8)
-    return [int(255 - (255 - c) * f) for c in rgb]
+def _series_colors(controller: str, names: list[str]) -> list[list[int]]:
+    palette = _PALETTES.get(controller, _OTHER_PALETTE)
+    colors, k = [], 0
+    for name in names:
+        if name == "target":
+            colors.append(list(_TARGET_COLOR))
+        else:
+            colors.append(list(palette[k % len(palette)]))
+            k += 1
+    return colors
 
 
 def _metadata_markdown(metadata: Mapping[str, Any]) -> str:
@@ -189,7 +204,7 @@ class RerunLogger:
                 f"{group}/{controller}",
                 rr.SeriesLines(
                     names=[f"{controller} {label}" for label, _ in series],
-                    colors=[_shade(_COLORS[name], controller) for _, name in series],
+                    colors=_series_colors(controller, [name for _, name in series]),
                     widths=[1.5] * len(series),
                 ),
                 static=True,
@@ -197,7 +212,7 @@ class RerunLogger:
         k = 2 if self._truth[controller] else 1
         points = rr.SeriesPoints(
             names=[f"{controller} e2 sensor", f"{controller} e2 patient"][:k],
-            colors=[_shade((31, 119, 180), controller), _shade((255, 127, 14), controller)][:k],
+            colors=_series_colors(controller, ["e2_sensor", "e2_patient"])[:k],
             marker_sizes=[4.0, 4.0][:k],
         )
         self._static(f"breath_e2/{controller}", points)
