@@ -285,16 +285,19 @@ def _rerun_executable() -> str:
     return found
 
 
-def spawn_viewer(port: int = DEFAULT_PORT, *, timeout_s: float = 20.0) -> None:
+def spawn_viewer(
+    port: int = DEFAULT_PORT, *, timeout_s: float = 20.0, executable: str | None = None
+) -> subprocess.Popen | None:
     """Start a native Rerun viewer listening on 127.0.0.1:``port`` unless one already listens.
 
     The viewer outlives the run (its own session); ``rerun`` binds 0.0.0.0 by default, hence
-    ``--bind``.
+    ``--bind``. Returns the viewer process, or None if one was already listening.
+    ``executable`` replaces the ``rerun`` found beside the interpreter or on PATH.
     """
     if _port_open(port):
-        return
+        return None
     viewer = subprocess.Popen(
-        [_rerun_executable(), "--bind", LOOPBACK, "--port", str(port)],
+        [executable or _rerun_executable(), "--bind", LOOPBACK, "--port", str(port)],
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -316,6 +319,7 @@ def spawn_viewer(port: int = DEFAULT_PORT, *, timeout_s: float = 20.0) -> None:
                 accepted="a desktop session for the viewer, or --rrd FILE to save instead",
             )
         time.sleep(0.1)
+    return viewer
 
 
 def open_recording(

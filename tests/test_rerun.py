@@ -3,7 +3,12 @@ API (rerun.chunk.RrdReader)."""
 
 from __future__ import annotations
 
+import socket
+import subprocess
+import sys
+import time
 from collections import defaultdict
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -11,10 +16,10 @@ import pytest
 from rerun.chunk import RrdReader
 from test_recording import PERIOD, TS, synthetic_block, synthetic_breaths, write_synthetic_run
 
-from drivers.errors import ConfigError
+from drivers.errors import BenchError, ConfigError
 from hil.cli import main
 from hil.records import RunEvent
-from hil.rerun_sink import RerunSink, open_recording
+from hil.rerun_sink import RerunSink, open_recording, spawn_viewer
 
 
 def design_plots():
@@ -94,7 +99,9 @@ def test_live_sink_saves_an_rrd_with_the_expected_entities_and_values(tmp_path):
     assert views["Airway pressure, mbar"] == "/pressure"
     assert views["Error 2-norm per breath, mbar"] == "/breath_e2"
     assert views["|Q(1 - T_i L)|"] == "/design/stability"
-    assert {"Tracking error, mbar", "Flow, L/s", "Volume, L", "FRFs and fit", "Events"} <= set(views)
+    assert {"Tracking error, mbar", "Flow, L/s", "Volume, L", "FRFs and fit", "Events"} <= set(
+        views
+    )
 
 
 def blueprint_views(path) -> dict[str, str]:
@@ -155,3 +162,92 @@ def test_hil_view_of_a_damaged_file_names_it_and_exits_2(tmp_path, capsys):
 def test_a_rerun_destination_is_required():
     with pytest.raises(ConfigError, match="no Rerun destination"):
         open_recording()
+
+
+# A stand-in for the `rerun` executable: listens where it is told and says where, so the test
+# sees exactly the address a spawned viewer would bind.
+_STAND_IN_VIEWER = """#!{python}
+import socket, sys, time
+args = sys.argv[1:]
+bind, port = args[args.index("--bind") + 1], int(args[args.index("--port") + 1])
+if {fail}:
+    sys.exit(1)
+s = socket.socket()
+s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+s.bind((bind, port))
+s.listen()
+open({report!r}, "w").write(f"{{bind}} {{port}}")
+time.sleep(30)
+"""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _stand_in(tmp_path, *, fail: bool):
+    report = tmp_path / "bound.txt"
+    script = tmp_path / "rerun"
+    script.write_text(_STAND_IN_VIEWER.format(python=sys.executable, fail=fail, report=str(report)))
+    script.chmod(0o755)
+    return script, report
+
+
+def test_spawned_viewer_binds_loopback_only(tmp_path):
+    script, report = _stand_in(tmp_path, fail=False)
+    port = _free_port()
+    viewer = spawn_viewer(port, executable=str(script), timeout_s=10)
+    try:
+        assert report.read_text() == f"127.0.0.1 {port}"
+        assert spawn_viewer(port, executable=str(script)) is None  # one listens: reuse it
+    finally:
+        viewer.kill()
+        viewer.wait(timeout=5)
+
+
+def test_viewer_that_cannot_start_is_a_clear_error(tmp_path):
+    script, _ = _stand_in(tmp_path, fail=True)
+    with pytest.raises(BenchError, match="exited at start"):
+        spawn_viewer(_free_port(), executable=str(script), timeout_s=10)
+
+
+def test_live_sink_streams_to_a_running_viewer(tmp_path):
+    """--connect against a real (headless) Rerun viewer on loopback; needs a Vulkan driver
+    (Debian: mesa-vulkan-drivers), else skipped."""
+    from rerun.experimental import ViewerClient
+
+    port = _free_port()
+    rerun_exe = Path(sys.executable).with_name("rerun")
+    viewer = subprocess.Popen(
+        [str(rerun_exe), "--headless", "--renderer", "vulkan", "--bind", "127.0.0.1",
+         "--port", str(port), "--window-size", "640x480"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 20
+        while True:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            if viewer.poll() is not None or time.monotonic() > deadline:
+                pytest.skip("no headless Rerun viewer here (no Vulkan driver?)")
+            time.sleep(0.2)
+        url = f"rerun+http://127.0.0.1:{port}/proxy"
+        sink = RerunSink(connect_url=url, block_when_full=True)
+        sink.start({"scenario": "adult"}, {})
+        sink.write_samples(synthetic_block("rc", 0, 500))
+        sink.close()
+        client = ViewerClient.connect(url)
+        deadline = time.monotonic() + 10
+        while True:
+            schema = client.get_recording_schema()
+            paths = {e.entity_path for e in schema.entities}
+            if "/pressure/rc" in paths or time.monotonic() > deadline:
+                break
+            time.sleep(0.5)
+        assert {"/pressure/rc", "/error/rc", "/command/rc", "/flow/rc"} <= paths
+    finally:
+        viewer.kill()
+        viewer.wait(timeout=10)
