@@ -357,12 +357,23 @@ class BatchMcapWriter:
         Uncompressed bytes after which the open chunk is closed.
     compression
         ``"zstd"``, ``"lz4"`` or ``""``.
+    message_indexes
+        Write a message index after each chunk (16 bytes per message, uncompressed). MCAP makes
+        them optional: without them a reader scans the (small) chunk a time range points to.
     """
 
-    def __init__(self, stream, *, chunk_size: int = 1 << 20, compression: str = "zstd"):
+    def __init__(
+        self,
+        stream,
+        *,
+        chunk_size: int = 1 << 20,
+        compression: str = "zstd",
+        message_indexes: bool = True,
+    ):
         from mcap.records import Statistics
 
         self._stream = stream
+        self._message_indexes = message_indexes
         self._chunk_size = chunk_size
         self._compression = compression
         if compression == "zstd":
@@ -531,7 +542,7 @@ class BatchMcapWriter:
         chunk_length = self._stream.tell() - chunk_start
         index_offsets = {}
         index_start = self._stream.tell()
-        for channel_id in sorted(self._index_times):
+        for channel_id in sorted(self._index_times) if self._message_indexes else ():
             times = np.concatenate(self._index_times[channel_id])
             offsets = np.concatenate(self._index_offsets[channel_id])
             order = np.argsort(times, kind="stable")  # message indexes are in log-time order
@@ -709,6 +720,10 @@ class McapRecorder:
         ``block_when_full`` (a run with no deadlines has nobody to yield to).
     nice
         Nice increment of the logger thread, so the control thread wins the CPU (0: unchanged).
+    message_indexes
+        Write MCAP message indexes (optional in MCAP; readers then scan the chunk a time range
+        points to). Off by default: at 16 uncompressed bytes per message they would double the
+        file (measured: 240 instead of 123 MB per hour at 500 Hz).
     writer
         ``"batch"`` (default): :class:`BatchMcapWriter`, about 3x the samples per second;
         ``"mcap"``: the mcap library's ``Writer``, one ``add_message`` per message (the reference).
@@ -730,9 +745,10 @@ class McapRecorder:
         writer: str = "batch",
         yield_gil: bool | None = None,
         nice: int = 5,
+        message_indexes: bool = False,
         wall_clock_ns=time.time_ns,
     ):
-        from mcap.writer import CompressionType, Writer
+        from mcap.writer import CompressionType, IndexType, Writer
 
         compressions = {
             "zstd": CompressionType.ZSTD,
@@ -757,10 +773,15 @@ class McapRecorder:
                 self._file,
                 chunk_size=chunk_size,
                 compression="" if compression == "none" else compression,
+                message_indexes=message_indexes,
             )
         elif writer == "mcap":
+            indexes = IndexType.ALL if message_indexes else IndexType.ALL & ~IndexType.MESSAGE
             self._writer = Writer(
-                self._file, chunk_size=chunk_size, compression=compressions[compression]
+                self._file,
+                chunk_size=chunk_size,
+                compression=compressions[compression],
+                index_types=indexes,
             )
         else:
             self._file.close()

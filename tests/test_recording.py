@@ -393,7 +393,7 @@ def test_batch_writer_matches_the_mcap_library_writer_message_for_message(tmp_pa
         files[writer] = tmp_path / f"{writer}.mcap"
         write_synthetic_run(
             files[writer], breaths=3, writer=writer, chunk_size=64 * 1024,
-            wall_clock_ns=lambda: 1_700_000_000_000_000_000,
+            wall_clock_ns=lambda: 1_700_000_000_000_000_000, message_indexes=True,
         )  # fmt: skip
     lib, batch = (_all_messages(files[w]) for w in ("mcap", "batch"))
     assert len(batch) == len(lib) > 4 * 2 * 3 * PERIOD
@@ -415,13 +415,23 @@ def test_batch_writer_matches_the_mcap_library_writer_message_for_message(tmp_pa
     assert summaries["batch"][3].keys() == summaries["mcap"][3].keys()
 
 
+def test_without_message_indexes_the_library_reader_still_filters_by_topic(tmp_path):
+    path = tmp_path / "noidx.mcap"
+    write_synthetic_run(path, breaths=2, chunk_size=32 * 1024)  # the default: no indexes
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        assert all(not c.message_index_offsets for c in reader.get_summary().chunk_indexes)
+        got = [m.sequence for _, _, m in reader.iter_messages(topics=["/rc/truth"])]
+    assert got == list(range(2 * PERIOD))
+
+
 def test_batch_writer_message_indexes_point_at_their_messages(tmp_path):
     """Every message index entry (log time, offset) names a message record in its chunk."""
     from mcap.records import Chunk, MessageIndex
     from mcap.stream_reader import StreamReader, breakup_chunk
 
     path = tmp_path / "idx.mcap"
-    write_synthetic_run(path, breaths=2, chunk_size=32 * 1024)
+    write_synthetic_run(path, breaths=2, chunk_size=32 * 1024, message_indexes=True)
     checked = 0
     with open(path, "rb") as fh:
         chunk = None
