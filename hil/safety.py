@@ -15,9 +15,11 @@ Alarms, their thresholds (:class:`SafetyLimits` defaults) and reactions
     late). Safe state: the command of that same tick
     is 0 (within 0 samples of detection).
 ``outlet_high_pressure`` (safe state; needs a blower status)
-    blower outlet pressure > ``p_high`` + ``outlet_allowance_mbar`` [5]. The airway can only be
+    blower outlet pressure > ``p_high`` + ``outlet_allowance_mbar`` [2]. The airway can only be
     fed by the outlet, so this bounds p_aw even when the airway sensor lies (offset, stuck).
-``sensor_invalid`` (bridge + freeze learning, then safe state)
+    (The shipped RC takes the outlet up to 0.7 mbar above the limit in its first learned breath,
+    on ``iso-3``.)
+``sensor_invalid`` (bridge with learning off, then safe state)
     a sample that is NaN, outside [``sensor_min_mbar``, ``sensor_max_mbar``] [-5, 100],
     flagged SENSOR_FAULT / OVER_RANGE / STALE by the sensor, or that steps further than physics
     allows from the last good sample: up by more than ``max_rise_step_mbar`` [6] per elapsed
@@ -141,7 +143,7 @@ class SafetyLimits:
     high_pressure_mbar: float | None = None
     high_pressure_margin_mbar: float = 12.0
     high_pressure_abs_mbar: float = 60.0
-    outlet_allowance_mbar: float = 5.0
+    outlet_allowance_mbar: float = 2.0
     sensor_min_mbar: float = -5.0
     sensor_max_mbar: float = 100.0
     max_rise_step_mbar: float = 6.0

@@ -371,7 +371,8 @@ def test_the_monitor_is_transparent_on_a_healthy_run(name):
     "name", ["adult", "pediatric", "baby"] + [f"iso-{i}" for i in range(1, 22)]
 )
 def test_no_false_alarm_on_any_shipped_scenario(name):
-    result, mon, _ = _run(name, 12)
+    idle = FaultSchedule(fault=(parse_fault_option("sensor_offset@0s,offset_mbar=0"),))
+    result, mon, _ = _run(name, 12, idle)  # a FaultyPlant: with the blower status checks
     assert [e.kind for e in result.events] == ["armed"], [e.message for e in result.events]
     assert mon.frozen_ticks == 0
 

@@ -19,7 +19,8 @@ the end of the run, so the pressure after it is seen). Reported per case:
   and read back (``read_run``) with every event and every sample, and every alarm that started
   either ended or led to the safe state.
 
-Targets: peak p_aw < high-pressure limit + 2 mbar; detection and safe state within the times
+Targets: peak p_aw < high-pressure limit + 3 mbar (the outlet allowance of 2 mbar + 1 mbar of
+reaction); detection and safe state within the times
 stated per alarm in :data:`DETECTION_TARGET_MS` (and safe state 0 ms after detection);
 re-convergence within 5 breaths where recovery is possible.
 """
@@ -50,14 +51,16 @@ from virtual_bench.faults import (
     parse_fault_option,
 )
 
-P_AW_MARGIN_MBAR = 2.0
+P_AW_MARGIN_MBAR = 3.0  # the outlet allowance (2 mbar) + 1 mbar of reaction (1 sample of rise)
 TARGET_RECONVERGE_BREATHS = 5
 RECONVERGE_TOLERANCE = 0.10
 RECONVERGE_ABS_MBAR = 0.5
 # Stated detection times, ms from the fault's start (sensor delay of 12 samples included).
 DETECTION_TARGET_MS = {
-    "high_pressure": 2.0,  # from the sample above the limit
-    "outlet_high_pressure": 2.0,
+    # The pressure limits trip on the first sample above them (tests/test_safety.py); from the
+    # fault's start that depends on how fast the fault drives the pressure up: no target here.
+    "high_pressure": None,
+    "outlet_high_pressure": None,
     "sensor_invalid": 2.0,
     "sensor_noisy": 60.0,
     "sensor_lost": 25.0,
@@ -105,7 +108,12 @@ def default_cases() -> list[FaultCase]:
     Faults start 0.3 s into breath 6 (mid-inspiration) unless said otherwise."""
     return [
         _case("disconnect", "disconnect@6.1-7", expect=("disconnection",)),
-        _case("occlusion", "occlusion@6.1", expect=("occlusion",), recoverable=False),
+        _case(
+            "occlusion",
+            "occlusion@6.1",
+            expect=("occlusion", "outlet_high_pressure"),  # whichever trips first
+            recoverable=False,
+        ),
         _case(
             "patient R 50->25, C 10->20 mL/mbar",
             "patient@6,resistance=25,compliance=0.02",
@@ -113,6 +121,12 @@ def default_cases() -> list[FaultCase]:
         ),
         _case("sensor stuck", "sensor_stuck@6.3", expect=("sensor_stuck",), recoverable=False),
         _case("sensor offset -3 mbar", "sensor_offset@6.1,offset_mbar=-3", recoverable=True),
+        _case(
+            "sensor offset -11 mbar",
+            "sensor_offset@6.1,offset_mbar=-11",
+            expect=("outlet_high_pressure",),
+            recoverable=False,
+        ),
         _case(
             "sensor offset +8 mbar",
             "sensor_offset@6.1,offset_mbar=8",
@@ -487,7 +501,46 @@ def run_cases(
         "nominal_e2_sensor": ref["e2_sensor"],
         "cases": out,
         "all_pass": all(c["pass"] for c in out) and not ref["alarms"],
+        "speed_vs_real_time": loop_speed(scenario, design),
     }
+
+
+def loop_speed(scenario, design, n_breaths: int = 6, repeats: int = 3) -> dict[str, float]:
+    """Direct-loop speed (multiple of real time, median of ``repeats``) of the RC without a
+    monitor, with the monitor on the plain plant, and with the monitor and a FaultyPlant that
+    reports a blower status every tick (what this benchmark runs)."""
+    import statistics
+
+    from hil.session import make_controller, profile_for
+    from virtual_bench.plant import make_plant
+
+    profile = profile_for(scenario)
+    n = n_breaths * profile.period_samples
+    idle = FaultSchedule(fault=(FaultSpec(kind="sensor_offset", start_s=1e9),))
+
+    def one(mode: str) -> float:
+        plant = make_plant(scenario)
+        controller = make_controller("rc", scenario, profile, design)
+        monitor = None
+        if mode == "faulty_plant_monitor":
+            plant = FaultyPlant(plant, idle, profile.period_samples * profile.ts)
+        if mode != "no_monitor":
+            monitor = SafetyMonitor(
+                controller,
+                peep=profile.peep,
+                ipap=profile.ipap,
+                ts=profile.ts,
+                period_samples=profile.period_samples,
+                blower_status=getattr(plant, "blower_status", None),
+                sensor_status=(lambda: plant.sensor_status)
+                if mode == "faulty_plant_monitor"
+                else None,
+            )
+        log = _new_log(profile, n, ())
+        return run_direct(plant, controller, log, n, monitor=monitor).speed_vs_real_time
+
+    modes = ("no_monitor", "monitor", "faulty_plant_monitor")
+    return {m: statistics.median(one(m) for _ in range(repeats)) for m in modes}
 
 
 def _run_nominal(case, scenario, design, n_breaths, seed):
@@ -570,10 +623,12 @@ def _fmt(value, spec="{:.1f}", none="-") -> str:
 
 
 def _print_table(out: dict[str, Any]) -> None:
+    import sys
+
     from rich.console import Console
     from rich.table import Table
 
-    console = Console()
+    console = Console(width=None if sys.stdout.isatty() else 160)
     table = Table(
         title=f"faults on {out['scenario']}, RC with the default design, {out['breaths']} breaths "
         f"(peak p_aw judged against limit + {out['p_aw_margin_mbar']:g} mbar)",
@@ -585,6 +640,7 @@ def _print_table(out: dict[str, Any]) -> None:
         "detect ms",
         "target ms",
         "safe +ms",
+        "outlet off ms",
         "peak p_aw",
         "limit",
         "froze",
@@ -600,6 +656,11 @@ def _print_table(out: dict[str, Any]) -> None:
             _fmt(c["detection_ms"]),
             _fmt(c["detection_target_ms"], "{:.0f}"),
             _fmt(c["safe_state_after_cause_ms"], "{:.0f}"),
+            _fmt(
+                c["outlet_below_1mbar_after_safe_state_ms"],
+                "{:.0f}",
+                "never" if c["safe_state"] else "-",
+            ),
             _fmt(c["peak_p_aw_mbar"]),
             _fmt(c["high_pressure_limit_mbar"]),
             _fmt(c["learning_froze"]),
@@ -608,6 +669,12 @@ def _print_table(out: dict[str, Any]) -> None:
             _fmt(c["pass"]),
         )
     console.print(table)
+    speed = out["speed_vs_real_time"]
+    console.print(
+        "direct loop, x real time (median of 3): "
+        f"no monitor {speed['no_monitor']:.0f}, monitor {speed['monitor']:.0f}, "
+        f"monitor + fault plant {speed['faulty_plant_monitor']:.0f}"
+    )
     console.print(
         f"fault-free run: alarms {out['nominal_alarms'] or 'none'}; all pass: "
         f"{'yes' if out['all_pass'] else 'no'}; {out.get('wall_time_s', 0):.1f} s"
