@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from drivers.errors import ConfigError
+from drivers.errors import BenchError, ConfigError
 from hil.recording import (
     DESIGN_PLOTS_ATTACHMENT,
     METADATA_ATTACHMENT,
@@ -456,3 +456,13 @@ def test_batch_writer_message_indexes_point_at_their_messages(tmp_path):
                     assert message.log_time == log_time
                     checked += 1
     assert checked >= 2 * 4 * 2 * PERIOD
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
+def test_a_failing_disk_is_reported_at_close_and_never_blocks_the_writer():
+    recorder = McapRecorder("/dev/full", fsync=False)  # every write: ENOSPC
+    recorder.start({}, {})
+    for lo in range(0, 250 * 20, 250):
+        recorder.write_samples(synthetic_block("rc", lo, 250))
+    with pytest.raises(BenchError, match="recording failed"):
+        recorder.close()
