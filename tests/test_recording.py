@@ -413,6 +413,13 @@ def test_batch_writer_matches_the_mcap_library_writer_message_for_message(tmp_pa
             assert summary.statistics.chunk_count == len(summary.chunk_indexes) > 1
     assert summaries["batch"][:3] == summaries["mcap"][:3]
     assert summaries["batch"][3].keys() == summaries["mcap"][3].keys()
+    # read_run reads both layouts (the library puts schemas and channels inside chunks).
+    runs = {w: read_run(p) for w, p in files.items()}
+    for c in ("integral", "rc"):
+        for name in SAMPLE_CHANNELS:
+            np.testing.assert_array_equal(
+                runs["batch"].samples[c][name], runs["mcap"].samples[c][name]
+            )
 
 
 def test_without_message_indexes_the_library_reader_still_filters_by_topic(tmp_path):
