@@ -4,6 +4,7 @@ their resolution into the objects the runs take. Resolved once, here, at the edg
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from drivers.errors import ConfigError
@@ -70,13 +71,15 @@ def open_sinks(args: argparse.Namespace, prefix: str, *, lockstep: bool) -> list
         if not path.parent.exists():
             path.parent.mkdir(parents=True, exist_ok=True)
         sinks.append(McapRecorder(path, block_when_full=lockstep))
-        print(f"recording to {path}")
+        print(f"recording to {path}", file=sys.stderr)  # stdout may carry --json
     if args.rerun or args.rrd:
         try:
             from hil.rerun_sink import RerunSink
         except ImportError as exc:
             raise ConfigError(f"Rerun is not available: {exc}", where="--rerun") from None
-        sinks.append(RerunSink(spawn=args.rerun, rrd_path=args.rrd, name=prefix))
+        sinks.append(
+            RerunSink(spawn=args.rerun, rrd_path=args.rrd, name=prefix, block_when_full=lockstep)
+        )
     return sinks
 
 
