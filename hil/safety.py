@@ -15,10 +15,14 @@ Alarms, their thresholds (:class:`SafetyLimits` defaults) and reactions
     late). Safe state: the command of that same tick
     is 0 (within 0 samples of detection).
 ``outlet_high_pressure`` (safe state; needs a blower status)
-    blower outlet pressure > ``p_high`` + ``outlet_allowance_mbar`` [2]. The airway can only be
-    fed by the outlet, so this bounds p_aw even when the airway sensor lies (offset, stuck).
-    (The shipped RC takes the outlet up to 0.7 mbar above the limit in its first learned breath,
-    on ``iso-3``.)
+    blower outlet pressure > ``p_high`` + ``outlet_allowance_mbar`` [5] for ``outlet_samples``
+    [50 = 100 ms], or > ``p_high`` + ``outlet_hard_allowance_mbar`` [20] at once. The airway is
+    fed only by the outlet, so this bounds p_aw even when the airway sensor lies; a sensor that
+    reads a few mbar low on a plateau is caught sooner by the occlusion check (command far above
+    the reading). The allowances let the fast filling of a large lung through, where the hose
+    drop is large: on ``iso-3`` the shipped RC holds the outlet 12.7 mbar above IPAP (0.7 above
+    the limit) for 25 samples every breath while p_aw stays 0.3 mbar above IPAP, and after the
+    lung doubles (C = 41 mL/mbar) it drives the outlet to 58 mbar with p_aw at IPAP + 2.7.
 ``sensor_invalid`` (bridge with learning off, then safe state)
     a sample that is NaN, outside [``sensor_min_mbar``, ``sensor_max_mbar``] [-5, 100],
     flagged SENSOR_FAULT / OVER_RANGE / STALE by the sensor, or that steps further than physics
@@ -59,15 +63,18 @@ Alarms, their thresholds (:class:`SafetyLimits` defaults) and reactions
     shipped design: relearning from a settled integral loop overshoots IPAP by 19 mbar on
     ``pediatric`` in the first learned breath.)
 ``occlusion`` (safe state)
-    command - measured > ``occlusion_drop_mbar`` [15] while measured >= ``disconnect_fraction``
+    command - measured > ``occlusion_drop_mbar`` [8] while measured >= ``disconnect_fraction``
     of the command, for ``occlusion_samples`` [100 = 200 ms]: the blower pushes and the airway
     does not follow (a blocked inspiratory line). A complete occlusion upstream of the pilot line
     looks like a disconnection to a pressure-only bench and is reported as one.
 ``blower_fault`` (safe state; needs a blower status)
     latched fault bits (watchdog, over-pressure, over-temperature); a status older than
-    ``status_max_age_s`` [50 ms]; or an outlet that does not follow the command: |outlet -
-    command ``blower_delay_samples`` [1] earlier| > ``blower_tracking_mbar`` [10] for
-    ``blower_tracking_samples`` [40 = 80 ms] (a stall, or a blower that ignores commands).
+    ``status_max_age_s`` [50 ms]; or an outlet that does not follow the command: the outlet
+    more than ``blower_tracking_mbar`` [4] from what the command should give (the command
+    ``blower_delay_samples`` [1] earlier through a first-order lag of ``blower_time_constant_s``
+    [15 ms], the blower's documented dynamics) for ``blower_tracking_samples`` [40 = 80 ms]: a
+    stall, or a blower that ignores commands (detected once the command moves away from what
+    the blower holds).
 
 Start-up: the disconnection check is armed when the measured pressure first reaches the
 reconnection pressure (pressurising from ambient is not a disconnection); not pressurised within
@@ -143,7 +150,9 @@ class SafetyLimits:
     high_pressure_mbar: float | None = None
     high_pressure_margin_mbar: float = 12.0
     high_pressure_abs_mbar: float = 60.0
-    outlet_allowance_mbar: float = 2.0
+    outlet_allowance_mbar: float = 5.0
+    outlet_samples: int = 50
+    outlet_hard_allowance_mbar: float = 20.0
     sensor_min_mbar: float = -5.0
     sensor_max_mbar: float = 100.0
     max_rise_step_mbar: float = 6.0
@@ -166,10 +175,11 @@ class SafetyLimits:
     settle_error_mbar: float = 2.0
     settle_samples: int = 25
     settle_timeout_samples: int = 250
-    occlusion_drop_mbar: float = 15.0
+    occlusion_drop_mbar: float = 8.0
     occlusion_samples: int = 100
     blower_delay_samples: int = 1
-    blower_tracking_mbar: float = 10.0
+    blower_time_constant_s: float = 0.015
+    blower_tracking_mbar: float = 4.0
     blower_tracking_samples: int = 40
     status_max_age_s: float = 0.05
     startup_timeout_samples: int = 500
@@ -295,6 +305,8 @@ class SafetyMonitor:
         self.peep, self.ipap = float(peep), float(ipap)
         self.p_high = lim.high_pressure_limit(self.ipap)
         self.p_outlet_high = self.p_high + lim.outlet_allowance_mbar
+        self.p_outlet_hard = self.p_high + lim.outlet_hard_allowance_mbar
+        self._blower_alpha = 1.0 - math.exp(-self.ts / lim.blower_time_constant_s)
         self.p_standby = max(self.peep, lim.standby_min_mbar)
         self.p_reconnect = lim.reconnect_fraction * self.p_standby
         self._blower_status = blower_status
@@ -332,6 +344,8 @@ class SafetyMonitor:
         self._low = 0
         self._high_drop = 0
         self._tracking = 0
+        self._outlet_high = 0
+        self._outlet_model = 0.0
         self._standby = False
         self._reconnected = 0
         self._alarm_k = 0
@@ -589,25 +603,35 @@ class SafetyMonitor:
                         age_s=status.age_s,
                     )
                 if outlet > self.p_outlet_high:
-                    self.k = k + 1
-                    return self._safe_state(
-                        "outlet_high_pressure",
-                        f"blower outlet {outlet:.2f} mbar > {self.p_outlet_high:.2f} mbar",
-                        threshold=self.p_outlet_high,
-                        measured=outlet,
-                    )
+                    self._outlet_high += 1
+                    if self._outlet_high >= lim.outlet_samples or outlet > self.p_outlet_hard:
+                        self.k = k + 1
+                        return self._safe_state(
+                            "outlet_high_pressure",
+                            f"blower outlet {outlet:.2f} mbar > {self.p_outlet_high:.2f} mbar "
+                            f"for {self._outlet_high} samples (hard limit "
+                            f"{self.p_outlet_hard:.2f} mbar)",
+                            threshold=self.p_outlet_high,
+                            measured=outlet,
+                        )
+                else:
+                    self._outlet_high = 0
+                # The outlet the command should give: the blower's dead time and lag.
                 c = u_hist[(k - lim.blower_delay_samples) % _HISTORY]
-                if abs(outlet - c) > lim.blower_tracking_mbar:
+                expected = self._outlet_model
+                expected += self._blower_alpha * (c - expected)
+                self._outlet_model = expected
+                if abs(outlet - expected) > lim.blower_tracking_mbar:
                     self._tracking += 1
                     if self._tracking >= lim.blower_tracking_samples:
                         self.k = k + 1
                         return self._safe_state(
                             "blower_fault",
-                            f"outlet {outlet:.2f} mbar does not follow the command {c:.2f} mbar "
-                            f"(> {lim.blower_tracking_mbar:g} mbar apart for {self._tracking} "
-                            "samples)",
+                            f"outlet {outlet:.2f} mbar does not follow the command: expected "
+                            f"{expected:.2f} mbar (> {lim.blower_tracking_mbar:g} mbar apart for "
+                            f"{self._tracking} samples)",
                             measured=outlet,
-                            command=c,
+                            expected=expected,
                         )
                 else:
                     self._tracking = 0

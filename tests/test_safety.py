@@ -301,7 +301,7 @@ def test_occlusion_after_its_persistence_is_the_safe_state():
     [
         (BlowerStatus(10.0, 0.0, 0x02, 0, 0.0), "blower_fault"),  # latched over-pressure bit
         (BlowerStatus(10.0, 0.0, 0, 0, 0.2), "blower_fault"),  # 200 ms old
-        (BlowerStatus(52.5, 0.0, 0, 0, 0.0), "outlet_high_pressure"),  # > 47 + 5
+        (BlowerStatus(67.5, 0.0, 0, 0, 0.0), "outlet_high_pressure"),  # > 47 + 20: at once
     ],
 )
 def test_blower_status_alarms_trip_at_once(status, alarm):
@@ -310,13 +310,48 @@ def test_blower_status_alarms_trip_at_once(status, alarm):
     assert mon.safe_state_reason.startswith(alarm)
 
 
+def test_outlet_above_the_limit_trips_after_its_persistence():
+    lim = SafetyLimits()
+    outlet = 47.0 + lim.outlet_allowance_mbar + 0.1
+    mon, _ = monitor(Scripted(outlet), blower_status=lambda: BlowerStatus(outlet, 0.0, 0, 0, 0.0))
+    feed(mon, PEEP, PEEP, lim.outlet_samples - 1)
+    assert mon.fault is None
+    feed(mon, PEEP, PEEP, 1)
+    assert mon.safe_state_reason.startswith("outlet_high_pressure")
+
+
 def test_outlet_not_following_the_command_trips_after_its_persistence():
     lim = SafetyLimits()
     mon, _ = monitor(Scripted(30.0), blower_status=lambda: BlowerStatus(5.0, 0.0, 0, 0, 0.0))
-    feed(mon, PEEP, PEEP, lim.blower_tracking_samples)  # the first tick has no command yet
+    # the expected outlet (command through the 15 ms lag) leaves 5 +- 4 mbar within 4 samples
+    commands = feed(mon, PEEP, PEEP, lim.blower_tracking_samples)
+    assert mon.fault is None and commands[-1] == 30.0
+    n = 0
+    while mon.fault is None and n < 10:
+        feed(mon, PEEP, PEEP, 1)
+        n += 1
+    assert mon.safe_state_reason.startswith("blower_fault") and n <= 5
+
+
+def test_a_blower_that_follows_its_lag_is_no_fault():
+    """An outlet that follows the command through the documented blower lag never trips."""
+    import math as m
+
+    alpha = 1 - m.exp(-0.002 / 0.015)
+    state = {"p": 0.0, "u": 0.0}
+
+    def status():
+        return BlowerStatus(state["p"], 0.0, 0, 0, 0.0)
+
+    def command(n):
+        u = 30.0 if (n // 200) % 2 else 5.0  # square wave: steps of 25 mbar
+        state["p"] += alpha * (state["u"] - state["p"])  # the blower applies last tick's command
+        state["u"] = u
+        return u
+
+    mon, _ = monitor(Scripted(command), blower_status=status)
+    feed(mon, PEEP, PEEP, 2000)
     assert mon.fault is None
-    feed(mon, PEEP, PEEP, 1)
-    assert mon.safe_state_reason.startswith("blower_fault")
 
 
 def test_every_alarm_kind_is_named():

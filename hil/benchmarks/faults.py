@@ -66,8 +66,8 @@ DETECTION_TARGET_MS = {
     "sensor_lost": 25.0,
     "sensor_stuck": 150.0,
     "disconnection": 100.0,
-    "occlusion": 350.0,
-    "blower_fault": 150.0,
+    "occlusion": 500.0,  # 200 ms persistence after the command has wound up (slow at IPAP 15)
+    "blower_fault": 200.0,  # "ignores": 100 ms until the command moves, then 80 ms
 }
 
 
@@ -103,43 +103,76 @@ def _case(name: str, *specs: str, expect=(), recoverable=True) -> FaultCase:
     return FaultCase(name, FaultSchedule(name=name, fault=faults), tuple(expect), recoverable)
 
 
-def default_cases() -> list[FaultCase]:
-    """The shipped cases (``examples/faults/*.toml`` show the file format with some of them).
-    Faults start 0.3 s into breath 6 (mid-inspiration) unless said otherwise."""
+def default_cases(scenario=None) -> list[FaultCase]:
+    """The shipped cases for ``scenario`` (pediatric by default); ``examples/faults/*.toml`` show
+    the file format with some of them. Times follow the scenario's breath: "mid" is 30 % into the
+    inspiration of breath 6, "late" 0.1 s before its inspiration ends (a stuck sensor or a deaf
+    blower shows once the command moves); the patient change halves R and doubles C; the rate
+    goes up by 20 %."""
+    from virtual_bench.scenarios import get_scenario
+
+    scenario = scenario or get_scenario("pediatric")
+    v, p = scenario.ventilation, scenario.patient
+    period = v.period_s
+    mid = 6 * period + 0.3 * v.inspiratory_time_s
+    late = 6 * period + v.inspiratory_time_s - 0.1
+    breath7 = 7 * period
+    r2, c2 = p.resistance / 2, p.compliance * 2
+    rate2 = round(v.rate_per_min * 1.2, 1)
     return [
-        _case("disconnect", "disconnect@6.1-7", expect=("disconnection",)),
+        _case("disconnect", f"disconnect@{mid:.3f}s-{breath7:.3f}s", expect=("disconnection",)),
         _case(
             "occlusion",
-            "occlusion@6.1",
+            f"occlusion@{mid:.3f}s",
             expect=("occlusion", "outlet_high_pressure"),  # whichever trips first
             recoverable=False,
         ),
         _case(
-            "patient R 50->25, C 10->20 mL/mbar",
-            "patient@6,resistance=25,compliance=0.02",
-            recoverable=True,
+            f"patient R {p.resistance:g}->{r2:g}, C {p.compliance * 1e3:g}->{c2 * 1e3:g} mL/mbar",
+            f"patient@6,resistance={r2},compliance={c2}",
         ),
-        _case("sensor stuck", "sensor_stuck@6.3", expect=("sensor_stuck",), recoverable=False),
-        _case("sensor offset -3 mbar", "sensor_offset@6.1,offset_mbar=-3", recoverable=True),
+        _case(
+            "sensor stuck", f"sensor_stuck@{late:.3f}s", expect=("sensor_stuck",), recoverable=False
+        ),
+        _case("sensor offset -3 mbar", f"sensor_offset@{mid:.3f}s,offset_mbar=-3"),
         _case(
             "sensor offset -11 mbar",
-            "sensor_offset@6.1,offset_mbar=-11",
-            expect=("outlet_high_pressure",),
+            f"sensor_offset@{mid:.3f}s,offset_mbar=-11",
+            # reads low: the outlet check, or (a large step against a low IPAP) implausible
+            expect=("outlet_high_pressure", "occlusion", "sensor_invalid"),
             recoverable=False,
         ),
         _case(
             "sensor offset +8 mbar",
-            "sensor_offset@6.1,offset_mbar=8",
+            f"sensor_offset@{mid:.3f}s,offset_mbar=8",
             expect=("sensor_invalid",),
             recoverable=False,
         ),
-        _case("sensor noise burst", "sensor_noise@6.1-6.2,sigma_mbar=2", expect=("sensor_noisy",)),
-        _case("sensor NaN burst", "sensor_nan@6.1-6.103", expect=("sensor_invalid",)),
-        _case("sensor NaN", "sensor_nan@6.1", expect=("sensor_lost",), recoverable=False),
-        _case("sensor dead", "sensor_dead@6.1", expect=("sensor_lost",), recoverable=False),
-        _case("blower stall", "blower_stall@6.1", expect=("blower_fault",), recoverable=False),
-        _case("blower ignores", "blower_ignore@6.32", expect=("blower_fault",), recoverable=False),
-        _case("rate 20 -> 24 /min", "rate@6,rate_per_min=24", recoverable=True),
+        _case(
+            "sensor noise burst",
+            f"sensor_noise@{mid:.3f}s-{mid + 0.3:.3f}s,sigma_mbar=2",
+            expect=("sensor_noisy",),
+        ),
+        _case(
+            "sensor NaN burst",
+            f"sensor_nan@{mid:.3f}s-{mid + 0.009:.3f}s",
+            expect=("sensor_invalid",),
+        ),
+        _case("sensor NaN", f"sensor_nan@{mid:.3f}s", expect=("sensor_lost",), recoverable=False),
+        _case("sensor dead", f"sensor_dead@{mid:.3f}s", expect=("sensor_lost",), recoverable=False),
+        _case(
+            "blower stall",
+            f"blower_stall@{mid:.3f}s",
+            expect=("blower_fault", "disconnection"),  # the pressure falls away as from a leak
+            recoverable=False,
+        ),
+        _case(
+            "blower ignores",
+            f"blower_ignore@{late:.3f}s",
+            expect=("blower_fault",),
+            recoverable=False,
+        ),
+        _case(f"rate {v.rate_per_min:g} -> {rate2:g} /min", f"rate@6,rate_per_min={rate2}"),
     ]
 
 
@@ -590,7 +623,7 @@ def faults_command(args: argparse.Namespace) -> int:
         print(f"hil benchmark faults: {exc}")
         return 2
     if not cases:
-        cases = default_cases()
+        cases = default_cases(scenario)
     design = load_run_design(None)
     t0 = time.perf_counter()
     try:
