@@ -319,6 +319,38 @@ class SafetyMonitor:
         self.events: list[RunEvent] = []
         self.reset()
 
+    @classmethod
+    def for_direct_run(
+        cls,
+        controller,
+        profile,
+        plant,
+        *,
+        emit: Callable[[RunEvent], None] | None = None,
+        limits: SafetyLimits | None = None,
+        on_fault: Literal["hold", "end"] = "hold",
+        controller_name: str = "",
+    ) -> SafetyMonitor:
+        """A monitor for :func:`hil.loop.run_direct` on ``plant``: the profile (an
+        :class:`rc.profile.BreathProfile`) gives PEEP, IPAP, Ts and N; the plant's
+        ``blower_status()`` and ``sensor_status`` (a :class:`virtual_bench.faults.FaultyPlant`
+        has both) are used where it has them."""
+        blower = getattr(plant, "blower_status", None)
+        sensor = (lambda: plant.sensor_status) if hasattr(plant, "sensor_status") else None
+        return cls(
+            controller,
+            peep=profile.peep,
+            ipap=profile.ipap,
+            ts=profile.ts,
+            limits=limits,
+            blower_status=blower if callable(blower) else None,
+            sensor_status=sensor,
+            emit=emit,
+            on_fault=on_fault,
+            period_samples=profile.period_samples,
+            controller_name=controller_name,
+        )
+
     def reset(self) -> None:
         """Back to the start of a run: no alarm, no safe state, tick 0 (the controller is not
         touched)."""

@@ -502,3 +502,16 @@ def test_limits_change_the_thresholds():
     arm(mon)
     mon.step(IPAP, 30.5)
     assert mon.safe_state_reason.startswith("high_pressure")
+
+
+def test_for_direct_run_uses_what_the_plant_offers():
+    scenario = get_scenario("pediatric")
+    profile = DirectRun(scenario, 1).profile
+    controller = make_controller("rc", scenario, profile, load_run_design(None))
+    plain = SafetyMonitor.for_direct_run(controller, profile, make_plant(scenario))
+    assert plain._blower_status is None and plain._sensor_status is None
+    assert plain.period_samples == profile.period_samples and plain.p_high == 47.0
+    schedule = FaultSchedule(fault=(parse_fault_option("sensor_dead@0.5s"),))
+    plant = FaultyPlant(make_plant(scenario), schedule, 3.0)
+    guarded = SafetyMonitor.for_direct_run(controller, profile, plant)
+    assert guarded._blower_status is not None and guarded._sensor_status is not None
