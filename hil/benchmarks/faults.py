@@ -183,7 +183,11 @@ def register(subparsers) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--scenario", default="pediatric", help="scenario (default pediatric)")
+    parser.add_argument(
+        "--scenario",
+        default="pediatric",
+        help="scenario (default pediatric), or 'all' for a summary over the 24 named ones",
+    )
     parser.add_argument("--breaths", type=int, default=14, help="breaths per case (default 14)")
     parser.add_argument("--seed", type=int, default=0, help="plant noise seed (default 0)")
     parser.add_argument(
@@ -607,6 +611,8 @@ def _passes(fig: dict[str, Any]) -> bool:
 
 # -- the command -----------------------------------------------------------------------------------
 def faults_command(args: argparse.Namespace) -> int:
+    if args.scenario == "all":
+        return _all_scenarios(args)
     from hil.session import load_run_design
     from virtual_bench.scenarios import get_scenario
 
@@ -644,6 +650,86 @@ def faults_command(args: argparse.Namespace) -> int:
         print(json.dumps(out))
         return 0
     _print_table(out)
+    return 0
+
+
+def _all_scenarios(args: argparse.Namespace) -> int:
+    """The shipped cases on every named scenario (paper and ISO), one summary row each."""
+    from hil.session import load_run_design
+    from virtual_bench.scenarios import get_scenario
+
+    if args.fault_files or args.fault_options:
+        print("hil benchmark faults: --scenario all runs the shipped cases only")
+        return 2
+    design = load_run_design(None)
+    names = ["adult", "pediatric", "baby"] + [f"iso-{i}" for i in range(1, 22)]
+    t0 = time.perf_counter()
+    summary = []
+    for name in names:
+        scenario = get_scenario(name)
+        out = run_cases(
+            default_cases(scenario),
+            scenario,
+            design,
+            args.breaths,
+            seed=args.seed,
+            record=not args.no_record,
+            learning_stop=args.learning_stop,
+        )
+        cases = out["cases"]
+        summary.append(
+            {
+                "scenario": name,
+                "cases": len(cases),
+                "passed": sum(c["pass"] for c in cases),
+                "failed": [c["case"] for c in cases if not c["pass"]],
+                "nominal_alarms": out["nominal_alarms"],
+                "worst_peak_minus_limit_mbar": max(
+                    c["peak_p_aw_mbar"] - c["high_pressure_limit_mbar"] for c in cases
+                ),
+                "max_reconverge_breaths": max(
+                    (c["reconverge_breaths"] or 0 for c in cases), default=0
+                ),
+                "max_detection_ms": max((c["detection_ms"] or 0 for c in cases), default=0),
+            }
+        )
+    result = {
+        "scenarios": summary,
+        "all_pass": all(not s["failed"] and not s["nominal_alarms"] for s in summary),
+        "wall_time_s": time.perf_counter() - t0,
+    }
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    import sys
+
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console(width=None if sys.stdout.isatty() else 160)
+    table = Table(title="shipped fault cases on every scenario", title_justify="left")
+    for col in (
+        "scenario",
+        "passed",
+        "failed",
+        "worst peak - limit",
+        "max re-conv.",
+        "max detect ms",
+    ):
+        table.add_column(col, justify="left" if col in ("scenario", "failed") else "right")
+    for row in summary:
+        table.add_row(
+            row["scenario"],
+            f"{row['passed']}/{row['cases']}",
+            ", ".join(row["failed"]) or "-",
+            f"{row['worst_peak_minus_limit_mbar']:+.1f}",
+            str(row["max_reconverge_breaths"]),
+            f"{row['max_detection_ms']:.0f}",
+        )
+    console.print(table)
+    console.print(
+        f"all pass: {'yes' if result['all_pass'] else 'no'}; {result['wall_time_s']:.0f} s"
+    )
     return 0
 
 
