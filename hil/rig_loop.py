@@ -163,6 +163,8 @@ def run_rig_loop(
                             continue
                         if ahead:  # samples lost on the line: bridge their ticks
                             k = _bridge(log, controller, target, k, ahead, y, n_samples)
+                            if k < n_samples:
+                                deadline = clock.wait(k)  # this sample's own tick
                         sample, y = new, new.pressure
                         last_sample_ns = now_ns()
                         break
