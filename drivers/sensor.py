@@ -10,6 +10,8 @@ coarse inter-byte timeout. It resynchronises after garbage and keeps count of wh
 
 from __future__ import annotations
 
+import os
+import threading
 import time
 from collections import deque
 from dataclasses import asdict, dataclass
@@ -88,6 +90,15 @@ class SerialPressureSensor:
         Longest single blocking read, s; bounds how late a timeout is noticed.
     name
         Used in error messages (defaults to the port's name).
+
+    Notes
+    -----
+    By default the calling thread reads the port. :meth:`start_reader` moves the reading to a
+    thread of its own, so a real-time loop never blocks inside the kernel's tty layer: a pty (and
+    a USB-serial adapter) hands received bytes to a kernel worker at normal priority, and a
+    reader that needs the line's locks while that worker is preempted can wait for tens of
+    milliseconds, whatever its own priority. With the reader thread, such a wait makes a sample
+    late (the loop holds its last measurement and keeps commanding) instead of stalling the loop.
     """
 
     def __init__(
@@ -110,6 +121,12 @@ class SerialPressureSensor:
         self._frames: deque[Frame] = deque()
         self._last: Frame | None = None
         self._closed = False
+        # Reader thread (optional): it fills _frames under _cond; the caller takes from them.
+        self._cond = threading.Condition()
+        self._reader: threading.Thread | None = None
+        self._reader_stop = threading.Event()
+        self._reader_error: DriverIOError | None = None
+        self.reader_notes: list[str] = []
 
     # -- reading -------------------------------------------------------------------------------
     def _fill(self) -> None:
@@ -123,6 +140,75 @@ class SerialPressureSensor:
             raise DriverIOError(f"serial port failed: {exc}", where=self.name) from exc
         if data:
             self._frames.extend(self._parser.feed(data))
+
+    def _next_frame(self, deadline: float) -> Frame | None:
+        """The next parsed frame, waiting until ``deadline`` (monotonic s); None at the deadline."""
+        frames = self._frames
+        if self._reader is None:
+            while not frames:
+                if time.monotonic() >= deadline:
+                    return None
+                self._fill()
+            return frames.popleft()
+        with self._cond:
+            while not frames:
+                if self._reader_error is not None:
+                    raise self._reader_error
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None
+                self._cond.wait(remaining)
+            return frames.popleft()
+
+    # -- reader thread ---------------------------------------------------------------------------
+    def start_reader(self, priority: int = 0) -> None:
+        """Read the port in a thread of its own from now on (see the class notes).
+
+        ``priority``: SCHED_FIFO priority for that thread (0: normal scheduling); where it is not
+        permitted the thread runs anyway and ``reader_notes`` says so.
+        """
+        if self._reader is not None:
+            return
+        self._reader_stop.clear()
+        self._reader = threading.Thread(
+            target=self._read_loop, args=(priority,), name=f"sensor-reader {self.name}", daemon=True
+        )
+        self._reader.start()
+
+    def stop_reader(self) -> None:
+        """Stop the reader thread (within one ``poll_s``); reading returns to the caller."""
+        if self._reader is None:
+            return
+        self._reader_stop.set()
+        self._reader.join(1.0)
+        self._reader = None
+
+    def _read_loop(self, priority: int) -> None:
+        if priority:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+                self.reader_notes.append(f"sensor reader thread SCHED_FIFO priority {priority}")
+            except (PermissionError, OSError) as exc:
+                self.reader_notes.append(
+                    f"sensor reader SCHED_FIFO {priority} not permitted ({exc})"
+                )
+        port, parser, frames, cond = self.port, self._parser, self._frames, self._cond
+        while not self._reader_stop.is_set():
+            try:
+                data = port.read(parser.bytes_needed())
+            except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
+                with cond:
+                    self._reader_error = DriverIOError(
+                        f"serial port failed: {exc}", where=self.name
+                    )
+                    cond.notify_all()
+                return
+            if data:
+                with cond:
+                    new = parser.feed(data)
+                    if new:
+                        frames.extend(new)
+                        cond.notify()
 
     def _accept(self, frame: Frame) -> PressureSample | None:
         """Sequence bookkeeping; None if the frame must be dropped (duplicate, out of order)."""
@@ -166,17 +252,15 @@ class SerialPressureSensor:
         if self._closed:
             raise DriverIOError("sensor driver is closed", where=self.name)
         deadline = time.monotonic() + timeout_s
-        frames = self._frames
         while True:
-            while frames:
-                sample = self._accept(frames.popleft())
-                if sample is not None:
-                    self._sync_parser_stats()
-                    return sample
-            if time.monotonic() >= deadline:
+            frame = self._next_frame(deadline)
+            if frame is None:
                 self._sync_parser_stats()
                 return None
-            self._fill()
+            sample = self._accept(frame)
+            if sample is not None:
+                self._sync_parser_stats()
+                return sample
 
     def read_sample(self, timeout_s: float) -> PressureSample:
         """The next sample in sequence order (duplicates and older frames are dropped).
@@ -206,7 +290,7 @@ class SerialPressureSensor:
         sample = self.read_sample(timeout_s)
         skipped = 0
         while True:
-            if not self._frames:
+            if self._reader is None and not self._frames:
                 try:
                     waiting = self.port.in_waiting
                 except (serial.SerialException, OSError) as exc:
@@ -214,22 +298,24 @@ class SerialPressureSensor:
                 if not waiting:
                     return sample, skipped
                 self._fill()
-            while self._frames:
-                newer = self._accept(self._frames.popleft())
-                if newer is not None:
-                    sample, skipped = newer, skipped + 1
-            self._sync_parser_stats()
+            newer = self.poll_sample(0.0)
+            if newer is None:
+                if self._reader is not None:
+                    return sample, skipped
+                continue  # without a reader: look at the port again
+            sample, skipped = newer, skipped + 1
 
     def flush(self) -> None:
         """Discard everything received so far (port input buffer and partial frames) and forget
         the sequence, so the next sample starts a fresh stream."""
-        try:
-            self.port.reset_input_buffer()
-        except (serial.SerialException, OSError) as exc:
-            raise DriverIOError(f"serial port failed: {exc}", where=self.name) from exc
-        self._parser.clear()
-        self._frames.clear()
-        self._last = None
+        with self._cond:
+            try:
+                self.port.reset_input_buffer()
+            except (serial.SerialException, OSError) as exc:
+                raise DriverIOError(f"serial port failed: {exc}", where=self.name) from exc
+            self._parser.clear()
+            self._frames.clear()
+            self._last = None
 
     def restart_sequence(self) -> None:
         """Forget the last sequence number (the stream restarted, e.g. after a rig reset) without
@@ -237,5 +323,7 @@ class SerialPressureSensor:
         self._last = None
 
     def close(self) -> None:
-        """Stop using the port (it stays open: it is the caller's)."""
+        """Stop the reader thread if any and stop using the port (it stays open: it is the
+        caller's)."""
+        self.stop_reader()
         self._closed = True

@@ -6,7 +6,9 @@ ports. Three kinds:
 ``embedded``
     The virtual rig in this process (python-can ``virtual`` bus + a pty pair, a rig thread): the
     default rig of ``hil run``. Ground truth of every sample is available. With ``[can]
-    interface = "socketcan"``, ``channel = "vcan0"`` the embedded rig talks over vcan0 instead.
+    interface = "socketcan"``, ``channel = "vcan0"`` the embedded rig talks over vcan0 instead;
+    with ``[virtual] serial = "socket"`` its sensor line is TCP on 127.0.0.1 (``socket://``),
+    which, unlike a pty, does not wait for a kernel worker on a loaded machine.
 ``standalone``
     The virtual rig in another process (``hil bench serve``), reached over the configured bus and
     serial port exactly like hardware; it also accepts SimControl resets (lockstep needs them).
@@ -406,10 +408,12 @@ def open_rig(config: RigConfig, *, plant: Plant | None = None) -> Iterator[Rig]:
             port,
             gain=config.sensor.gain,
             offset=config.sensor.offset_mbar,
-            # Real time waits for a late sample only until a fraction of a tick is left.
-            poll_s=0.0005 if config.clock == "realtime" else 0.005,
+            poll_s=0.005,
             name=f"sensor on {port_url}",
         )
+        if config.clock == "realtime":
+            # The real-time loop must never block in the tty layer: read in a thread of its own.
+            sensor.start_reader(priority=config.realtime.priority)
         if config.kind != "hardware" and codec.sim_control_id is not None:
             import can
 

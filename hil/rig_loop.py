@@ -377,6 +377,7 @@ def link_stats(
     if rig.virtual is not None and rig.virtual.rig is not None:
         detail["virtual_rig"] = dict(vars(rig.virtual.rig.stats))
         detail["realtime_notes"] += rig.virtual.rig.notes
+    detail["realtime_notes"] += rig.sensor.reader_notes
     return detail
 
 

@@ -103,3 +103,28 @@ def test_flush_starts_a_fresh_stream(loop_port):
     loop_port.write(encode_frame(0, 0, 1.0))  # would be out of order without the flush
     assert sensor.read_sample(0.5).sequence == 0
     assert sensor.stats.out_of_order == 0
+
+
+def test_reader_thread_delivers_the_same_samples_and_reports_a_vanished_port():
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    port = serial.serial_for_url(os.ttyname(slave), timeout=0.005)
+    try:
+        sensor = SerialPressureSensor(port)
+        sensor.start_reader()
+        os.write(master, b"junk" + b"".join(encode_frame(i, 2000 * i, 1.0 + i) for i in range(20)))
+        got = [sensor.read_sample(1.0) for _ in range(20)]
+        assert [s.sequence for s in got] == list(range(20))
+        assert sensor.stats.garbage_bytes == 4
+        assert sensor.poll_sample(0.02) is None  # nothing more: None, not an error
+        os.close(master)
+        master = None
+        with pytest.raises(DriverIOError, match="serial port failed"):
+            sensor.read_sample(1.0)
+        sensor.close()  # joins the reader thread
+        assert sensor._reader is None
+    finally:
+        port.close()
+        os.close(slave)
+        if master is not None:
+            os.close(master)
