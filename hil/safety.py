@@ -3,7 +3,8 @@
 The monitor sits between the loop and the controller. Every tick (Ts = 2 ms) the loop calls
 :meth:`SafetyMonitor.step` instead of ``controller.step``: the monitor checks the new sample (and
 the blower status, if it has a source for one), decides what to do, steps the controller (or not)
-and returns the blower command to send. It never allocates per tick and costs a few microseconds.
+and returns the blower command to send. It costs about 1.5 us per tick (``hil benchmark faults``
+prints the direct loop's speed with and without it); messages are only built for events.
 
 Alarms, their thresholds (:class:`SafetyLimits` defaults) and reactions
 -------------------------------------------------------------------------
@@ -11,9 +12,8 @@ Alarms, their thresholds (:class:`SafetyLimits` defaults) and reactions
     measured > ``p_high`` = min(IPAP + ``high_pressure_margin_mbar`` [12],
     ``high_pressure_abs_mbar`` [60]), or ``high_pressure_mbar`` if given. (12, not 10: the
     shipped RC's first learned breath overshoots IPAP by up to 10.8 mbar, on ``iso-15``.)
-    Detection: the first sample above the limit (the sensor shows p_aw about 6 samples = 12 ms
-    late). Safe state: the command of that same tick
-    is 0 (within 0 samples of detection).
+    Detection: the first sample above the limit, plausible or not (the sensor shows p_aw about
+    6 samples = 12 ms late). Safe state: the command of that same tick is 0.
 ``outlet_high_pressure`` (safe state; needs a blower status)
     blower outlet pressure > ``p_high`` + ``outlet_allowance_mbar`` [5] for ``outlet_samples``
     [50 = 100 ms], or > ``p_high`` + ``outlet_hard_allowance_mbar`` [20] at once. The airway is
@@ -30,12 +30,12 @@ Alarms, their thresholds (:class:`SafetyLimits` defaults) and reactions
     sample (the blower slews at most 5 mbar per sample and the pilot line smooths it), or down
     below ``(1 - max_fall_fraction)`` [0.6] of the last good value minus ``step_noise_mbar`` [1]
     (the 3 ms pilot-line lag passes at most 49 % of a sudden drop, e.g. a disconnection, per
-    sample). A rejected sample is replaced by
-    the last good one (the controller is bridged, as the rig loop bridges a lost frame) and
-    learning stops at once; more than
+    sample). A rejected sample is replaced by the last good one (the controller is bridged, as
+    the rig loop bridges a lost frame) and learning stops at once; more than
     ``sensor_bridge_samples`` [10 = 20 ms] rejected in a row is ``sensor_lost``: safe state.
-``sensor_noisy`` (learning stops; safe state ``sensor_lost`` after ``noisy_max_samples`` [250 =
-0.5 s])
+    The rise bound widens only over samples that carried no value (NaN, flagged), so an offset
+    that appears in one sample stays implausible.
+``sensor_noisy`` (learning off; ``sensor_lost``, safe state, after ``noisy_max_samples`` [250])
     ``noisy_count`` [8] of the last 32 samples have a second difference
     ``|y[k] - 2 y[k-1] + y[k-2]|`` above ``max_curvature_mbar`` [3]: a pressure through a 3 ms
     pilot line is smooth (the shipped scenarios: none above 3 mbar), an abrupt physical change
@@ -46,7 +46,7 @@ Alarms, their thresholds (:class:`SafetyLimits` defaults) and reactions
     ``response_delay_samples`` [12] earlier (the loop's delay), moved by more than
     ``stuck_command_span_mbar`` [2]: a live sensor would have seen that. (A noiseless simulated
     sensor on a flat plateau does not trip it: the command does not move there.)
-``disconnection`` (standby: freeze learning, command held at PEEP; automatic recovery)
+``disconnection`` (standby: learning off, command held at PEEP; automatic recovery)
     measured < ``disconnect_fraction`` [0.2] of the command (an open Y-piece holds a few mbar
     however hard the blower pushes: 2 mbar at 35, 3.7 at 60 in the model) and below
     ``disconnect_target_fraction`` [0.5] of the target, while the command exceeds it by more than
@@ -100,9 +100,24 @@ first good sample after. How (``learning_stop``):
     9.7 mbar (by 16 mbar after a 0.5 s freeze). Kept to compare; see ``hil benchmark faults
     --learning-stop freeze``.
 
-Every alarm start and
-end is a :class:`hil.records.RunEvent` (kind = alarm name, severity ``warning`` or ``fault``, the
-message naming threshold and measured value); entering the safe state adds a ``safe_state`` event
+Stated times (Ts = 2 ms; measured figures from ``hil benchmark faults``, pediatric)
+-----------------------------------------------------------------------------------
+- Safe state: the command of the detecting tick is 0, for every safe-state alarm (0 ms after
+  detection). The outlet then falls below 1 mbar within 50-62 ms (blower dead time and lag).
+- Detection, from the moment the condition is visible in the data: high pressure, implausible
+  sample, latched blower fault, hard outlet limit: the same sample; ``sensor_lost`` 11 samples
+  (22 ms); ``sensor_stuck`` <= ``stuck_samples`` + ``response_delay_samples`` = 64 ms after the
+  command moves; ``sensor_noisy`` within 32 samples (64 ms); ``disconnection`` 50 ms after the
+  reading falls below 20 % of the command; ``occlusion`` 200 ms; stale blower status 50 ms;
+  outlet not following 80 ms; outlet above the limit 100 ms.
+- From the fault's start (the benchmark's targets): disconnection <= 100 ms (62 measured),
+  occlusion <= 500 ms (180-434 measured over the 24 scenarios), stuck sensor <= 150 ms (94),
+  NaN/dead sensor 0 ms and safe state 22 ms, noisy sensor <= 60 ms (46), blower stall or deaf
+  blower <= 200 ms (86 and 102-176: a deaf blower shows once the command moves).
+
+Every alarm start and end is a :class:`hil.records.RunEvent` (kind = alarm name, ``detail``
+with ``state`` = ``"start"``/``"end"``, severity ``warning`` or ``fault``, the message naming
+threshold and measured value); entering the safe state adds a ``safe_state`` event
 and a :class:`drivers.errors.SafetyFault` (:attr:`SafetyMonitor.fault`), which :meth:`step` raises
 when ``on_fault="end"`` and otherwise keeps (``"hold"``: the command stays 0 to the end of the
 run). The safe state is latched: only :meth:`rearm` leaves it.
