@@ -334,6 +334,20 @@ class SafetyMonitor:
         self.events: list[RunEvent] = []
         self.reset()
 
+    # The loop records these from "the controller": the monitor passes the wrapped one's through,
+    # so it can stand in for the controller in any loop (e.g. ``hil.rig_loop.run_rig_loop``).
+    @property
+    def saturated(self) -> bool:
+        return self.controller.saturated
+
+    @property
+    def rc_output(self) -> float:
+        return self.controller.rc_output
+
+    @property
+    def learning(self) -> bool:
+        return self.controller.learning
+
     @classmethod
     def for_direct_run(
         cls,
