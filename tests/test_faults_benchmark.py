@@ -66,8 +66,9 @@ def _hil(*args):
 def test_cli_json_with_one_fault_option():
     proc = _hil("--fault", "sensor_nan@6.1-6.103", "--breaths", "8", "--json", "--no-record")
     assert proc.returncode == 0, proc.stderr
-    out = json.loads(proc.stdout)
+    out = json.loads(proc.stdout, parse_constant=lambda c: pytest.fail(f"{c} in the JSON"))
     (case,) = out["cases"]
+    assert None in case["e2_sensor"]  # the breath with NaN samples: null, not NaN
     assert case["alarms"] == ["sensor_invalid"]
     assert case["peak_p_aw_mbar"] < case["high_pressure_limit_mbar"]
 

@@ -647,7 +647,7 @@ def faults_command(args: argparse.Namespace) -> int:
         return 2
     out["wall_time_s"] = time.perf_counter() - t0
     if args.json:
-        print(json.dumps(out))
+        print(json.dumps(json_safe(out), allow_nan=False))
         return 0
     _print_table(out)
     return 0
@@ -699,7 +699,7 @@ def _all_scenarios(args: argparse.Namespace) -> int:
         "wall_time_s": time.perf_counter() - t0,
     }
     if args.json:
-        print(json.dumps(result))
+        print(json.dumps(json_safe(result), allow_nan=False))
         return 0
     import sys
 
@@ -731,6 +731,18 @@ def _all_scenarios(args: argparse.Namespace) -> int:
         f"all pass: {'yes' if result['all_pass'] else 'no'}; {result['wall_time_s']:.0f} s"
     )
     return 0
+
+
+def json_safe(value):
+    """``value`` with NaN and infinite floats as None (strict JSON has no NaN; a breath of a
+    NaN sensor has a NaN error norm)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value
 
 
 def _fmt(value, spec="{:.1f}", none="-") -> str:
