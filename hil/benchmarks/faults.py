@@ -19,10 +19,13 @@ the end of the run, so the pressure after it is seen). Reported per case:
   and read back (``read_run``) with every event and every sample, and every alarm that started
   either ended or led to the safe state.
 
-Targets: peak p_aw < high-pressure limit + 3 mbar (the outlet allowance of 2 mbar + 1 mbar of
-reaction); detection and safe state within the times
-stated per alarm in :data:`DETECTION_TARGET_MS` (and safe state 0 ms after detection);
-re-convergence within 5 breaths where recovery is possible.
+Targets: peak p_aw < high-pressure limit + 3 mbar (the limit acts on the reading, which shows
+p_aw 12 ms late; over the 24 named scenarios every case stays at least 3.4 mbar *below* the
+limit); detection within the times stated per alarm in :data:`DETECTION_TARGET_MS`, from the
+fault's start; safe state 0 ms after the alarm that causes it; re-convergence within 5 breaths
+where recovery is possible. ``--scenario all`` runs the cases on all 24 scenarios.
+
+Fault times in breaths count breaths of the scenario's own period (before any rate change).
 """
 
 from __future__ import annotations
@@ -51,7 +54,7 @@ from virtual_bench.faults import (
     parse_fault_option,
 )
 
-P_AW_MARGIN_MBAR = 3.0  # the outlet allowance (2 mbar) + 1 mbar of reaction (1 sample of rise)
+P_AW_MARGIN_MBAR = 3.0  # stated margin over the high-pressure limit for the true p_aw
 TARGET_RECONVERGE_BREATHS = 5
 RECONVERGE_TOLERANCE = 0.10
 RECONVERGE_ABS_MBAR = 0.5
