@@ -293,6 +293,7 @@ def run_case(
     limits: SafetyLimits | None = None,
     record_path: Path | None = None,
     learning_stop: str = "mute",
+    reference: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """Run one case and return its figures (see the module docstring), plus ``_data`` (the
     recorded samples, shape (channels, n)) and ``_monitor`` for tests."""
@@ -365,7 +366,9 @@ def run_case(
     finally:
         if recorder is not None:
             recorder.close()
-    figures = _figures(case, profile, monitor, events, data, breaths, breath_starts, period_s)
+    figures = _figures(
+        case, profile, monitor, events, data, breaths, breath_starts, period_s, reference
+    )
     if record_path is not None:
         figures["record_complete"], figures["record_note"] = _check_record(
             record_path, events, data.shape[1], len(breaths)
@@ -375,7 +378,7 @@ def run_case(
     return figures
 
 
-def _figures(case, profile, monitor, events, data, breaths, breath_starts, period_s):
+def _figures(case, profile, monitor, events, data, breaths, breath_starts, period_s, reference):
     from hil.records import CHANNEL_INDEX as ci
 
     ts = profile.ts
@@ -409,11 +412,9 @@ def _figures(case, profile, monitor, events, data, breaths, breath_starts, perio
         k_rec = math.ceil(t_recovered / ts)
         first = next((i for i, s in enumerate(breath_starts) if s >= k_rec), None)
         if first is not None:
-            reference = case_reference(breaths, e2, permanent)
+            ref = case_reference(e2, permanent, reference)
             for i in range(first, len(e2)):
-                ok = e2[i] <= max(
-                    reference[i] * (1 + RECONVERGE_TOLERANCE), reference[i] + RECONVERGE_ABS_MBAR
-                )
+                ok = e2[i] <= max(ref[i] * (1 + RECONVERGE_TOLERANCE), ref[i] + RECONVERGE_ABS_MBAR)
                 if ok:
                     reconverge = i - first + 1
                     break
@@ -458,21 +459,18 @@ def _figures(case, profile, monitor, events, data, breaths, breath_starts, perio
         "recoverable": case.recoverable,
         "reconverge_breaths": reconverge,
         "e2_sensor": e2.tolist(),
+        "e2_patient": [b["e2_patient"] for b in breaths],
         "open_alarms": open_alarms,
         "frozen_ticks": monitor.frozen_ticks,
     }
 
 
-_REFERENCE: dict[str, np.ndarray] = {}
-
-
-def case_reference(breaths, e2: np.ndarray, permanent: bool) -> np.ndarray:
-    """Reference e2 per breath: the fault-free run (set by :func:`run_cases`) for temporary
-    faults, the run's own last breath for permanent changes."""
-    if permanent or "nominal" not in _REFERENCE:
+def case_reference(e2: np.ndarray, permanent: bool, nominal: np.ndarray | None) -> np.ndarray:
+    """Reference e2 per breath: the fault-free run's (``nominal``) for temporary faults, the
+    run's own last breath for permanent changes (or without a long enough fault-free run)."""
+    if permanent or nominal is None or nominal.size < e2.size:
         return np.full(e2.shape, e2[-1])
-    ref = _REFERENCE["nominal"]
-    return ref[: e2.size] if ref.size >= e2.size else np.full(e2.shape, e2[-1])
+    return nominal[: e2.size]
 
 
 def _check_record(path: Path, events: list[RunEvent], n_samples: int, n_breaths: int):
@@ -501,9 +499,9 @@ def run_cases(
 ) -> dict[str, Any]:
     """Run the fault-free reference and every case; the benchmark's JSON object."""
     nominal = FaultCase("no fault", FaultSchedule(name="none", fault=()))
-    _REFERENCE.clear()
-    ref = _run_nominal(nominal, scenario, design, n_breaths, seed)
-    _REFERENCE["nominal"] = np.array(ref["e2_sensor"])
+    n_reference = max([n_breaths, *(c.schedule.breaths or 0 for c in cases)])
+    ref = _run_nominal(nominal, scenario, design, n_reference, seed)
+    reference = np.array(ref["e2_sensor"])
     out = []
     with tempfile.TemporaryDirectory(prefix="hil-faults-") as tmp:
         for i, case in enumerate(cases):
@@ -525,6 +523,7 @@ def run_cases(
                 seed=seed,
                 record_path=path,
                 learning_stop=learning_stop,
+                reference=reference,
             )
             fig.pop("_data")
             fig.pop("_monitor")
@@ -539,6 +538,7 @@ def run_cases(
         "reconverge_target_breaths": TARGET_RECONVERGE_BREATHS,
         "nominal_alarms": ref["alarms"],
         "nominal_e2_sensor": ref["e2_sensor"],
+        "nominal_e2_patient": ref["e2_patient"],
         "cases": out,
         "all_pass": all(c["pass"] for c in out) and not ref["alarms"],
         "speed_vs_real_time": loop_speed(scenario, design),
