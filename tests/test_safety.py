@@ -462,7 +462,9 @@ def test_rc_freeze_keeps_the_memory_unchanged():
 @pytest.mark.xfail(
     strict=True,
     reason="rc: freeze()/resume() replays a memory that holds sensor noise amplified by L "
-    "(|s| ~ 1e4 mbar): 5 frozen samples put a ~95 mbar spike into w one period later",
+    "(|s| ~ 1e4 mbar): 5 frozen samples put a ~95 mbar spike into w one period later. "
+    "Learning from a zero error while frozen (L_c fed e = 0, s[i] = w[i] + x, the integrator "
+    "on the real error) keeps the memory loop linear and passes this test (tried on a subclass)",
 )
 def test_rc_freeze_then_resume_does_not_disturb_the_next_breath():
     result, _, _ = _run("pediatric", 9, monitored=False)
