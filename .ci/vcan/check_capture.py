@@ -24,6 +24,8 @@ from pathlib import Path
 
 import cantools
 
+# candump -d: "DROPCOUNT: dropped 3 CAN frames on 'vcan0' socket (total drops 3)"
+DROPCOUNT = re.compile(r"^DROPCOUNT: dropped (?P<n>\d+) CAN frames? on")
 LINE = re.compile(
     r"^\((?P<t>\d+\.\d+)\)\s+(?P<iface>\S+)\s+(?P<id>[0-9A-Fa-f]+)#(?P<data>[0-9A-Fa-f]*)$"
 )
@@ -58,11 +60,17 @@ class CaptureReport:
     lines: int = 0
     unparsed: int = 0
     resets: int = 0
+    capture_drops: int = 0
     unknown_ids: Counter = field(default_factory=Counter)
     messages: dict[str, MessageStats] = field(default_factory=dict)
 
     def problems(self, min_frames: int, expected: dict[str, int] | None = None) -> list[str]:
         out = []
+        if self.capture_drops:
+            out.append(
+                f"the kernel dropped {self.capture_drops} frame(s) on candump's socket: "
+                "the capture is incomplete (candump too slow), not the bus"
+            )
         for name, count in (expected or {}).items():
             seen = self.messages.get(name, MessageStats()).frames
             if seen != count:
@@ -91,6 +99,10 @@ def check_capture(lines: list[str], db: cantools.database.Database) -> CaptureRe
     for raw_line in lines:
         line = raw_line.strip()
         if not line:
+            continue
+        drops = DROPCOUNT.match(line)
+        if drops is not None:
+            report.capture_drops += int(drops["n"])
             continue
         report.lines += 1
         match = LINE.match(line)

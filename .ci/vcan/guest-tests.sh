@@ -38,15 +38,12 @@ run_step() {
 
 # Tests known to fail under software emulation for reasons that are not about vcan; each is
 # deselected loudly, with the reason, until its owner makes it robust. VCAN_DESELECT="" runs all.
-#  - bad_checksums: after the last valid command the test sends a forged frame and waits for the
-#    status bit; under TCG that takes longer than the device's 50 ms real-time watchdog, which
-#    trips and zeroes the set-point (seen: fault_bits 0x21 = WATCHDOG|SAFE_STATE), so the test's
-#    "set-point still 12 mbar" check fails for a reason unrelated to the checksum (every run).
 #  - garbage_and_bad_crcs: EmbeddedRig.inject_serial does a bare os.write on the non-blocking pty
 #    master; when the slow reader lets the pty buffer fill (real-time rig streaming at 500 Hz) it
 #    raises BlockingIOError (EAGAIN) instead of waiting (seen in 1 of 4 runs).
-default_deselect="tests/contract/test_blower_contract.py::test_commands_with_bad_checksums_are_refused_by_the_device[vcan]
-tests/contract/test_sensor_contract.py::test_garbage_and_bad_crcs_are_counted_and_the_stream_resynchronises[vcan]"
+# (test_commands_with_bad_checksums_are_refused_by_the_device[vcan], deselected here at first for a
+# 50 ms watchdog race under TCG, was made robust by its owner in d7e9dbf and runs again.)
+default_deselect="tests/contract/test_sensor_contract.py::test_garbage_and_bad_crcs_are_counted_and_the_stream_resynchronises[vcan]"
 deselect=${VCAN_DESELECT-$default_deselect}
 
 step_pytest() {
@@ -67,6 +64,10 @@ breaths=${VCAN_BREATHS:-4}
 rig_file=examples/rigs/vcan-standalone.toml
 serial_link=/tmp/vent-rc-sensor # the port that $rig_file names
 capture=$out/candump.log
+# candump writes to the guest's /tmp (memory) and the file is copied out after: a slow write to
+# the 9p-shared output directory (mounted sync) stalled candump until its socket overflowed and
+# the kernel dropped ~1 % of the frames (seen once in four runs).
+capture_tmp=/tmp/candump.log
 
 # stop_process PID NAME: SIGINT, then SIGKILL if it has not gone within 20 s.
 stop_process() {
@@ -86,9 +87,10 @@ step_bench_lockstep() {
     # and a missing one fails this step loudly.)
     [[ -f $rig_file ]] || { echo "guest-tests: FAILED: $rig_file is missing"; return 1; }
 
-    rm -f "$capture" "$out"/run-*.json "$out"/bench-serve.log
+    rm -f "$capture" "$capture_tmp" "$out"/run-*.json "$out"/bench-serve.log
     # The capture runs from before the rig is up until it has stopped (step c reads it).
-    candump -L vcan0 >"$capture" &
+    # -r: an 8 MiB socket buffer (root may exceed rmem_max); -d: report kernel drops in the log.
+    candump -L -d -r 8388608 vcan0 >"$capture_tmp" &
     local dump_pid=$! serve_pid direct_pid status=0 i
     "$py" -m hil.cli bench serve --can socketcan:vcan0 --serial "$serial_link" --clock lockstep \
         --seed 0 >"$out/bench-serve.log" 2>&1 &
@@ -109,6 +111,7 @@ step_bench_lockstep() {
         cat "$out/bench-serve.log"
         stop_process "$serve_pid" "hil bench serve"
         stop_process "$dump_pid" candump
+        cp "$capture_tmp" "$capture"
         wait "$direct_pid"
         return 1
     fi
@@ -124,6 +127,7 @@ step_bench_lockstep() {
     wait "$direct_pid" || { echo "guest-tests: hil run --rig direct failed"; status=1; }
     stop_process "$serve_pid" "hil bench serve"
     stop_process "$dump_pid" candump
+    cp "$capture_tmp" "$capture"
     echo "guest-tests: hil bench serve said:"
     sed 's/^/    /' "$out/bench-serve.log"
     ((status == 0)) || return "$status"

@@ -20,6 +20,7 @@
 #   VCAN_GUEST_MEMORY   guest memory (default 2G)
 #   VCAN_GUEST_CPUS     guest CPUs (default 2, the whole machine)
 #   VCAN_OUT            host directory for guest output (default <repo>/runs/vcan)
+#   VCAN_*              any other is passed on to CMD in the guest (e.g. guest-tests.sh's knobs)
 #
 # Exit status: CMD's; 124 when the hard timeout hit; 125 when the guest never reported that it ran
 # CMD (boot failed, vcan could not be made): always loud, never a silent skip.
@@ -68,8 +69,18 @@ rodir_args=()
 for dir in "${cached_dirs[@]}"; do rodir_args+=(--rodir "$dir"); done
 cached_list=$(IFS=:; echo "${cached_dirs[*]}")
 
+# The guest starts with a clean environment: forward the VCAN_* knobs of the guest-side scripts
+# (VCAN_STEPS, VCAN_BREATHS, VCAN_DESELECT, ...), not the ones for this script.
+forward_env=()
+while read -r name; do
+    case $name in
+        VCAN_GUEST_* | VCAN_OUT | VCAN_PYTHON) ;;
+        VCAN_*) forward_env+=("$name=${!name}") ;;
+    esac
+done < <(compgen -e)
+
 # One shell-quoted string for vng --exec: the guest init script, then CMD... verbatim.
-guest_cmd=$(printf '%q ' bash "$here/guest-init.sh" "$repo" "$out" "$python_bin" "$inner_timeout_s" "$cached_list" "$@")
+guest_cmd=$(printf '%q ' bash "$here/guest-init.sh" "$repo" "$out" "$python_bin" "$inner_timeout_s" "$cached_list" env "${forward_env[@]}" "$@")
 
 echo "run-in-guest: booting $kernel (TCG, $cpus CPUs, $memory), hard timeout ${timeout_s} s"
 start=$SECONDS

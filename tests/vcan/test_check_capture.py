@@ -158,3 +158,16 @@ def _frame_plain(db, name: str, values: dict, t: float) -> str:
     """A frame without a checksum byte of ours (SimControl has none)."""
     message = db.get_message_by_name(name)
     return f"({t:.6f}) vcan0 {message.frame_id:03X}#{message.encode(values).hex().upper()}"
+
+
+def test_candump_drop_reports_fail_as_an_incomplete_capture(db) -> None:
+    lines = _lockstep_log(db, 20)
+    lines.insert(10, "DROPCOUNT: dropped 3 CAN frames on 'vcan0' socket (total drops 3)")
+    lines.insert(20, "DROPCOUNT: dropped 1 CAN frame on 'vcan0' socket (total drops 4)")
+    report = checker.check_capture(lines, db)
+    assert report.capture_drops == 4
+    assert report.lines == 40  # the notices are not frames, nor garbage
+    assert report.problems(min_frames=20) == [
+        "the kernel dropped 4 frame(s) on candump's socket: the capture is incomplete "
+        "(candump too slow), not the bus"
+    ]
