@@ -18,6 +18,9 @@ command-line options (:func:`parse_fault_option`)::
     end_breath = 8.0
     leak_k = 5.0                        # a parameter of this kind (default shown in FAULT_KINDS)
 
+The same fault as an option: ``disconnect@6.3-8,leak_k=5`` (``KIND@START[-END][,param=value]``,
+times in breaths, or in seconds with an ``s``: ``sensor_nan@18.3s-18.31s``).
+
 Kinds and what they do (sample j of the run is active when ``start <= j * ts < end``)
 -------------------------------------------------------------------------------------
 ``disconnect``
@@ -42,9 +45,13 @@ Kinds and what they do (sample j of the run is active when ``start <= j * ts < e
     target and calls ``controller.set_period`` (:meth:`FaultSchedule.rate_changes`).
 
 Physical faults (disconnect, occlusion, patient) change the parameters of a
-:class:`virtual_bench.plant.SimulatedPlant` in place, keeping its state; sensor and blower faults
-work on any :class:`virtual_bench.protocol.Plant`. Wire-level faults (dropped, corrupted,
-duplicated, reordered sensor frames) are the virtual rig's (``virtual_bench.rig.SensorFaults``).
+:class:`virtual_bench.plant.SimulatedPlant` in place, keeping its state (the private parameter
+attributes it swaps are listed in ``_PARAMETER_SLOTS``; ``tests/test_faults.py`` checks the list
+against the plant's slots, so a new plant parameter cannot be missed silently); sensor and
+blower faults work on any :class:`virtual_bench.protocol.Plant`. Wire-level faults (dropped,
+corrupted, duplicated, reordered sensor frames) are the virtual rig's
+(``virtual_bench.rig.SensorFaults``); CAN frame faults are played at the driver level in
+``tests/test_faults_wire.py`` (the rig has no hook for them).
 """
 
 from __future__ import annotations
