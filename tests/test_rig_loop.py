@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from drivers.blower_codec import Mode
-from drivers.errors import BenchTimeoutError, SafetyFault
+from drivers.errors import BenchTimeoutError, DriverIOError, SafetyFault
 from hil.loop import RunLog
 from hil.rig import CanConfig, RigConfig, SerialConfig, VirtualConfig, open_rig
 from hil.rig_loop import run_on_rig, run_rig_loop
@@ -297,3 +297,37 @@ def test_realtime_sensor_that_stops_is_a_timeout_after_holding():
     result = info.value.run_result
     assert 200 <= result.data.shape[1] <= 240  # ~25 held ticks, then the fault
     assert next(e for e in result.events if e.kind == "safe_state").severity == "fault"
+
+
+class CallbackController(InterruptingController):
+    """Commands 5 mbar; calls ``action`` at step ``at`` (to break the rig mid-run)."""
+
+    def __init__(self, at: int, action):
+        super().__init__(at=-1)
+        self.at_step, self.action = at, action
+
+    def step(self, target, measured):
+        self.k += 1
+        if self.k == self.at_step:
+            self.action()
+        return 5.0
+
+
+def test_a_port_that_vanishes_mid_run_is_a_driver_error_with_the_safe_state():
+    with open_rig(RigConfig(), plant=FirstOrderPlant()) as rig:
+        controller = CallbackController(300, rig.virtual.vanish_sensor)
+        with pytest.raises(DriverIOError, match="serial port failed") as info:
+            run_rig_loop(rig, controller, log_for("integral", 1), PROFILE.period_samples)
+    result = info.value.run_result
+    assert result.data.shape[1] == 300
+    safe = next(e for e in result.events if e.kind == "safe_state")
+    assert safe.severity == "fault" and "serial port failed" in safe.message
+
+
+def test_a_bus_that_vanishes_mid_run_leaves_the_safe_state_to_the_device_watchdog():
+    with open_rig(RigConfig(), plant=FirstOrderPlant()) as rig:
+        controller = CallbackController(300, rig.blower.bus.shutdown)
+        with pytest.raises(DriverIOError, match="cannot send") as info:
+            run_rig_loop(rig, controller, log_for("integral", 1), PROFILE.period_samples)
+    safe = next(e for e in info.value.run_result.events if e.kind == "safe_state")
+    assert safe.severity == "fault" and "watchdog" in safe.message  # says who takes over
