@@ -110,10 +110,11 @@ Stated times (Ts = 2 ms; measured figures from ``hil benchmark faults``, pediatr
   command moves; ``sensor_noisy`` within 32 samples (64 ms); ``disconnection`` 50 ms after the
   reading falls below 20 % of the command; ``occlusion`` 200 ms; stale blower status 50 ms;
   outlet not following 80 ms; outlet above the limit 100 ms.
-- From the fault's start (the benchmark's targets): disconnection <= 100 ms (62 measured),
-  occlusion <= 500 ms (180-434 measured over the 24 scenarios), stuck sensor <= 150 ms (94),
-  NaN/dead sensor 0 ms and safe state 22 ms, noisy sensor <= 60 ms (46), blower stall or deaf
-  blower <= 200 ms (86 and 102-176: a deaf blower shows once the command moves).
+- From the fault's start (the benchmark's targets, measured on pediatric): disconnection
+  <= 100 ms (62), occlusion <= 500 ms (210; the slowest of the 24 named scenarios, adult at
+  IPAP 15, 434), stuck sensor <= 150 ms (94), NaN or dead sensor 0 ms and its safe state 22 ms,
+  noisy sensor <= 60 ms (46), blower stall <= 200 ms (82), deaf blower <= 200 ms (162: it shows
+  once the command moves, here 100 ms after the fault).
 
 Every alarm start and end is a :class:`hil.records.RunEvent` (kind = alarm name, ``detail``
 with ``state`` = ``"start"``/``"end"``, severity ``warning`` or ``fault``, the message naming
