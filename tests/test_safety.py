@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from drivers.config import from_mapping
 from drivers.errors import ConfigError, SafetyFault
@@ -517,3 +519,46 @@ def test_for_direct_run_uses_what_the_plant_offers():
     plant = FaultyPlant(make_plant(scenario), schedule, 3.0)
     guarded = SafetyMonitor.for_direct_run(controller, profile, plant)
     assert guarded._blower_status is not None and guarded._sensor_status is not None
+
+
+# -- any input -------------------------------------------------------------------------------------
+_readings = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.floats(-10, 80),
+    st.just(PEEP),
+)
+_statuses = st.one_of(
+    st.none(),
+    st.builds(
+        BlowerStatus,
+        st.floats(allow_nan=True, allow_infinity=True),
+        st.floats(0, 60000),
+        st.integers(0, 255),
+        st.integers(0, 15),
+        st.floats(0, 1),
+    ),
+)
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.lists(st.tuples(_readings, _statuses, st.integers(0, 255)), max_size=120))
+def test_any_readings_give_a_command_in_range_and_never_raise(ticks):
+    scenario = get_scenario("pediatric")
+    profile = DirectRun(scenario, 1).profile
+    controller = make_controller("rc", scenario, profile, load_run_design(None))
+    feed_status = {"value": None, "bits": 0}
+    mon = SafetyMonitor(
+        controller,
+        peep=PEEP,
+        ipap=IPAP,
+        blower_status=lambda: feed_status["value"],
+        sensor_status=lambda: feed_status["bits"],
+        period_samples=profile.period_samples,
+    )
+    target = profile.samples()
+    for k, (y, status, bits) in enumerate(ticks):
+        feed_status["value"], feed_status["bits"] = status, bits
+        u = mon.step(float(target[k % target.size]), y)
+        assert 0.0 <= u <= controller.u_max, (k, y, u)
+    if mon.fault is not None:
+        assert mon.step(PEEP, PEEP) == 0.0
