@@ -121,7 +121,10 @@ with ``state`` = ``"start"``/``"end"``, severity ``warning`` or ``fault``, the m
 threshold and measured value); entering the safe state adds a ``safe_state`` event
 and a :class:`drivers.errors.SafetyFault` (:attr:`SafetyMonitor.fault`), which :meth:`step` raises
 when ``on_fault="end"`` and otherwise keeps (``"hold"``: the command stays 0 to the end of the
-run). The safe state is latched: only :meth:`rearm` leaves it.
+run). The safe state is latched: only :meth:`rearm` leaves it. With a blower status, the monitor
+then checks that the outlet falls: still above ``blower_off_mbar`` [2] ``blower_off_samples``
+[150 = 300 ms] after the safe state is a ``safe_state_not_reached`` fault event (a blower that
+ignores its commands; only cutting its power helps).
 
 What the monitor cannot see, with one airway sensor and no flow sensor: a slow sensor offset
 drift within the step limit (the outlet check still bounds p_aw), an occlusion downstream of the
@@ -198,6 +201,8 @@ class SafetyLimits:
     blower_tracking_mbar: float = 4.0
     blower_tracking_samples: int = 40
     status_max_age_s: float = 0.05
+    blower_off_mbar: float = 2.0
+    blower_off_samples: int = 150
     startup_timeout_samples: int = 500
 
     def __post_init__(self) -> None:
@@ -386,6 +391,8 @@ class SafetyMonitor:
         touched)."""
         self.k = 0
         self.fault: SafetyFault | None = None
+        self._safe_k = 0
+        self._off_reported = False
         self.safe_state_reason: str | None = None
         self.active: dict[str, float] = {}  # alarm -> start time, s
         self.frozen_ticks = 0
@@ -442,6 +449,7 @@ class SafetyMonitor:
         self._alarm_start(kind, message, **detail)
         self.controller.learning = False  # not stepped from now on: it learns nothing
         if self.fault is None:
+            self._safe_k = self.k
             self.safe_state_reason = f"{kind}: {message}"
             self.fault = SafetyFault(f"safe state (blower off) after {kind}: {message}")
             self._event(
@@ -469,6 +477,8 @@ class SafetyMonitor:
             self.frozen_ticks += 1
             if self.on_fault == "end":
                 raise self.fault
+            if self._blower_status is not None and not self._off_reported:
+                self._check_blower_off(k)
             return 0.0
 
         if not self._armed and k >= lim.startup_timeout_samples:
@@ -775,6 +785,27 @@ class SafetyMonitor:
         self._u = u
         self.k = k + 1
         return u
+
+    def _check_blower_off(self, k: int) -> None:
+        """In the safe state: the outlet must fall; if it stays above ``blower_off_mbar`` for
+        ``blower_off_samples`` after the safe state, the blower does not obey (say so, once)."""
+        lim = self.limits
+        status = self._blower_status()
+        if status is None:
+            return
+        if status.outlet_pressure <= lim.blower_off_mbar:
+            self._off_reported = True  # reached: nothing to say
+            return
+        if k - self._safe_k >= lim.blower_off_samples:
+            self._off_reported = True
+            self._event(
+                "safe_state_not_reached",
+                "fault",
+                f"blower outlet still {status.outlet_pressure:.2f} mbar "
+                f"{(k - self._safe_k) * self.ts * 1e3:.0f} ms after the safe state (> "
+                f"{lim.blower_off_mbar:g} mbar): it does not obey; cut its power",
+                measured=status.outlet_pressure,
+            )
 
     def rearm(self) -> None:
         """Leave the safe state (an operator acknowledged it): the controller is reset and the

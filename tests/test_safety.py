@@ -562,3 +562,16 @@ def test_any_readings_give_a_command_in_range_and_never_raise(ticks):
         assert 0.0 <= u <= controller.u_max, (k, y, u)
     if mon.fault is not None:
         assert mon.step(PEEP, PEEP) == 0.0
+
+
+@pytest.mark.parametrize("outlet, reported", [(30.0, True), (0.5, False)])
+def test_a_blower_that_does_not_obey_the_safe_state_is_reported_once(outlet, reported):
+    lim = SafetyLimits()
+    mon, _ = monitor(Scripted(outlet), blower_status=lambda: BlowerStatus(outlet, 0.0, 0, 0, 0.0))
+    arm(mon, y=44.0, target=IPAP)
+    mon.step(IPAP, 48.0)  # high pressure: safe state
+    feed(mon, IPAP, 30.0, lim.blower_off_samples + 10)
+    events = [e for e in mon.events if e.kind == "safe_state_not_reached"]
+    assert len(events) == (1 if reported else 0)
+    if reported:
+        assert "cut its power" in events[0].message and events[0].severity == "fault"
