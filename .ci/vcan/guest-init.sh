@@ -17,6 +17,12 @@ if ! { modprobe vcan && ip link add dev vcan0 type vcan && ip link set up vcan0;
     exit 125  # no status file: the host reports a setup failure
 fi
 ip -brief link show vcan0
+# The guest must have no way off the machine: lo and vcan0 only.
+others=$(ip -o link show | awk -F': ' '$2 != "lo" && $2 != "vcan0" { print $2 }')
+if [[ -n $others ]]; then
+    echo "guest: FAILED: unexpected network interfaces: $others"
+    exit 125
+fi
 
 IFS=: read -r -a dirs <<<"$cached_dirs"
 for dir in "${dirs[@]}"; do
