@@ -49,7 +49,7 @@ def register(subparsers) -> None:
         "--rig",
         metavar="FILE",
         help="rig file whose [virtual] table sets the devices' behaviour "
-        "(watchdog, sensor faults) and whose [blower] the DBC",
+        "(watchdog, sensor faults, rig-thread priority) and whose [blower] the DBC",
     )
     serve.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     serve.set_defaults(handler=serve_command)
@@ -74,6 +74,7 @@ def serve_command(args: argparse.Namespace) -> int:
         scenario=args.scenario,
         plant=args.plant or "",
         seed=args.seed,
+        priority=config.virtual.priority,
         blower=config.virtual.blower,
         sensor_faults=config.virtual.sensor_faults,
     )
@@ -99,6 +100,7 @@ def serve_command(args: argparse.Namespace) -> int:
             blower=virtual.blower,
             sensor_faults=virtual.sensor_faults,
             duration_s=args.duration,
+            priority=virtual.priority,
             on_ready=ready,
         )
     finally:

@@ -74,6 +74,7 @@ def serve(
     duration_s: float | None = None,
     on_ready: Callable[[str], None] | None = None,
     stop: threading.Event | None = None,
+    priority: int = 0,
 ) -> VirtualRig:
     """Run the virtual rig on ``bus`` and a pty at ``serial_path`` until SIGINT/SIGTERM or
     ``duration_s`` or ``stop`` is set; return the stopped rig (its ``stats``). Raises
@@ -94,6 +95,7 @@ def serve(
                 codec=codec,
                 blower=blower,
                 sensor_faults=sensor_faults,
+                priority=priority,
             )
             rig.start()
             if on_ready is not None:
