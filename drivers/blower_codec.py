@@ -216,6 +216,13 @@ class BlowerCodec:
         self.command_cycle_s = (self._cmd.cycle_time or 2) / 1000.0
         self.status_cycle_s = (self._status.cycle_time or 2) / 1000.0
         self.is_extended_id = bool(self._cmd.is_extended_frame)
+        # (name, lowest, highest) of the status's scaled signals, looked up once.
+        self._status_ranges = []
+        for name in (s.outlet_pressure, s.speed):
+            sig = self._status.get_signal_by_name(name)
+            lo = float(sig.minimum) if sig.minimum is not None else 0.0
+            hi = float(sig.maximum) if sig.maximum is not None else float("inf")
+            self._status_ranges.append((name, lo, hi))
 
     def _message(self, name: str):
         try:
@@ -239,6 +246,8 @@ class BlowerCodec:
 
     @staticmethod
     def _with_crc(data: bytes, crc_byte: int) -> bytes:
+        if crc_byte == len(data) - 1:  # the usual layout (ours): checksum in the last byte
+            return data[:crc_byte] + bytes((crc8_sae_j1850(data[:crc_byte]),))
         payload = bytearray(data)
         payload[crc_byte] = 0
         covered = payload[:crc_byte] + payload[crc_byte + 1 :]
@@ -247,6 +256,8 @@ class BlowerCodec:
 
     @staticmethod
     def _crc_ok(data: bytes, crc_byte: int) -> bool:
+        if crc_byte == len(data) - 1:
+            return crc8_sae_j1850(data[:crc_byte]) == data[crc_byte]
         covered = bytes(data[:crc_byte]) + bytes(data[crc_byte + 1 :])
         return crc8_sae_j1850(covered) == data[crc_byte]
 
@@ -294,10 +305,9 @@ class BlowerCodec:
         """Data bytes of a ``BlowerStatus``; values clamped to the DBC ranges."""
         s = self.signals
         values = {}
-        for name, value in ((s.outlet_pressure, outlet_pressure), (s.speed, speed_rpm)):
-            sig = self._status.get_signal_by_name(name)
-            lo = sig.minimum if sig.minimum is not None else 0.0
-            hi = sig.maximum if sig.maximum is not None else value
+        for (name, lo, hi), value in zip(
+            self._status_ranges, (outlet_pressure, speed_rpm), strict=True
+        ):
             values[name] = lo if not value >= lo else min(value, hi)
         values[s.fault_bits] = int(fault_bits) & 0xFF
         values[s.status_mode] = int(mode)
