@@ -30,6 +30,7 @@ from drivers.sensor_codec import (
 
 # Plain ints: IntFlag arithmetic costs microseconds per operation in a 2 ms loop.
 _STALE = int(SensorStatus.STALE)
+EMPTY_READ_RETRIES = 3
 _SENSOR_FAULT = int(SensorStatus.SENSOR_FAULT)
 
 
@@ -59,6 +60,8 @@ class SensorLinkStats:
         Samples flagged SENSOR_FAULT.
     timeouts
         Reads that ended in ``BenchTimeoutError``.
+    empty_reads
+        Reads the port reported ready that returned nothing (retried; see ``_read_port``).
     """
 
     samples: int = 0
@@ -71,6 +74,7 @@ class SensorLinkStats:
     stale: int = 0
     faults: int = 0
     timeouts: int = 0
+    empty_reads: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)
@@ -132,14 +136,31 @@ class SerialPressureSensor:
     def _fill(self) -> None:
         """One blocking read of at most ``poll_s``, of as many bytes as complete the frame at the
         head of the buffer. (Not ``in_waiting`` first: on a pty that ioctl costs ~30 us.)"""
-        port = self.port
-        try:
-            data = port.read(self._parser.bytes_needed())
-        except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
-            # TypeError/AttributeError: pyserial's own failure modes on a port closed under it.
-            raise DriverIOError(f"serial port failed: {exc}", where=self.name) from exc
+        data = self._read_port(self._parser.bytes_needed())
         if data:
             self._frames.extend(self._parser.feed(data))
+
+    def _read_port(self, size: int) -> bytes:
+        """``port.read(size)``, with pyserial's failures as DriverIOError.
+
+        A pty can report readiness and then return no data (a race in the tty layer, seen on a
+        slow machine; pyserial raises "device reports readiness to read but returned no
+        data"): a few of those in a row are retried and counted (``empty_reads``); a port that
+        really vanished keeps failing and is reported.
+        """
+        for attempt in range(EMPTY_READ_RETRIES + 1):
+            try:
+                return self.port.read(size)
+            except serial.SerialException as exc:
+                if "returned no data" in str(exc) and attempt < EMPTY_READ_RETRIES:
+                    self.stats.empty_reads += 1
+                    time.sleep(0.0005)
+                    continue
+                raise DriverIOError(f"serial port failed: {exc}", where=self.name) from exc
+            except (OSError, TypeError, AttributeError) as exc:
+                # TypeError/AttributeError: pyserial's own failure modes on a port closed under it.
+                raise DriverIOError(f"serial port failed: {exc}", where=self.name) from exc
+        raise AssertionError("unreachable")
 
     def _next_frame(self, deadline: float) -> Frame | None:
         """The next parsed frame, waiting until ``deadline`` (monotonic s); None at the deadline."""
@@ -192,15 +213,13 @@ class SerialPressureSensor:
                 self.reader_notes.append(
                     f"sensor reader SCHED_FIFO {priority} not permitted ({exc})"
                 )
-        port, parser, frames, cond = self.port, self._parser, self._frames, self._cond
+        parser, frames, cond = self._parser, self._frames, self._cond
         while not self._reader_stop.is_set():
             try:
-                data = port.read(parser.bytes_needed())
-            except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
+                data = self._read_port(parser.bytes_needed())
+            except DriverIOError as exc:
                 with cond:
-                    self._reader_error = DriverIOError(
-                        f"serial port failed: {exc}", where=self.name
-                    )
+                    self._reader_error = exc
                     cond.notify_all()
                 return
             if data:

@@ -6,8 +6,10 @@ of ``hil run``.
 from __future__ import annotations
 
 import os
+import select
 import socket
 import threading
+import time
 import uuid
 
 import can
@@ -144,10 +146,20 @@ class EmbeddedRig:
             self._accepter.join(1.0)
             self._accepter = None
 
-    def inject_serial(self, data: bytes) -> None:
-        """Put raw bytes on the sensor line (between the rig's frames): garbage, forged frames."""
-        if self._master >= 0:
-            os.write(self._master, data)
+    def inject_serial(self, data: bytes, timeout_s: float = 2.0) -> None:
+        """Put raw bytes on the sensor line (between the rig's frames): garbage, forged frames.
+
+        Waits while the line is full (a slow reader), up to ``timeout_s``; ``TimeoutError``
+        after that."""
+        view = memoryview(data)
+        deadline = time.monotonic() + timeout_s
+        while view and self._master >= 0:
+            try:
+                view = view[os.write(self._master, view) :]
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"sensor line full for {timeout_s} s") from None
+                select.select([], [self._master], [], 0.01)
 
     def vanish_sensor(self) -> None:
         """Close the sensor's end of the line (stops the rig first): the host's port fails, as
