@@ -84,21 +84,13 @@ makes its first learned breath overshoot more (see the report of ``hil benchmark
 
 Learning stops while a sample is rejected, while a disconnection is pending (its condition holds
 but not yet for ``disconnect_samples``) and during the disconnection standby; it resumes on the
-first good sample after. How (``learning_stop``):
-
-``"mute"`` (default)
-    the controller is stepped on a zero error (measured := target): no error reaches the memory,
-    and the memory loop stays linear. The integrator then integrates only the memory output w,
-    so it drifts by ``gain * sum(w)`` over the stop (0.3 mbar for 10 samples of w = 2 mbar);
-    its output is overridden anyway during a standby.
-``"freeze"``
-    ``controller.freeze()`` / ``resume()``: the RC replays its memory a period back. With the
-    shipped design this is *not* benign: the memory ``s`` carries sensor noise amplified by the
-    learning filter (|s| up to 1.6e4 mbar on ``pediatric``; the Q filter removes it from the
-    output only while consecutive entries belong to the same period), so replaying even 5 samples
-    puts a 95 mbar spike into w one period later and the measured pressure overshoots IPAP by
-    9.7 mbar (by 16 mbar after a 0.5 s freeze). Kept to compare; see ``hil benchmark faults
-    --learning-stop freeze``.
+first good sample after. How: the memory is frozen with ``controller.freeze()`` /
+``resume()`` (where the controller has them), so no error of the stop reaches it (the RC learns
+from a zero error meanwhile, see :class:`rc.RepetitiveController`). The integrator keeps the
+real feedback, except while the sample is rejected or a disconnection is pending or in
+standby: then it is stepped on measured := target, because a rejected sample is no measurement
+and an open circuit's error is not the patient's (integrating it wound the command up and
+overshot the limit on reconnection: 54.9 mbar on ``pediatric``).
 
 Stated times (Ts = 2 ms; measured figures from ``hil benchmark faults``, pediatric)
 -----------------------------------------------------------------------------------
@@ -278,8 +270,6 @@ class SafetyMonitor:
     period_samples
         N of the breath, samples: the disconnection hand-over waits for the alarm's phase. None:
         hand over as soon as the reconnection is confirmed.
-    learning_stop
-        ``"mute"`` (default) or ``"freeze"``, see the module docstring.
     on_fault
         ``"hold"`` (default): after the safe state the command stays 0 to the end of the run;
         ``"end"``: :meth:`step` raises the :class:`SafetyFault`.
@@ -309,16 +299,10 @@ class SafetyMonitor:
         emit: Callable[[RunEvent], None] | None = None,
         on_fault: Literal["hold", "end"] = "hold",
         period_samples: int | None = None,
-        learning_stop: Literal["mute", "freeze"] = "mute",
         controller_name: str = "",
     ) -> None:
         if on_fault not in ("hold", "end"):
             raise ConfigError(f"{on_fault!r}", where="on_fault", accepted="'hold' or 'end'")
-        if learning_stop not in ("mute", "freeze"):
-            raise ConfigError(
-                f"{learning_stop!r}", where="learning_stop", accepted="'mute' or 'freeze'"
-            )
-        self.learning_stop = learning_stop
         self.period_samples = period_samples
         self.controller = controller
         self.limits = lim = limits or SafetyLimits()
@@ -709,8 +693,7 @@ class SafetyMonitor:
                     self._tracking = 0
 
         # 6. The controller. While a sample is bad, a disconnection is pending or in standby,
-        # it learns nothing: "mute" steps it on a zero error (measured := target), "freeze" on
-        # the (bridged) sample with controller.freeze().
+        # its memory is frozen; a bad sample or a disconnection also keep the integrator off.
         if self._settling:
             if not bad and abs(target - y) < lim.settle_error_mbar:
                 self._settled += 1
@@ -741,21 +724,19 @@ class SafetyMonitor:
                     else "pressure far below command"
                 )
                 self._event(
-                    "learning_stopped", "info", f"learning stopped ({self.learning_stop}): {reason}"
+                    "learning_stopped", "info", f"learning stopped: {reason}"
                 )
             else:
                 self._event("learning_resumed", "info", "learning resumed: samples plausible again")
-            if self.learning_stop == "freeze":
-                action = self._freeze if stop else self._resume
-                if action is not None:
-                    action()
+            action = self._freeze if stop else self._resume
+            if action is not None:
+                action()
         controller = self.controller
         if stop:
             self.frozen_ticks += 1
-            if self.learning_stop == "mute":
-                u = controller.step(target, target)
-            else:
-                u = controller.step(target, y)
+            # no measurement, or (pending) disconnection standby: keep the integrator off too
+            open_circuit = bad or self._standby or self._low > 0
+            u = controller.step(target, target if open_circuit else y)
             controller.learning = False
         else:
             u = controller.step(target, y)

@@ -186,11 +186,17 @@ class RepetitiveController:
       (``hil benchmark tracking``: iso-3, rise time 0). Beyond the band (a fault, a target the
       rig cannot reach) the state is clamped and the memory does not learn: the entry ``s[i]``
       whose correction reaches the blower through ``u[i+1]`` is, if that state was clamped,
-      replayed from one period before (``s[i] = s[i-N]``) instead of winding up.
-    - :meth:`freeze` stops learning the same way for every sample: no new error enters the memory,
-      ``s`` is replayed period by period, and ``w`` is exactly N-periodic from
-      ``max(0, p_q - P)`` samples after the freeze (the last errors seen before the freeze are
-      still used). :meth:`resume` learns again, without a jump.
+      replayed from one period before (``s[i] = s[i-N]``) so it cannot wind up. (There the
+      command is at its limit whatever ``w`` does; setting ``s[i] = w[i]`` instead let the
+      learning neighbours drag the memory up and down by 50 %.)
+    - :meth:`freeze` stops learning for every sample: the learning filter is fed a zero error
+      (its state decays from the errors seen before the freeze) and ``s[i] = w[i] + (L_c 0)``,
+      so no error after the freeze reaches the memory while the integrator still acts on the
+      real error. The memory keeps its output, smoothed by Q once per period. Replaying ``s``
+      from one period before instead would be wrong: ``s`` holds sensor noise amplified by L
+      (|L_c| reaches 1e5 near Nyquist) that only Q's convolution cancels, and a spliced
+      sequence puts that noise into ``w`` (5 frozen samples gave a 95 mbar spike a period
+      later). :meth:`resume` learns again, without a jump.
     - :meth:`set_period` changes N (the clinician changed the rate) without a transient: the
       integrator is kept; the memory is cleared (default, safe: the loop falls back to integral
       control and relearns within a few breaths) or time-warped onto the new period.
@@ -287,7 +293,7 @@ class RepetitiveController:
         self.learning = True
 
     def freeze(self) -> None:
-        """Stop learning: the memory replays its last period, never updated with new errors."""
+        """Stop learning: no new error enters the memory; it keeps its output (see Notes)."""
         self._learning_enabled = False
 
     def resume(self) -> None:
@@ -362,13 +368,14 @@ class RepetitiveController:
         u = self.u_max if v > self.u_max else (self.u_min if v < self.u_min else v)
         self.saturated = u != v
 
-        # x[k] = (L_c e)[k], direct form II transposed.
+        # x[k] = (L_c e)[k], direct form II transposed; a frozen memory learns from zero error.
+        e_learn = e if self._learning_enabled else 0.0
         b, a, z = self._b, self._a, self._state
-        x = b[0] * e + (z[0] if self._n_state else 0.0)
+        x = b[0] * e_learn + (z[0] if self._n_state else 0.0)
         for j in range(self._n_state - 1):
-            z[j] = b[j + 1] * e + z[j + 1] - a[j + 1] * x
+            z[j] = b[j + 1] * e_learn + z[j + 1] - a[j + 1] * x
         if self._n_state:
-            z[-1] = b[-1] * e - a[-1] * x
+            z[-1] = b[-1] * e_learn - a[-1] * x
 
         k = self._k
         preview = self.preview
@@ -387,7 +394,7 @@ class RepetitiveController:
             # s[k] needs w[k]: compute w first (it needs s up to k - N + p_q <= k - 1 only).
             w = float(np.dot(self._q_rev, s[start : start + 2 * self.p_q + 1]))
             self._w_hist[0] = w
-        s_i = self._w_hist[i % self._w_len] + x if learn else s[(i - n) % m]
+        s_i = s[(i - n) % m] if gate else self._w_hist[i % self._w_len] + x
         pos = i % m
         s[pos] = s_i
         s[pos + m] = s_i

@@ -131,42 +131,48 @@ def sample_filters():
     return Filters(np.array([2.0, -1.0]), np.array([1.0, -0.3]), 5, np.array([0.25, 0.5, 0.25]))
 
 
-def test_freeze_stops_learning_and_replays_the_last_period():
+def test_freeze_stops_learning_and_the_memory_only_smooths_itself_by_q():
     f, n = sample_filters(), 60
     rng = np.random.default_rng(7)
     e_before = rng.normal(size=5 * n)
     outputs = []
     for after in (rng.normal(size=4 * n), 10 * rng.normal(size=4 * n)):  # two different futures
         ctl = RepetitiveController(f, n, u_min=-INF, u_max=INF)
-        run_open_loop(ctl, e_before)
+        _, w_before = run_open_loop(ctl, e_before)
         ctl.freeze()
         _, w = run_open_loop(ctl, after)
         assert ctl.frozen and not ctl.learning
         outputs.append(w)
     # never updated with new errors: the output does not depend on the errors after the freeze
     np.testing.assert_array_equal(outputs[0], outputs[1])
-    # and it is N-periodic (from max(0, p_q - P) samples after the freeze; here from the start)
-    np.testing.assert_allclose(outputs[0][n:], outputs[0][:-n], atol=1e-12)
-    assert np.abs(outputs[0]).max() > 0.1  # something was learned and is replayed
+    # once the learning filter's state has decayed (pole 0.3: < 1e-13 after 30 samples), each
+    # period is Q applied to the one before: w[k] = sum_j qc[j] w[k - N + p_q - j], computed
+    # here with np.convolve on the recorded output, not with the controller's ring buffers
+    w_all = np.concatenate([w_before, outputs[0]])
+    p_q = (f.q_taps.size - 1) // 2
+    smoothed = np.convolve(w_all, f.q_taps)[p_q : p_q + w_all.size]  # zero-phase Q of w
+    k = np.arange(e_before.size + n + 30, w_all.size)
+    np.testing.assert_allclose(w_all[k], smoothed[k - n], rtol=0, atol=1e-12)
+    assert np.abs(outputs[0]).max() > 0.1  # what was learned is kept
 
 
 def test_resume_learns_again_without_a_jump():
     f, n = sample_filters(), 60
     e = np.random.default_rng(8).normal(size=12 * n)
-    free = RepetitiveController(f, n, u_min=-INF, u_max=INF)
-    _, w_free = run_open_loop(free, e)
-    ctl = RepetitiveController(f, n, u_min=-INF, u_max=INF)
-    run_open_loop(ctl, e[: 4 * n])
-    ctl.freeze()
-    _, w_frozen = run_open_loop(ctl, e[4 * n : 6 * n])
-    ctl.resume()
-    _, w_after = run_open_loop(ctl, e[6 * n :])
-    assert ctl.learning
-    # first samples after resume continue the replayed period (no jump)...
-    assert w_after[0] == pytest.approx(w_frozen[-n], abs=1e-12)
-    # ...and it learns again: the output differs from the frozen replay once new errors arrive
-    assert np.abs(w_after[2 * n :] - np.tile(w_frozen[-n:], 4)[: w_after[2 * n :].size]).max() > 0.1
-    assert not np.allclose(w_after, w_free[6 * n :])  # it did miss what came during the freeze
+    frozen, resumed = (RepetitiveController(f, n, u_min=-INF, u_max=INF) for _ in range(2))
+    for ctl in (frozen, resumed):
+        run_open_loop(ctl, e[: 4 * n])
+        ctl.freeze()
+        run_open_loop(ctl, e[4 * n : 6 * n])
+    resumed.resume()
+    _, w_frozen = run_open_loop(frozen, e[6 * n :])
+    _, w_after = run_open_loop(resumed, e[6 * n :])
+    assert resumed.learning and not frozen.learning
+    # a new error reaches w no sooner than N - P - p_q samples later: no jump at the resume...
+    quiet = n - f.preview - (f.q_taps.size - 1) // 2
+    np.testing.assert_array_equal(w_after[:quiet], w_frozen[:quiet])
+    # ...and it learns again: the output departs from the frozen memory once new errors arrive
+    assert np.abs(w_after[2 * n :] - w_frozen[2 * n :]).max() > 0.1
 
 
 def test_memory_stops_learning_once_the_integrator_leaves_the_windup_band():

@@ -154,10 +154,10 @@ def test_freeze_policy_bridges_with_the_last_good_sample():
         def resume(self):
             calls.append("resume")
 
-    mon, ctl = monitor(Freezable(), learning_stop="freeze")
+    mon, ctl = monitor(Freezable())
     arm(mon, y=20.0, target=20.0)
     mon.step(25.0, math.nan)
-    assert ctl.seen[-1][0] == 25.0 and ctl.seen[-1][1] in (20.0, 20.01)  # the last good sample
+    assert ctl.seen[-1] == (25.0, 25.0)  # no measurement: the integrator sees no error
     mon.step(25.0, 20.2)
     assert calls == ["freeze", "resume"]
 
@@ -361,7 +361,7 @@ def test_every_alarm_kind_is_named():
 
 
 # -- on the simulated plant ----------------------------------------------------------------------
-def _run(scenario_name, n_breaths, schedule=None, *, monitored=True, stop="mute"):
+def _run(scenario_name, n_breaths, schedule=None, *, monitored=True):
     scenario = get_scenario(scenario_name)
     profile = DirectRun(scenario, n_breaths).profile
     controller = make_controller("rc", scenario, profile, load_run_design(None))
@@ -387,7 +387,6 @@ def _run(scenario_name, n_breaths, schedule=None, *, monitored=True, stop="mute"
             blower_status=getattr(plant, "blower_status", None),
             sensor_status=(lambda: plant.sensor_status) if schedule is not None else None,
             emit=log.event,
-            learning_stop=stop,
             period_samples=profile.period_samples,
         )
     return run_direct(plant, controller, log, n, monitor=mon), mon, controller
@@ -436,38 +435,35 @@ def test_the_memory_never_sees_the_faulty_values():
     assert learning[k0 + 10 :].min() == 1.0 or learning[k0 + 10 :].mean() > 0.9
 
 
-def test_rc_freeze_keeps_the_memory_unchanged():
-    """While frozen the RC writes each memory entry from one period before: the phase-aligned
-    memory (the entries of the last N indices) is the same after a freeze of two periods."""
+def test_rc_freeze_keeps_faulty_data_out_of_the_memory():
+    """While frozen, the RC's memory output does not depend on what the sensor says: two
+    controllers frozen at the same tick, one then fed a sensor 15 mbar off, keep identical
+    memory outputs (the integrator of the faulty one does react, as it must)."""
     scenario = get_scenario("pediatric")
     profile = DirectRun(scenario, 5).profile
     n = profile.period_samples
-    controller = make_controller("rc", scenario, profile, load_run_design(None))
+    design = load_run_design(None)
+    healthy, faulty = (make_controller("rc", scenario, profile, design) for _ in range(2))
     plant = make_plant(scenario)
     target = profile.samples().tolist()
     y = plant.reset(0)
-
-    def memory_by_phase():
-        k, m = controller._k, controller._m
-        newest = k - controller.preview - 1
-        idx = np.arange(newest - n + 1, newest + 1)
-        return dict(zip((idx % n).tolist(), controller._s[idx % m].tolist(), strict=True))
-
+    w_healthy, w_faulty, u_healthy, u_faulty = [], [], [], []
     for k in range(3 * n):
         if k == 2 * n + 100:
-            controller.freeze()
-            before = memory_by_phase()
-        y = plant.step(controller.step(target[k % n], y))
-    assert memory_by_phase() == pytest.approx(before, abs=0.0)
+            healthy.freeze()
+            faulty.freeze()
+        r = target[k % n]
+        u = healthy.step(r, y)
+        u_f = faulty.step(r, y + (15.0 if k > 2 * n + 100 else 0.0))
+        w_healthy.append(healthy.rc_output)
+        w_faulty.append(faulty.rc_output)
+        u_healthy.append(u)
+        u_faulty.append(u_f)
+        y = plant.step(u)
+    assert w_faulty == w_healthy
+    assert u_faulty != u_healthy
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="rc: freeze()/resume() replays a memory that holds sensor noise amplified by L "
-    "(|s| ~ 1e4 mbar): 5 frozen samples put a ~95 mbar spike into w one period later. "
-    "Learning from a zero error while frozen (L_c fed e = 0, s[i] = w[i] + x, the integrator "
-    "on the real error) keeps the memory loop linear and passes this test (tried on a subclass)",
-)
 def test_rc_freeze_then_resume_does_not_disturb_the_next_breath():
     result, _, _ = _run("pediatric", 9, monitored=False)
     reference = result.channel("measured").reshape(9, -1).max(axis=1)

@@ -209,12 +209,6 @@ def register(subparsers) -> None:
         metavar="KIND@START[-END][,k=v]",
         help="run this one fault instead of the shipped cases (repeatable: one case each)",
     )
-    parser.add_argument(
-        "--learning-stop",
-        choices=("mute", "freeze"),
-        default="mute",
-        help="how the monitor stops learning (default mute; see hil.safety)",
-    )
     parser.add_argument("--no-record", action="store_true", help="skip the MCAP record check")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(handler=faults_command)
@@ -292,7 +286,6 @@ def run_case(
     seed: int = 0,
     limits: SafetyLimits | None = None,
     record_path: Path | None = None,
-    learning_stop: str = "mute",
     reference: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """Run one case and return its figures (see the module docstring), plus ``_data`` (the
@@ -328,7 +321,6 @@ def run_case(
         blower_status=plant.blower_status,
         sensor_status=lambda: plant.sensor_status,
         emit=emit,
-        learning_stop=learning_stop,
         period_samples=profile.period_samples,
         controller_name="rc",
     )
@@ -494,9 +486,7 @@ def _check_record(path: Path, events: list[RunEvent], n_samples: int, n_breaths:
     return not notes, "; ".join(notes) or f"{len(want)} events, {samples} samples read back"
 
 
-def run_cases(
-    cases, scenario, design, n_breaths, *, seed=0, record=True, learning_stop="mute"
-) -> dict[str, Any]:
+def run_cases(cases, scenario, design, n_breaths, *, seed=0, record=True) -> dict[str, Any]:
     """Run the fault-free reference and every case; the benchmark's JSON object."""
     nominal = FaultCase("no fault", FaultSchedule(name="none", fault=()))
     n_reference = max([n_breaths, *(c.schedule.breaths or 0 for c in cases)])
@@ -522,7 +512,6 @@ def run_cases(
                 case_breaths,
                 seed=seed,
                 record_path=path,
-                learning_stop=learning_stop,
                 reference=reference,
             )
             fig.pop("_data")
@@ -533,7 +522,6 @@ def run_cases(
         "scenario": scenario.name,
         "breaths": n_breaths,
         "seed": seed,
-        "learning_stop": learning_stop,
         "p_aw_margin_mbar": P_AW_MARGIN_MBAR,
         "reconverge_target_breaths": TARGET_RECONVERGE_BREATHS,
         "nominal_alarms": ref["alarms"],
@@ -643,7 +631,6 @@ def faults_command(args: argparse.Namespace) -> int:
             args.breaths,
             seed=args.seed,
             record=not args.no_record,
-            learning_stop=args.learning_stop,
         )
     except ConfigError as exc:
         print(f"hil benchmark faults: {exc}")
@@ -677,7 +664,6 @@ def _all_scenarios(args: argparse.Namespace) -> int:
             args.breaths,
             seed=args.seed,
             record=not args.no_record,
-            learning_stop=args.learning_stop,
         )
         cases = out["cases"]
         summary.append(
