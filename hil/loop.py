@@ -126,6 +126,29 @@ class RunLog:
         self.sinks = tuple(sinks)
         self.on_breath = on_breath
 
+    @classmethod
+    def for_profile(
+        cls,
+        controller: str,
+        profile,
+        n_samples: int,
+        *,
+        sinks: Sequence[RecordSink] = (),
+        on_breath: Callable[[dict[str, float]], None] | None = None,
+    ) -> RunLog:
+        """The bookkeeping of a run of ``profile`` (an :class:`rc.profile.BreathProfile`)."""
+        return cls(
+            controller,
+            profile.samples(),
+            n_samples,
+            peep=profile.peep,
+            ipap=profile.ipap,
+            inspiratory_samples=profile.inspiratory_samples,
+            ts=profile.ts,
+            sinks=sinks,
+            on_breath=on_breath,
+        )
+
     def record(self, row: tuple[float, ...]) -> None:
         """Store one tick's values, in :data:`SAMPLE_CHANNELS` order."""
         k = self.n
@@ -223,24 +246,28 @@ def run_direct(
     )
     ts = plant.ts
     start = time.perf_counter()
-    for k in range(n_samples):
-        r = target[k % period]
-        u = step_controller(r, y)
-        record(
-            (
-                k * ts,
-                k // period,
-                r,
-                y,
-                r - y,
-                u,
-                controller.rc_output,
-                1.0 if controller.saturated else 0.0,
-                1.0 if controller.learning else 0.0,
-                0.0,
-                *truth,
+    try:
+        for k in range(n_samples):
+            r = target[k % period]
+            u = step_controller(r, y)
+            record(
+                (
+                    k * ts,
+                    k // period,
+                    r,
+                    y,
+                    r - y,
+                    u,
+                    controller.rc_output,
+                    1.0 if controller.saturated else 0.0,
+                    1.0 if controller.learning else 0.0,
+                    0.0,
+                    *truth,
+                )
             )
-        )
-        y = step_plant(u)
-        truth = get_truth()
+            y = step_plant(u)
+            truth = get_truth()
+    except BaseException:
+        log.flush_block()  # the sinks get every sample recorded before the fault
+        raise
     return log.result(time.perf_counter() - start)

@@ -723,9 +723,7 @@ class SafetyMonitor:
                     if self._noisy
                     else "pressure far below command"
                 )
-                self._event(
-                    "learning_stopped", "info", f"learning stopped: {reason}"
-                )
+                self._event("learning_stopped", "info", f"learning stopped: {reason}")
             else:
                 self._event("learning_resumed", "info", "learning resumed: samples plausible again")
             action = self._freeze if stop else self._resume

@@ -83,21 +83,26 @@ def run_controller(
     *,
     sinks: Sequence[RecordSink] = (),
     on_breath: Callable[[dict[str, float]], None] | None = None,
+    monitored: bool = True,
 ) -> RunResult:
-    """Run controller ``kind`` on a fresh plant of ``run.scenario``, ``run.n_breaths`` breaths."""
+    """Run controller ``kind`` on a fresh plant of ``run.scenario``, ``run.n_breaths`` breaths.
+
+    ``monitored``: behind the :class:`hil.safety.SafetyMonitor` (limits, alarms, learning stop);
+    a safety fault then ends the run with :class:`drivers.errors.SafetyFault` after the safe
+    state, with every sample so far handed to the sinks.
+    """
+    from hil.safety import SafetyMonitor
+
     profile = run.profile
     plant = build_plant(run.scenario, run.plant_factory)
     controller = make_controller(kind, run.scenario, profile, design)
     n = run.n_breaths * profile.period_samples
-    log = RunLog(
-        kind,
-        profile.samples(),
-        n,
-        peep=profile.peep,
-        ipap=profile.ipap,
-        inspiratory_samples=profile.inspiratory_samples,
-        ts=profile.ts,
-        sinks=sinks,
-        on_breath=on_breath,
+    log = RunLog.for_profile(kind, profile, n, sinks=sinks, on_breath=on_breath)
+    monitor = (
+        SafetyMonitor.for_direct_run(
+            controller, profile, plant, emit=log.event, on_fault="end", controller_name=kind
+        )
+        if monitored
+        else None
     )
-    return run_direct(plant, controller, log, n, seed=run.seed)
+    return run_direct(plant, controller, log, n, seed=run.seed, monitor=monitor)

@@ -186,3 +186,29 @@ def test_identification_where_the_blower_saturates_is_refused(tmp_path, monkeypa
     err = capsys.readouterr().err
     assert "saturated" in err and "pediatric at 35 mbar" in err
     assert not (tmp_path / "f").exists()
+
+
+def test_hil_run_with_a_disconnection_recovers_and_reports_it(capsys):
+    argv = ["run", "--rig", "direct", "--controller", "rc", "--breaths", "9", "--no-record"]
+    assert main([*argv, "--fault", "disconnect@3.3-5", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    kinds = [e["kind"] for e in out["events"]["rc"]]
+    assert "disconnection" in kinds and "learning_stopped" in kinds
+    e2 = [b["e2_sensor"] for b in out["per_breath"]["rc"]]
+    assert max(e2[3:5]) > 50 * e2[2]  # the breaths of the disconnection...
+    assert e2[-1] < 1.2 * e2[2]  # ...and back to the learned error after it
+
+
+def test_a_fault_that_needs_the_safe_state_ends_the_run_and_keeps_the_record(tmp_path, capsys):
+    from hil.recording import read_run
+
+    path = tmp_path / "stall.mcap"
+    argv = ["run", "--controller", "rc", "--breaths", "6", "--record", str(path)]
+    assert main([*argv, "--fault", "blower_stall@2.2"]) == 3
+    err = capsys.readouterr().err
+    assert "safe state" in err and "blower_fault" in err
+    recording = read_run(path)
+    assert any(e.kind == "blower_fault" for e in recording.events)
+    t = recording.samples["rc"]["t"]
+    # every sample up to the fault (breath 2.2 of 3 s: 6.6 s, detected within 0.2 s)
+    assert 6.6 <= t[-1] <= 6.9 and np.all(np.diff(t) > 0)

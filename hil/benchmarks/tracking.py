@@ -81,6 +81,10 @@ def run_case(scenario, design, plant_factory, rise_time_s, n_breaths, seed, grou
         "ratio_final": float(ie[-1] / re_[-1]),
         "ratio_final_patient": float(ip[-1] / rp[-1]),
         "converged_breath": convergence_breath(re_),
+        # the runs are behind the safety monitor: any alarm it raised (none expected)
+        "alarms": sorted(
+            {e.kind for r in (integral, rc) for e in r.events if e.severity != "info"}
+        ),
         "rc_speed_vs_real_time": rc.speed_vs_real_time,
     }
     for b in (5, 10, 30):

@@ -37,6 +37,48 @@ def add_plant_options(parser: argparse.ArgumentParser, default_scenario: str | N
     parser.add_argument("--seed", type=int, default=0, help="plant noise seed (default 0)")
 
 
+def add_fault_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("fault injection (virtual rig)")
+    group.add_argument(
+        "--fault",
+        dest="fault_options",
+        action="append",
+        default=[],
+        metavar="KIND@START[-END][,k=v]",
+        help="inject a fault, e.g. disconnect@6.3-8 or sensor_offset@10s-14s,offset_mbar=-3 "
+        "(breaths, or seconds with 's'; repeatable; kinds in virtual_bench.faults)",
+    )
+    group.add_argument("--faults", metavar="FILE.toml", help="inject the faults of a schedule file")
+
+
+def resolve_fault_factory(args: argparse.Namespace, factory: PlantFactory) -> PlantFactory:
+    """``factory`` wrapped in a :class:`virtual_bench.faults.FaultyPlant` when faults are asked."""
+    if not args.fault_options and not args.faults:
+        return factory
+    from virtual_bench.faults import (
+        FaultSchedule,
+        FaultyPlant,
+        load_fault_file,
+        schedules_from_options,
+    )
+
+    specs = schedules_from_options(args.fault_options).fault
+    if args.faults:
+        specs = load_fault_file(args.faults).fault + specs
+    if any(f.kind == "rate" for f in specs):
+        raise ConfigError(
+            "a rate change needs a loop that changes the period mid-run",
+            where="--fault rate",
+            accepted="the other fault kinds here; rate changes in `hil benchmark faults`",
+        )
+    schedule = FaultSchedule(name="hil run", fault=specs)
+
+    def faulty(scenario: Scenario):
+        return FaultyPlant(factory(scenario), schedule, scenario.ventilation.period_s)
+
+    return faulty
+
+
 def add_record_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("recording and viewing")
     group.add_argument(

@@ -10,10 +10,12 @@ import sys
 from pathlib import Path
 
 from hil.commands._options import (
+    add_fault_options,
     add_plant_options,
     add_record_options,
     close_sinks,
     open_sinks,
+    resolve_fault_factory,
     resolve_plant_factory,
     resolve_scenario,
 )
@@ -56,35 +58,45 @@ def register(subparsers) -> None:
         "(examples/rigs/: embedded, standalone over vcan, real hardware)",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object, no table")
+    add_fault_options(parser)
     add_record_options(parser)
     parser.set_defaults(handler=run_command)
 
 
 def _run_one(rig_spec: str, run, kind: str, design, sinks, bar):
-    """One controller's run, in-process or on a rig (the one place the two meet)."""
-    from hil.session import make_controller, run_controller
+    """One controller's run behind the safety monitor, in-process or on a rig (the one place
+    the two meet). A safety fault ends it with the rig in its safe state (SafetyFault, exit 3)."""
+    from hil.session import run_controller
 
     if rig_spec == "direct":
         return run_controller(run, kind, design, sinks=sinks, on_breath=lambda m: bar.advance(1))
-    from hil.rig import resolve_rig
-    from hil.rig_loop import run_on_rig
+    from hil.loop import RunLog
+    from hil.rig import open_rig, resolve_rig
+    from hil.rig_loop import run_rig_loop
+    from hil.safety import SafetyMonitor
+    from hil.session import make_controller
     from virtual_bench.plant import build_plant
 
     config = resolve_rig(rig_spec)
+    profile = run.profile
     # A virtual rig serves the scenario resolved here (with --set overrides and --plant).
     plant = build_plant(run.scenario, run.plant_factory) if config.kind == "embedded" else None
-    controller = make_controller(kind, run.scenario, run.profile, design)
-    return run_on_rig(
-        config,
-        controller,
-        run.profile,
-        run.n_breaths,
-        sinks,
-        controller_name=kind,
-        seed=run.seed,
-        plant=plant,
-        on_breath=lambda m: bar.advance(1),
-    )
+    controller = make_controller(kind, run.scenario, profile, design)
+    n = run.n_breaths * profile.period_samples
+    log = RunLog.for_profile(kind, profile, n, sinks=sinks, on_breath=lambda m: bar.advance(1))
+    with open_rig(config, plant=plant) as rig:
+        monitor = SafetyMonitor(
+            controller,
+            peep=profile.peep,
+            ipap=profile.ipap,
+            ts=profile.ts,
+            blower_status=rig.blower.status,
+            emit=log.event,
+            on_fault="end",
+            period_samples=profile.period_samples,
+            controller_name=kind,
+        )
+        return run_rig_loop(rig, monitor, log, n, seed=run.seed)
 
 
 def _check_breaths(n: int) -> int:
@@ -111,7 +123,7 @@ def run_command(args: argparse.Namespace) -> int:
         n_breaths=n_breaths,
         seed=args.seed,
         rise_time_s=args.rise_time,
-        plant_factory=resolve_plant_factory(args.plant),
+        plant_factory=resolve_fault_factory(args, resolve_plant_factory(args.plant)),
     )
     profile = run.profile  # validates the profile before anything is recorded
     controllers = ("integral", "rc") if args.controller == "both" else (args.controller,)
@@ -162,6 +174,8 @@ def run_command(args: argparse.Namespace) -> int:
         "rise_time_s": profile.rise_time_s,
         "design": str(design_path) if design else None,
         "rig": args.rig,
+        "faults": args.fault_options + ([args.faults] if args.faults else []),
+        "events": {k: [dataclasses.asdict(e) for e in r.events] for k, r in results.items()},
         "speed_vs_real_time": {k: r.speed_vs_real_time for k, r in results.items()},
         "per_breath": {k: r.breaths for k, r in results.items()},
         "recording": str(sinks[0].path) if sinks and hasattr(sinks[0], "path") else None,
@@ -227,5 +241,9 @@ def _print_table(console, results, summary, profile) -> None:
             f"{summary['ratio_final']:.1f}x; RC within 10 % of its final error from breath "
             f"{summary['rc_converged_breath']}"
         )
+    for kind, r in results.items():
+        for e in r.events:
+            if e.severity != "info":
+                console.print(f"{kind} t={e.t:.3f} s {e.severity} {e.kind}: {e.message}")
     if summary["recording"]:
         console.print(f"recorded to {summary['recording']}  (hil view / hil report)")
