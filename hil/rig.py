@@ -125,7 +125,9 @@ class VirtualConfig:
     priority of the rig's thread on the real-time clock (0: normal scheduling); ``serial`` the
     sensor's line: ``"pty"`` (a pseudo-terminal) or ``"socket"`` (TCP on 127.0.0.1, as a sensor
     behind a serial device server; delivery does not wait for a kernel worker thread, see
-    :class:`virtual_bench.rig.EmbeddedRig`).
+    :class:`virtual_bench.rig.EmbeddedRig`); ``threaded`` runs a lockstep rig in a thread of its
+    own (default false: the loop services it after each command through the same bus and line,
+    with no thread hand-off; a real-time rig always has its thread).
     """
 
     scenario: str = "pediatric"
@@ -133,6 +135,7 @@ class VirtualConfig:
     seed: int = 0
     priority: int = 0
     serial: str = "pty"
+    threaded: bool = False
     blower: BlowerNodeParams = field(default_factory=BlowerNodeParams)
     sensor_faults: SensorFaults = field(default_factory=SensorFaults)
 
@@ -288,6 +291,9 @@ class Rig:
         hardware.
     virtual
         The embedded :class:`virtual_bench.rig.EmbeddedRig` (stats, fault injection), or None.
+    pump
+        For an embedded lockstep rig without its own thread: ``pump()`` lets it handle the
+        frames sent so far (the loop calls it after each command); None otherwise.
     name
         For messages, e.g. ``"embedded"`` or ``"socketcan:vcan0 + /dev/ttyUSB0"``.
     """
@@ -299,8 +305,9 @@ class Rig:
     truth: Callable[[int], PlantTruth | None] | None = None
     reset: Callable[[int], None] | None = None
     virtual: Any = None
+    pump: Callable[[], int] | None = None
     name: str = ""
-    safe_state_error: BenchError | None = None
+    safe_state_error: Exception | None = None
 
 
 def open_bus(can_config: CanConfig, where: str = "can"):
@@ -379,6 +386,7 @@ def open_rig(config: RigConfig, *, plant: Plant | None = None) -> Iterator[Rig]:
                     channel=None if interface == "virtual" else config.can.channel,
                     priority=config.virtual.priority,
                     serial=config.virtual.serial,
+                    threaded=config.virtual.threaded or config.clock == "realtime",
                 )
             )
             bus_config = CanConfig(interface=interface, channel=virtual.channel, bitrate=0)
@@ -432,14 +440,26 @@ def open_rig(config: RigConfig, *, plant: Plant | None = None) -> Iterator[Rig]:
 
         if virtual is not None:
             truth = virtual.rig.truth_for
-        rig = Rig(config, blower, sensor, config.clock, truth, reset, virtual, name)
+        rig = Rig(
+            config,
+            blower,
+            sensor,
+            config.clock,
+            truth=truth,
+            reset=reset,
+            virtual=virtual,
+            name=name,
+            pump=virtual.pump if virtual is not None else None,
+        )
         try:
             yield rig
         finally:
             if blower.safe_state_reason is None:
                 try:
                     blower.enter_safe_state("rig closed")
-                except BenchError as exc:
+                    if rig.pump is not None:
+                        rig.pump()
+                except (BenchError, OSError) as exc:
                     rig.safe_state_error = exc
             blower.close()
             sensor.close()

@@ -125,7 +125,7 @@ def run_rig_loop(
             seq0 = sample.sequence
             target = log.target_period.tolist()
             period = len(target)
-            truth_of = rig.truth
+            truth_of, pump = rig.truth, rig.pump
             step, send, check, record = (
                 controller.step,
                 blower.send_command,
@@ -196,6 +196,8 @@ def run_rig_loop(
                 r = target[k % period]
                 u = step(r, y)
                 send(u)
+                if pump is not None:
+                    pump()
                 lat = (now_ns() - deadline) * 1e-9 if realtime else 0.0
                 if realtime:
                     latency.add(lat)
@@ -227,6 +229,8 @@ def run_rig_loop(
     t_end = k * ts
     try:
         blower.enter_safe_state(reason)
+        if rig.pump is not None:
+            rig.pump()  # a thread-less lockstep rig handles the safe-state frame now
         log.event(RunEvent(t_end, "safe_state", severity, f"safe state: {reason}", log.controller))
     except BenchError as exc:
         log.event(
@@ -273,6 +277,8 @@ def _start(rig: Rig, log: RunLog, seed: int, timeout: float):
     wait = max(0.5, 10 * rig.config.blower.status_timeout_s)
     if rig.reset is not None:
         rig.reset(seed)  # also resets the virtual blower: no latched faults after it
+        if rig.pump is not None:
+            rig.pump()
         blower.wait_status(wait)
         # A streaming (real-time) rig may have sent a sample of its old stream between our flush
         # and the reset: skip to sequence 0 of the new stream.

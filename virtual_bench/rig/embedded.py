@@ -35,6 +35,10 @@ class EmbeddedRig:
     interface, channel
         The CAN bus (python-can name, default ``"virtual"``; for ``virtual`` the channel is a
         fresh unique name by default, so that rigs in one process never hear each other).
+    threaded
+        True (default): the rig runs in a thread of its own. False (lockstep only): no thread;
+        the host calls :meth:`pump` after each command (``hil.rig.open_rig`` arranges it), and
+        the frames still cross the bus and the serial line.
     serial
         ``"pty"`` (default): a pseudo-terminal pair, the host opens the slave's path. ``"socket"``:
         a TCP connection on 127.0.0.1, the host opens ``socket://127.0.0.1:PORT`` (a sensor
@@ -57,6 +61,7 @@ class EmbeddedRig:
         channel: str | None = None,
         priority: int = 0,
         serial: str = "pty",
+        threaded: bool = True,
     ) -> None:
         if channel is None:
             if interface != "virtual":
@@ -68,9 +73,16 @@ class EmbeddedRig:
                 where="virtual.serial",
                 accepted=", ".join(SERIAL_TRANSPORTS),
             )
+        if not threaded and clock != "lockstep":
+            raise ConfigError(
+                "only a lockstep rig can run without its thread",
+                where="virtual.threaded",
+                accepted="true for clock = realtime",
+            )
         self.interface = interface
         self.channel = channel
         self.serial = serial
+        self.threaded = threaded
         self._kwargs = dict(
             clock=clock,
             seed=seed,
@@ -110,7 +122,8 @@ class EmbeddedRig:
                     target=self._accept, name="virtual-rig-accept", daemon=True
                 )
                 self._accepter.start()
-            self.rig.start()
+            if self.threaded:
+                self.rig.start()
         except BaseException:
             self.close()
             raise
@@ -130,6 +143,11 @@ class EmbeddedRig:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+    @property
+    def pump(self):
+        """``pump() -> int`` for a rig without its thread (None when threaded)."""
+        return None if self.threaded or self.rig is None else self.rig.service
 
     def close(self) -> None:
         """Stop the rig thread, then release the bus and the serial line."""

@@ -263,6 +263,25 @@ class VirtualRig:
         return False
 
     # -- clocks ----------------------------------------------------------------------------------
+    def service(self) -> int:
+        """Lockstep without a thread: handle every frame the bus holds now (each command steps
+        the plant and sends its status and sample) and return how many samples were sent.
+
+        The host calls this between sending a command and reading the sample (see
+        :attr:`hil.rig.Rig.pump`): the bytes still cross the bus and the serial line, but no
+        thread hand-off (two per tick, each a wake-up the scheduler may delay on a busy
+        machine) is needed.
+        """
+        if self.clock != "lockstep":
+            raise RuntimeError("service() is for the lockstep clock")
+        recv, handle = self.bus.recv, self._handle
+        sent = 0
+        while (msg := recv(0.0)) is not None:
+            if handle(msg, time.monotonic()):
+                self._step()
+                sent += 1
+        return sent
+
     def _run_lockstep(self) -> None:
         recv, handle, node = self.bus.recv, self._handle, self.node
         watchdog_s = node.params.lockstep_watchdog_s
