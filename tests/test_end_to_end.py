@@ -119,36 +119,46 @@ def test_rc_converges_where_the_blower_saturates_on_the_fall(name, rise_time_s):
 
 
 USER_PLANT = '''
+from collections import deque
+
 from virtual_bench.plant import SimulatedPlant
 
 
-class WeakBlowerPlant:
-    """A user's model: the shipped plant behind a blower with 80 % of the gain."""
+class LongPilotLinePlant:
+    """A user's model: the shipped plant with a pilot line 3 samples longer."""
 
-    def __init__(self, scenario):
+    def __init__(self, scenario, extra_delay=3):
         self._plant = SimulatedPlant(scenario)
         self.ts = self._plant.ts
-        self.commands = 0
+        self._extra = extra_delay
 
     def reset(self, seed=None):
-        return self._plant.reset(seed)
+        y = self._plant.reset(seed)
+        self._line = deque([y] * self._extra)
+        return y
 
     def step(self, command):
-        self.commands += 1
-        return self._plant.step(0.8 * command)
+        self._line.append(self._plant.step(command))
+        return self._line.popleft()
 
     def truth(self):
         return self._plant.truth()
 
 
 def factory(scenario):
-    return WeakBlowerPlant(scenario)
+    return LongPilotLinePlant(scenario)
+
+
+class HalfGainPlant(LongPilotLinePlant):
+    def __init__(self, scenario):
+        super().__init__(scenario, extra_delay=0)
+
+    def step(self, command):
+        return self._plant.step(0.5 * command)
 
 
 def half_gain(scenario):
-    plant = WeakBlowerPlant(scenario)
-    plant.step = lambda command: plant._plant.step(0.5 * command)
-    return plant
+    return HalfGainPlant(scenario)
 '''
 
 
@@ -163,11 +173,12 @@ def test_a_users_plant_runs_through_identify_design_and_run(tmp_path, monkeypatc
         )
         == 0
     )
-    # less loop gain: T at 1 Hz is clearly below the shipped plant's
-    weak = load_frfs(frfs)[0]
+    # 3 samples more delay: T lags the shipped plant's by about 3 samples' phase at 5 Hz
+    longer = load_frfs(frfs)[0]
     shipped = identify([get_scenario("pediatric")], IdentificationSettings(n_periods=12))[0]
-    i = int(np.argmin(np.abs(weak.freq_hz - 1.0)))
-    assert abs(weak.response[i]) < 0.95 * abs(shipped.response[i])
+    i = int(np.argmin(np.abs(longer.freq_hz - 5.0)))
+    lag = np.angle(shipped.response[i] / longer.response[i])
+    assert lag == pytest.approx(2 * np.pi * 5.0 * 3 * 0.002, abs=np.radians(4))
     design = tmp_path / "design.json"
     assert main(["design", "--frfs", str(frfs), "--out", str(design)]) == 0
     capsys.readouterr()
