@@ -30,8 +30,8 @@ Alarms, their thresholds (:class:`SafetyLimits` defaults) and reactions
     sample (the blower slews at most 5 mbar per sample and the pilot line smooths it), or down
     below ``(1 - max_fall_fraction)`` [0.6] of the last good value minus ``step_noise_mbar`` [1]
     (the 3 ms pilot-line lag passes at most 49 % of a sudden drop, e.g. a disconnection, per
-    sample). A rejected sample is replaced by the last good one (the controller is bridged, as
-    the rig loop bridges a lost frame) and learning stops at once; more than
+    sample). A rejected sample is no measurement: the controller is stepped on a zero error
+    (its memory frozen, its integrator held) and learning stops at once; more than
     ``sensor_bridge_samples`` [10 = 20 ms] rejected in a row is ``sensor_lost``: safe state.
     The rise bound widens only over samples that carried no value (NaN, flagged), so an offset
     that appears in one sample stays implausible.
