@@ -2,7 +2,8 @@
 
 Measured side by side in one run (medians of repeats, this machine is shared): the direct loop
 (SimulatedPlant + controller + bookkeeping, no recorder) in steps per second and as a multiple
-of real time (500 steps/s at Ts = 2 ms), for the integral controller and for the RC; the cost of
+of real time (500 steps/s at Ts = 2 ms), for the integral controller, for the RC, and for the
+RC behind the safety monitor (as `hil run` runs it); the cost of
 one step of the plant, the integral controller and the RC alone (median and p99 of
 individually timed calls); and the wall time of identifying and designing for the three paper
 patients. Targets: direct loop >= 100x real time, RC step <= 20 us median, identify + design
@@ -67,8 +68,12 @@ def speed_command(args: argparse.Namespace) -> int:
     run = DirectRun(scenario, args.breaths, plant_factory=factory)
     profile = run.profile
     loop = {}
-    for kind in ("integral", "rc"):
-        speeds = [run_controller(run, kind, design).speed_vs_real_time for _ in range(args.repeats)]
+    for kind, monitored in (("integral", False), ("rc", False), ("rc+monitor", True)):
+        controller = kind.split("+")[0]
+        speeds = [
+            run_controller(run, controller, design, monitored=monitored).speed_vs_real_time
+            for _ in range(args.repeats)
+        ]
         loop[kind] = {
             "speed_vs_real_time_median": statistics.median(speeds),
             "steps_per_s_median": statistics.median(speeds) / profile.ts,
@@ -76,7 +81,7 @@ def speed_command(args: argparse.Namespace) -> int:
         }
 
     # One step alone, on the inputs of a real breath (closed loop recorded once).
-    reference = run_controller(run, "rc", design)
+    reference = run_controller(run, "rc", design, monitored=False)
     targets = reference.channel("target").tolist()
     measured = reference.channel("measured").tolist()
     commands = reference.channel("command").tolist()
@@ -114,7 +119,8 @@ def speed_command(args: argparse.Namespace) -> int:
         "identify_s": identified,
         "identify_and_design_s": designed,
         "targets": {
-            "direct_loop_100x_real_time": loop["rc"]["speed_vs_real_time_median"] >= TARGET_SPEED,
+            "direct_loop_100x_real_time": loop["rc+monitor"]["speed_vs_real_time_median"]
+            >= TARGET_SPEED,
             "rc_step_median_20us": step_table["rc"]["median_us"] <= TARGET_RC_STEP_US,
             "identify_and_design_60s": designed <= TARGET_DESIGN_S,
         },
