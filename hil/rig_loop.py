@@ -427,17 +427,7 @@ def run_on_rig(
     """
     config = resolve_rig(rig_config)
     n = n_breaths * profile.period_samples
-    log = RunLog(
-        controller_name,
-        profile.samples(),
-        n,
-        peep=profile.peep,
-        ipap=profile.ipap,
-        inspiratory_samples=profile.inspiratory_samples,
-        ts=profile.ts,
-        sinks=sinks,
-        on_breath=on_breath,
-    )
+    log = RunLog.for_profile(controller_name, profile, n, sinks=sinks, on_breath=on_breath)
     with open_rig(config, plant=plant) as rig:
         return run_rig_loop(
             rig, controller, log, n, seed=config.virtual.seed if seed is None else seed

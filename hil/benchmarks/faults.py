@@ -225,16 +225,7 @@ def _profile(scenario, rate_per_min: float | None = None):
 
 
 def _new_log(profile, n, sinks, name="rc") -> RunLog:
-    return RunLog(
-        name,
-        profile.samples(),
-        n,
-        peep=profile.peep,
-        ipap=profile.ipap,
-        inspiratory_samples=profile.inspiratory_samples,
-        ts=profile.ts,
-        sinks=sinks,
-    )
+    return RunLog.for_profile(name, profile, n, sinks=sinks)
 
 
 def _run_segments(plant, controller, monitor, segments, seed) -> tuple[list[RunResult], float]:
