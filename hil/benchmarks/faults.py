@@ -459,7 +459,10 @@ def case_reference(e2: np.ndarray, permanent: bool, nominal: np.ndarray | None) 
 def _check_record(path: Path, events: list[RunEvent], n_samples: int, n_breaths: int):
     from hil.recording import read_run
 
-    rec = read_run(path)
+    try:
+        rec = read_run(path)
+    except ConfigError as exc:  # an unreadable record is a finding of the benchmark, not a crash
+        return False, f"record unreadable: {exc}"
     got = [(round(e.t, 6), e.kind, e.message) for e in rec.events]
     want = [(round(e.t, 6), e.kind, e.message) for e in events]
     samples = sum(len(cols["t"]) for cols in rec.samples.values())
