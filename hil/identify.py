@@ -21,6 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from drivers.errors import ConfigError
+from hil.loop import RunLog, run_direct
+from hil.records import RecordSink
 from rc.controllers import IntegralController
 from rc.frf import FRF, estimate_frf, multisine
 from virtual_bench.plant import PlantFactory, build_plant, make_plant
@@ -70,8 +72,12 @@ def identify_level(
     settings: IdentificationSettings = IdentificationSettings(),
     plant_factory: PlantFactory = make_plant,
     label: str = "",
+    sinks: Sequence[RecordSink] = (),
 ) -> FRF:
-    """FRF of T at one operating pressure ``level_mbar`` of ``scenario``."""
+    """FRF of T at one operating pressure ``level_mbar`` of ``scenario``.
+
+    Every sample of the experiment (reference, measured pressure, command, ground truth) goes
+    to ``sinks`` as the run of controller ``identify-<label>``."""
     plant = build_plant(scenario, plant_factory)
     ts = plant.ts
     excitation = multisine(
@@ -82,14 +88,22 @@ def identify_level(
         [np.full(n_settle, level_mbar), level_mbar + np.tile(excitation.signal, settings.n_periods)]
     )
     controller = IntegralController(u_max=scenario.blower.p_max_mbar)
-    y = np.empty_like(r)
-    saturated = 0
-    y_k = plant.reset(settings.seed)
-    step_controller, step_plant = controller.step, plant.step
-    for k, r_k in enumerate(r.tolist()):
-        y[k] = y_k
-        y_k = step_plant(step_controller(r_k, y_k))
-        saturated += controller.saturated and k >= n_settle
+    label = label or f"{scenario.name}@{level_mbar:g}mbar"
+    # The experiment is one long "period" (no breaths); the log only records and hands over.
+    log = RunLog(
+        f"identify-{label}",
+        r,
+        r.size,
+        peep=level_mbar,
+        ipap=level_mbar,
+        inspiratory_samples=r.size,
+        ts=ts,
+        sinks=sinks,
+        breath_metrics=False,
+    )
+    result = run_direct(plant, controller, log, r.size, seed=settings.seed)
+    y = result.channel("measured")
+    saturated = int(np.count_nonzero(result.channel("saturated")[n_settle:]))
     # A saturated loop is not the linear T the FRF stands for: refuse rather than mislead.
     if saturated > MAX_SATURATED_FRACTION * (r.size - n_settle):
         raise ConfigError(
@@ -107,7 +121,7 @@ def identify_level(
         settings.n_transient,
         excitation.excited_bins,
         ts=ts,
-        label=label or f"{scenario.name}@{level_mbar:g}mbar",
+        label=label,
         operating_point=level_mbar,
     )
 
@@ -117,14 +131,16 @@ def identify(
     settings: IdentificationSettings = IdentificationSettings(),
     plant_factory: PlantFactory = make_plant,
     on_done: Callable[[FRF], None] | None = None,
+    sinks: Sequence[RecordSink] = (),
 ) -> list[FRF]:
-    """FRFs of T for every scenario at its PEEP and at its IPAP level (2 per scenario)."""
+    """FRFs of T for every scenario at its PEEP and at its IPAP level (2 per scenario); every
+    experiment's samples go to ``sinks``."""
     frfs = []
     for scenario in scenarios:
         v = scenario.ventilation
         for name, level in (("peep", v.peep_mbar), ("ipap", v.ipap_mbar)):
             frf = identify_level(
-                scenario, level, settings, plant_factory, label=f"{scenario.name}-{name}"
+                scenario, level, settings, plant_factory, f"{scenario.name}-{name}", sinks
             )
             frfs.append(frf)
             if on_done is not None:

@@ -98,6 +98,9 @@ class RunLog:
         Record sinks; each gets a :class:`SampleBlock` every :data:`BLOCK_SAMPLES` samples.
     on_breath
         Optional callback ``(metrics_dict) -> None`` when a breath completes (progress display).
+    breath_metrics
+        Compute and hand over per-breath metrics (False for runs that are not breaths, e.g.
+        an identification experiment).
     """
 
     def __init__(
@@ -112,8 +115,10 @@ class RunLog:
         ts: float,
         sinks: Sequence[RecordSink] = (),
         on_breath: Callable[[dict[str, float]], None] | None = None,
+        breath_metrics: bool = True,
     ):
         self.controller = controller
+        self.breath_metrics = breath_metrics
         self.target_period = np.asarray(target_period, dtype=float)
         self.period = self.target_period.size
         self.ts = ts
@@ -156,7 +161,7 @@ class RunLog:
         self.n = k + 1
         if self.n - self._block_start >= BLOCK_SAMPLES:
             self.flush_block()
-        if self.n % self.period == 0:
+        if self.breath_metrics and self.n % self.period == 0:
             self._finish_breath(self.n // self.period - 1)
 
     def flush_block(self) -> None:

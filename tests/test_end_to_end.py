@@ -166,13 +166,16 @@ def test_a_users_plant_runs_through_identify_design_and_run(tmp_path, monkeypatc
     (tmp_path / "my_lab_plant.py").write_text(USER_PLANT)
     monkeypatch.syspath_prepend(str(tmp_path))
     plant = ["--plant", "my_lab_plant:factory"]
-    frfs = tmp_path / "frfs.json"
-    assert (
-        main(
-            ["identify", "--scenarios", "pediatric", "--periods", "12", "--out", str(frfs), *plant]
-        )
-        == 0
-    )
+    frfs, record = tmp_path / "frfs.json", tmp_path / "identify.mcap"
+    argv = ["identify", "--scenarios", "pediatric", "--periods", "12", "--out", str(frfs)]
+    assert main([*argv, "--record", str(record), *plant]) == 0
+    # the experiments are recorded: both operating points, every sample (3 s settle + 12 periods)
+    from hil.recording import read_run
+
+    recorded = read_run(record)
+    assert recorded.controllers == ["identify-pediatric-peep", "identify-pediatric-ipap"]
+    assert all(len(recorded.samples[c]["t"]) == 1500 + 12 * 1000 for c in recorded.controllers)
+    assert recorded.metadata["plant"] == "my_lab_plant:factory"
     # 3 samples more delay: T lags the shipped plant's by about 3 samples' phase at 5 Hz
     longer = load_frfs(frfs)[0]
     shipped = identify([get_scenario("pediatric")], IdentificationSettings(n_periods=12))[0]
@@ -193,7 +196,7 @@ def test_identification_where_the_blower_saturates_is_refused(tmp_path, monkeypa
     (tmp_path / "my_lab_plant.py").write_text(USER_PLANT)
     monkeypatch.syspath_prepend(str(tmp_path))
     argv = ["identify", "--scenarios", "pediatric", "--periods", "6", "--out", str(tmp_path / "f")]
-    assert main([*argv, "--plant", "my_lab_plant:half_gain"]) == 2
+    assert main([*argv, "--no-record", "--plant", "my_lab_plant:half_gain"]) == 2
     err = capsys.readouterr().err
     assert "saturated" in err and "pediatric at 35 mbar" in err
     assert not (tmp_path / "f").exists()
@@ -214,7 +217,7 @@ def test_a_fault_that_needs_the_safe_state_ends_the_run_and_keeps_the_record(tmp
     from hil.recording import read_run
 
     path = tmp_path / "stall.mcap"
-    argv = ["run", "--controller", "rc", "--breaths", "6", "--record", str(path)]
+    argv = ["run", "--rig", "direct", "--controller", "rc", "--breaths", "6", "--record", str(path)]
     assert main([*argv, "--fault", "blower_stall@2.2"]) == 3
     err = capsys.readouterr().err
     assert "safe state" in err and "blower_fault" in err

@@ -13,7 +13,14 @@ import json
 import time
 from pathlib import Path
 
-from hil.commands._options import add_plant_options, resolve_plant_factory, resolve_scenario
+from hil.commands._options import (
+    add_plant_options,
+    add_record_options,
+    close_sinks,
+    open_sinks,
+    resolve_plant_factory,
+    resolve_scenario,
+)
 
 DEFAULT_PATIENTS = ("adult", "pediatric", "baby")
 # Window of the FIR Q. Hann rather than rc's Hamming default: its far stop band falls off, so
@@ -34,6 +41,7 @@ def _add_identify_options(parser: argparse.ArgumentParser) -> None:
     add_plant_options(parser, default_scenario=None)
     parser.add_argument("--periods", type=int, default=102, help="multisine periods (default 102)")
     parser.add_argument("--rms", type=float, default=1.0, help="multisine RMS, mbar (default 1.0)")
+    add_record_options(parser)
 
 
 def register(subparsers) -> None:
@@ -102,15 +110,36 @@ def _settings(args):
 
 
 def _identify(args):
+    """Run the experiments, recording each one's samples (``--record``, default on)."""
+    import dataclasses
+    import sys
+
     from hil.identify import identify
     from hil.progress import progress_bar
+    from hil.recording import software_versions
 
     scenarios = [resolve_scenario(name, args.overrides) for name in args.scenarios]
     settings = _settings(args)
     factory = resolve_plant_factory(args.plant)
+    sinks = open_sinks(args, "identify", lockstep=True)
     started = time.perf_counter()
-    with progress_bar(total=2 * len(scenarios), description="identify", quiet=args.json) as bar:
-        frfs = identify(scenarios, settings, factory, on_done=lambda f: bar.advance(1))
+    try:
+        metadata = {
+            "command": f"hil {args.command}",
+            "argv": sys.argv[1:],
+            "experiment": dataclasses.asdict(settings),
+            "scenarios": [dataclasses.asdict(s) for s in scenarios],
+            "plant": args.plant or "virtual_bench.plant:make_plant",
+            "versions": software_versions(),
+        }
+        for sink in sinks:
+            sink.start(metadata, {})
+        with progress_bar(total=2 * len(scenarios), description="identify", quiet=args.json) as bar:
+            frfs = identify(
+                scenarios, settings, factory, on_done=lambda f: bar.advance(1), sinks=sinks
+            )
+    finally:
+        close_sinks(sinks)
     return frfs, settings, time.perf_counter() - started
 
 
