@@ -22,6 +22,7 @@ import argparse
 import dataclasses
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -29,6 +30,8 @@ TARGET_LOCKSTEP_SPEED = 20.0
 TARGET_P99_S = 1e-3
 TARGET_OVERRUN_FRACTION = 1e-3
 TARGET_FINAL_ERROR_REL = 0.10
+# Logging on (MCAP + Rerun file) may add this fraction to the median tick latency.
+TARGET_LOGGING_COST = 0.10
 # Same per-breath errors: the set-point travels in 0.0001 mbar steps and the modelled sensor
 # quantises at 0.01 mbar, so over 100 breaths a quantisation step flips now and then (measured:
 # <= 0.12 % of e2).
@@ -74,6 +77,14 @@ def register(subparsers) -> None:
         help="the embedded rig's sensor line: a pty (the rig file's default) or a TCP loopback "
         "socket (socket://): a pty's delivery waits for a kernel worker at normal priority",
     )
+    parser.add_argument(
+        "--logging-seconds",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="real-time runs with logging off and on (MCAP + Rerun .rrd file), alternated "
+        "off/on/off/on for S/2 s each, to measure what logging costs (default 60; 0: skip)",
+    )
     parser.add_argument("--no-realtime", action="store_true", help="only direct and lockstep")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(handler=loop_command)
@@ -93,8 +104,10 @@ def run_benchmark(
     realtime: bool = True,
     priority: int = 0,
     serial: str | None = None,
+    logging_seconds: float = 0.0,
 ) -> dict:
-    """All three runs; returns the JSON-ready result (see the module docstring)."""
+    """All three runs (and the logging comparison); returns the JSON-ready result (see the
+    module docstring)."""
     from drivers.errors import BenchError, ConfigError
     from hil.rig import resolve_rig
     from hil.rig_loop import run_on_rig
@@ -136,12 +149,13 @@ def run_benchmark(
         },
     }
 
-    def on_rig(config):
+    def on_rig(config, breaths=n_breaths, sinks=()):
         return run_on_rig(
             config,
             make_controller(controller, scenario, profile, design),
             profile,
-            n_breaths,
+            breaths,
+            sinks,
             controller_name=controller,
             seed=seed,
             plant=make_plant(scenario),
@@ -176,8 +190,55 @@ def run_benchmark(
             result["realtime"] = {"error": f"{type(exc).__name__}: {exc}"}
         else:
             result["realtime"] = _realtime_figures(rt, le)
+        if logging_seconds > 0:
+            result["logging"] = _logging_cost(on_rig, rt_cfg, profile, logging_seconds)
     result["targets"] = _targets(result)
     return result
+
+
+def _logging_cost(on_rig, config, profile, seconds: float) -> dict:
+    """Median tick latency of real-time runs with logging off and on (MCAP recorder and Rerun
+    .rrd file sink), alternated off/on/off/on so that a change in the machine's load hits both
+    alike; the cost is the ratio of the medians of the runs' medians."""
+    import tempfile
+
+    from drivers.errors import BenchError
+    from hil.recording import McapRecorder
+    from hil.rerun_sink import RerunSink
+
+    breaths = max(1, math.ceil(seconds / 2 / (profile.period_samples * profile.ts)))
+    medians: dict[str, list[float]] = {"off": [], "on": []}
+    p99: dict[str, list[float]] = {"off": [], "on": []}
+    with tempfile.TemporaryDirectory(prefix="hil-loop-logging-") as tmp:
+        for i, mode in enumerate(("off", "on", "off", "on")):
+            sinks = []
+            if mode == "on":
+                sinks = [
+                    McapRecorder(Path(tmp) / f"run{i}.mcap"),
+                    RerunSink(rrd_path=Path(tmp) / f"run{i}.rrd", name="benchmark"),
+                ]
+                for sink in sinks:
+                    sink.start({"command": "hil benchmark loop", "logging_run": i}, {})
+            try:
+                run = on_rig(config, breaths, sinks)
+            except BenchError as exc:
+                return {"error": f"{type(exc).__name__}: {exc}"}
+            finally:
+                for sink in sinks:
+                    sink.close()
+            latency = run.events[-1].detail["latency"]
+            medians[mode].append(latency["latency_p50_s"])
+            p99[mode].append(latency["latency_p99_s"])
+    off, on = float(np.median(medians["off"])), float(np.median(medians["on"]))
+    return {
+        "seconds_per_run": breaths * profile.period_samples * profile.ts,
+        "median_latency_off_s": off,
+        "median_latency_on_s": on,
+        "p99_latency_off_s": float(np.median(p99["off"])),
+        "p99_latency_on_s": float(np.median(p99["on"])),
+        "runs_median_latency_s": medians,
+        "cost_fraction": on / off - 1.0,
+    }
 
 
 def _realtime_figures(rt, lockstep_e2: np.ndarray) -> dict:
@@ -243,6 +304,14 @@ def _targets(result: dict) -> dict[str, dict]:
             lambda v: v <= SAME_ERRORS_RTOL,
         ),
     }
+    log = result.get("logging")
+    if log is not None:
+        targets["logging_cost"] = target(
+            log,
+            "cost_fraction",
+            f"< {TARGET_LOGGING_COST:.0%} of the median tick latency",
+            lambda v: v < TARGET_LOGGING_COST,
+        )
     if rt is not None:
         targets.update(
             {
@@ -278,6 +347,7 @@ def loop_command(args: argparse.Namespace) -> int:
         realtime=not args.no_realtime,
         priority=args.priority,
         serial=args.serial,
+        logging_seconds=args.logging_seconds,
     )
     faulted = any("error" in result.get(p, {}) for p in ("lockstep", "realtime"))
     if args.json:
@@ -341,6 +411,21 @@ def loop_command(args: argparse.Namespace) -> int:
         )
         for note in rt["realtime_notes"]:
             table.add_row("real time", "setup", note)
+    log = result.get("logging")
+    if log and "error" in log:
+        table.add_row("logging", "FAULT", log["error"])
+    elif log:
+        table.add_row(
+            "logging off/on",
+            "median latency (median of 2 runs each)",
+            f"{log['median_latency_off_s'] * 1e3:.3f} / {log['median_latency_on_s'] * 1e3:.3f} ms"
+            f" ({log['cost_fraction']:+.1%})",
+        )
+        table.add_row(
+            "logging off/on",
+            "p99 latency",
+            f"{log['p99_latency_off_s'] * 1e3:.3f} / {log['p99_latency_on_s'] * 1e3:.3f} ms",
+        )
     console.print(table)
     for name, t in result["targets"].items():
         mark = "[green]met[/]" if t["met"] else "[red]missed[/]"
