@@ -97,8 +97,9 @@ step_bench_lockstep() {
     # -r: an 8 MiB socket buffer (root may exceed rmem_max); -d: report kernel drops in the log.
     candump -L -d -r 8388608 vcan0 >"$capture_tmp" &
     local dump_pid=$! serve_pid direct_pid status=0 i
+    # the rig records what it served, with the ground truth that never crosses the wire
     "$py" -m hil.cli bench serve --can socketcan:vcan0 --serial "$serial_link" --clock lockstep \
-        --seed 0 >"$out/bench-serve.log" 2>&1 &
+        --seed 0 --record "$out/bench-serve.mcap" >"$out/bench-serve.log" 2>&1 &
     serve_pid=$!
     # The reference: the same breaths with no wire. Run while the rig imports (2 CPUs).
     "$py" -m hil.cli run --rig direct --breaths "$breaths" --seed 0 --json --no-record \

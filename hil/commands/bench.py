@@ -10,7 +10,10 @@ e.g. inside the virtme-ng guest::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
+
+from hil.commands._options import add_record_options, close_sinks, open_sinks
 
 DEFAULT_SERIAL = "/tmp/vent-rc-sensor"
 
@@ -52,6 +55,7 @@ def register(subparsers) -> None:
         "(watchdog, sensor faults, rig-thread priority) and whose [blower] the DBC",
     )
     serve.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    add_record_options(serve)
     serve.set_defaults(handler=serve_command)
     parser.set_defaults(handler=lambda args: parser.print_help() or 2)
 
@@ -78,7 +82,23 @@ def serve_command(args: argparse.Namespace) -> int:
         blower=config.virtual.blower,
         sensor_faults=config.virtual.sensor_faults,
     )
-    plant = build_virtual_plant(virtual)
+    from hil.bench_record import RecordingPlant
+    from hil.recording import software_versions
+
+    sinks = open_sinks(args, "bench", lockstep=args.clock == "lockstep")
+    metadata = {
+        "command": "hil bench serve",
+        "argv": sys.argv[1:],
+        "virtual": dataclasses.asdict(virtual),
+        "can": args.can,
+        "serial": args.serial,
+        "clock": args.clock,
+        "versions": software_versions(),
+    }
+    for sink in sinks:
+        sink.start(metadata, {})
+    # every sample the rig serves, with the ground truth the other process never sees
+    plant = RecordingPlant(build_virtual_plant(virtual), sinks)
     codec = BlowerCodec(config.blower.dbc or None, config.blower.signals)
     bus = open_bus(CanConfig(interface=interface, channel=channel, bitrate=0))
 
@@ -105,5 +125,7 @@ def serve_command(args: argparse.Namespace) -> int:
         )
     finally:
         bus.shutdown()
+        plant.flush()
+        close_sinks(sinks)
     print(f"hil bench serve: stopped: {vars(rig.stats)}", file=sys.stderr, flush=True)
     return 0
