@@ -150,6 +150,7 @@ def run_command(args: argparse.Namespace) -> int:
             "seed": args.seed,
             "plant": args.plant or "virtual_bench.plant:make_plant",
             "rig": args.rig,
+            "faults": args.fault_options + ([args.faults] if args.faults else []),
             "design_file": str(design_path) if design else None,
             "versions": software_versions(),
         }
