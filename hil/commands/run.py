@@ -73,7 +73,7 @@ def _run_one(rig_spec: str, run, kind: str, design, sinks, bar):
     from hil.loop import RunLog
     from hil.rig import open_rig, resolve_rig
     from hil.rig_loop import run_rig_loop
-    from hil.safety import SafetyMonitor
+    from hil.safety import SafetyLimits, SafetyMonitor
     from hil.session import make_controller
     from virtual_bench.plant import build_plant
 
@@ -84,12 +84,17 @@ def _run_one(rig_spec: str, run, kind: str, design, sinks, bar):
     controller = make_controller(kind, run.scenario, profile, design)
     n = run.n_breaths * profile.period_samples
     log = RunLog.for_profile(kind, profile, n, sinks=sinks, on_breath=lambda m: bar.advance(1))
+    limits = SafetyLimits()
+    if config.clock == "lockstep":
+        # no wall-clock deadline in lockstep: a status is stale only past the sample timeout
+        limits = dataclasses.replace(limits, status_max_age_s=config.sensor.sample_timeout_s)
     with open_rig(config, plant=plant) as rig:
         monitor = SafetyMonitor(
             controller,
             peep=profile.peep,
             ipap=profile.ipap,
             ts=profile.ts,
+            limits=limits,
             blower_status=rig.blower.status,
             emit=log.event,
             on_fault="end",
