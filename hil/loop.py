@@ -16,6 +16,7 @@ from typing import Protocol
 
 import numpy as np
 
+from drivers.errors import ConfigError
 from hil.metrics import breath_metrics
 from hil.records import CHANNEL_INDEX, SAMPLE_CHANNELS, RecordSink, RunEvent, SampleBlock
 from virtual_bench.protocol import Plant
@@ -101,6 +102,11 @@ class RunLog:
     breath_metrics
         Compute and hand over per-breath metrics (False for runs that are not breaths, e.g.
         an identification experiment).
+    reference_shift
+        Samples by which the reference given to the controller lags the target (0: the target
+        itself). With the pilot line's delay here, the controller perfects the measured pressure
+        on the delayed target, so the true airway pressure, which the sensor shows that many
+        samples late, follows the target itself. Metrics always compare with the target.
     """
 
     def __init__(
@@ -116,11 +122,21 @@ class RunLog:
         sinks: Sequence[RecordSink] = (),
         on_breath: Callable[[dict[str, float]], None] | None = None,
         breath_metrics: bool = True,
+        reference_shift: int = 0,
     ):
         self.controller = controller
         self.breath_metrics = breath_metrics
         self.target_period = np.asarray(target_period, dtype=float)
         self.period = self.target_period.size
+        if not 0 <= reference_shift < self.period:
+            raise ConfigError(
+                f"reference shift of {reference_shift} samples",
+                where="reference_shift",
+                accepted=f"0 to {self.period - 1} samples (less than one breath)",
+            )
+        self.reference_shift = reference_shift
+        # what the controller tracks: the target, delayed by reference_shift samples
+        self.reference_period = np.roll(self.target_period, reference_shift)
         self.ts = ts
         self.peep, self.ipap, self.inspiratory_samples = peep, ipap, inspiratory_samples
         self.data = np.full((_N_CHANNELS, n_samples), np.nan)
@@ -140,6 +156,7 @@ class RunLog:
         *,
         sinks: Sequence[RecordSink] = (),
         on_breath: Callable[[dict[str, float]], None] | None = None,
+        reference_shift: int = 0,
     ) -> RunLog:
         """The bookkeeping of a run of ``profile`` (an :class:`rc.profile.BreathProfile`)."""
         return cls(
@@ -152,6 +169,7 @@ class RunLog:
             ts=profile.ts,
             sinks=sinks,
             on_breath=on_breath,
+            reference_shift=reference_shift,
         )
 
     def record(self, row: tuple[float, ...]) -> None:
@@ -240,6 +258,7 @@ def run_direct(
         :class:`drivers.errors.SafetyFault` to end the run; ``log`` then holds the run so far.
     """
     target = log.target_period.tolist()  # python floats: no numpy scalar math per tick
+    reference = log.reference_period.tolist()  # what the controller tracks
     period = len(target)
     y = plant.reset(seed)
     truth = plant.truth()
@@ -254,7 +273,7 @@ def run_direct(
     try:
         for k in range(n_samples):
             r = target[k % period]
-            u = step_controller(r, y)
+            u = step_controller(reference[k % period], y)
             record(
                 (
                     k * ts,

@@ -124,6 +124,7 @@ def run_rig_loop(
             clock = DeadlineClock(ts, time.perf_counter_ns() + round(rt.phase_margin_s * 1e9))
             seq0 = sample.sequence
             target = log.target_period.tolist()
+            reference = log.reference_period.tolist()  # what the controller tracks
             period = len(target)
             truth_of, pump = rig.truth, rig.pump
             step, send, check, record = (
@@ -194,7 +195,7 @@ def run_rig_loop(
                         _pressure_fault(y, sample.status, p_min, p_max), where=sensor.name
                     )
                 r = target[k % period]
-                u = step(r, y)
+                u = step(reference[k % period], y)
                 send(u)
                 if pump is not None:
                     pump()
@@ -316,6 +317,7 @@ def _bridge(log, controller, target, k, behind, y, n_samples) -> int:
     """Samples k .. k + behind - 1 were lost: step the controller on the last measurement so it
     stays aligned with the breath, record the ticks (latency NaN, command not sent)."""
     period, ts = len(target), log.ts
+    reference = log.reference_period
     log.event(
         RunEvent(
             k * ts,
@@ -330,7 +332,7 @@ def _bridge(log, controller, target, k, behind, y, n_samples) -> int:
         if k >= n_samples:
             break
         r = target[k % period]
-        u = controller.step(r, y)
+        u = controller.step(float(reference[k % period]), y)
         log.record(
             (
                 k * ts,

@@ -70,6 +70,9 @@ class DirectRun:
     seed: int = 0
     rise_time_s: float | None = None
     plant_factory: PlantFactory = make_plant
+    # samples the controller's reference lags the target (see hil.loop.RunLog): 0 tracks the
+    # measured pressure as the paper does; the pilot line's delay (6 here) tracks at the patient
+    reference_shift: int = 0
 
     @property
     def profile(self) -> BreathProfile:
@@ -97,7 +100,9 @@ def run_controller(
     plant = build_plant(run.scenario, run.plant_factory)
     controller = make_controller(kind, run.scenario, profile, design)
     n = run.n_breaths * profile.period_samples
-    log = RunLog.for_profile(kind, profile, n, sinks=sinks, on_breath=on_breath)
+    log = RunLog.for_profile(
+        kind, profile, n, sinks=sinks, on_breath=on_breath, reference_shift=run.reference_shift
+    )
     monitor = (
         SafetyMonitor.for_direct_run(
             controller, profile, plant, emit=log.event, on_fault="end", controller_name=kind

@@ -226,3 +226,29 @@ def test_a_fault_that_needs_the_safe_state_ends_the_run_and_keeps_the_record(tmp
     t = recording.samples["rc"]["t"]
     # every sample up to the fault (breath 2.2 of 3 s: 6.6 s, detected within 0.2 s)
     assert 6.6 <= t[-1] <= 6.9 and np.all(np.diff(t) > 0)
+
+
+def test_tracking_at_the_patient_with_the_pilot_line_delay():
+    # The RC perfects what it is given to track: the measured pressure on the target (the
+    # paper), or on the target delayed by the pilot line, which puts the true airway pressure
+    # on the target. Same design, same seed; measured both ways.
+    design = load_run_design(None)
+    scenario = get_scenario("pediatric")
+    at_sensor = run_controller(DirectRun(scenario, 8), "rc", design)
+    at_patient = run_controller(DirectRun(scenario, 8, reference_shift=6), "rc", design)
+    assert at_patient.metric("e2_patient")[-1] < 0.2 * at_sensor.metric("e2_patient")[-1]
+    assert at_patient.metric("e2_sensor")[-1] > 5 * at_sensor.metric("e2_sensor")[-1]
+    # the recorded target is the set target either way; only the controller's reference moved
+    np.testing.assert_array_equal(at_patient.channel("target"), at_sensor.channel("target"))
+
+
+def test_the_pilot_line_delay_reaches_the_controller_over_the_wire_too(capsys):
+    argv = ["run", "--controller", "rc", "--breaths", "3", "--no-record", "--json"]
+    per_rig = {}
+    for rig in ("direct", "embedded"):
+        assert main([*argv, "--rig", rig, "--pilot-line-delay", "6"]) == 0
+        per_rig[rig] = [
+            b["e2_patient"] for b in json.loads(capsys.readouterr().out)["per_breath"]["rc"]
+        ]
+    # lockstep over CAN and the pty equals the in-process loop (set-point/sensor resolution)
+    np.testing.assert_allclose(per_rig["embedded"], per_rig["direct"], rtol=0.01)

@@ -28,6 +28,8 @@ TARGET_CONVERGED_BREATH = 5
 TARGET_RATIO_PAPER = 10.0
 TARGET_RATIO_ISO = 5.0
 BOUNDED_GROWTH = 1.5
+# Delay of the virtual pilot line (5 samples transport + 3 ms lag), for the at-the-patient rows.
+PILOT_LINE_DELAY_SAMPLES = 6
 
 
 def register(subparsers) -> None:
@@ -59,12 +61,14 @@ def case_margin(scenario, design, plant_factory) -> tuple[float, float, str]:
     return float(worst.max_value), float(worst.at_hz), worst.label
 
 
-def run_case(scenario, design, plant_factory, rise_time_s, n_breaths, seed, group) -> dict:
+def run_case(
+    scenario, design, plant_factory, rise_time_s, n_breaths, seed, group, reference_shift=0
+) -> dict:
     """Both controllers on one scenario; the per-breath error norms and what follows from them."""
     from hil.metrics import convergence_breath
     from hil.session import DirectRun, run_controller
 
-    run = DirectRun(scenario, n_breaths, seed, rise_time_s, plant_factory)
+    run = DirectRun(scenario, n_breaths, seed, rise_time_s, plant_factory, reference_shift)
     integral = run_controller(run, "integral", None)
     rc = run_controller(run, "rc", design)
     ie, re_ = integral.metric("e2_sensor"), rc.metric("e2_sensor")
@@ -73,6 +77,7 @@ def run_case(scenario, design, plant_factory, rise_time_s, n_breaths, seed, grou
         "group": group,
         "scenario": scenario.name,
         "rise_time_s": run.profile.rise_time_s,
+        "reference_shift_samples": reference_shift,
         "n_breaths": n_breaths,
         "integral_e2": ie.tolist(),
         "rc_e2": re_.tolist(),
@@ -111,7 +116,7 @@ def tracking_command(args: argparse.Namespace) -> int:
     iso = () if args.no_iso else tuple(n for n in scenario_names() if n.startswith("iso-"))
     started = time.perf_counter()
     cases = []
-    total = len(paper) * (1 + len(PAPER_RISE_TIMES_S)) + 2 * len(iso)
+    total = len(paper) * (2 + len(PAPER_RISE_TIMES_S)) + 2 * len(iso)
     with progress_bar(total=total, description="tracking", quiet=args.json) as bar:
         for name in (*paper, *iso):
             scenario = get_scenario(name)
@@ -128,6 +133,20 @@ def tracking_command(args: argparse.Namespace) -> int:
                     n_breaths,
                     args.seed,
                     "paper" if name in paper else "iso",
+                )
+                case.update(margin=margin, margin_at_hz=at_hz, margin_frf=worst)
+                cases.append(case)
+                bar.advance(1)
+            if name in paper:  # the same, tracking at the patient (hil run --pilot-line-delay)
+                case = run_case(
+                    scenario,
+                    design,
+                    factory,
+                    0.05,
+                    PAPER_BREATHS,
+                    args.seed,
+                    "paper-at-patient",
+                    reference_shift=PILOT_LINE_DELAY_SAMPLES,
                 )
                 case.update(margin=margin, margin_at_hz=at_hz, margin_frf=worst)
                 cases.append(case)
@@ -214,6 +233,34 @@ def _print(out: dict) -> None:
             _fmt(c["margin"], 3),
         )
     console.print(table)
+    at_patient = [c for c in out["cases"] if c["group"] == "paper-at-patient"]
+    if at_patient:
+        table = Table(
+            title="The same, 50 ms rise, tracking at the patient: reference delayed by the "
+            f"pilot line ({PILOT_LINE_DELAY_SAMPLES} samples, hil run --pilot-line-delay)",
+            title_justify="left",
+        )
+        for col in (
+            "scenario",
+            "I e2 b30 @patient",
+            "RC e2 b30 @patient",
+            "ratio @patient",
+            "RC e2 b30 @sensor",
+            "ratio @sensor",
+            "conv. breath",
+        ):
+            table.add_column(col, justify="right")
+        for c in at_patient:
+            table.add_row(
+                c["scenario"],
+                _fmt(c["integral_e2_patient"][-1], 2),
+                _fmt(c["rc_e2_patient"][-1], 2),
+                _fmt(c["ratio_final_patient"]),
+                _fmt(c["rc_e2"][-1], 2),
+                _fmt(c["ratio_final"]),
+                str(c["converged_breath"]),
+            )
+        console.print(table)
     iso = [c for c in out["cases"] if c["group"] == "iso"]
     if iso:
         table = Table(

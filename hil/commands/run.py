@@ -49,6 +49,16 @@ def register(subparsers) -> None:
         "--rise-time", type=float, metavar="S", help="target rise/fall time, s (default: scenario)"
     )
     parser.add_argument(
+        "--pilot-line-delay",
+        type=int,
+        default=0,
+        metavar="SAMPLES",
+        help="track at the patient: the controller follows the target delayed by the pilot "
+        "line's delay, so the true airway pressure (which the sensor shows that much later) "
+        "follows the target; 6 on the virtual rig (default 0: track the measured pressure, as "
+        "the paper does)",
+    )
+    parser.add_argument(
         "--rig",
         default="embedded",
         metavar="embedded|direct|RIG.toml",
@@ -83,7 +93,14 @@ def _run_one(rig_spec: str, run, kind: str, design, sinks, bar):
     plant = build_plant(run.scenario, run.plant_factory) if config.kind == "embedded" else None
     controller = make_controller(kind, run.scenario, profile, design)
     n = run.n_breaths * profile.period_samples
-    log = RunLog.for_profile(kind, profile, n, sinks=sinks, on_breath=lambda m: bar.advance(1))
+    log = RunLog.for_profile(
+        kind,
+        profile,
+        n,
+        sinks=sinks,
+        on_breath=lambda m: bar.advance(1),
+        reference_shift=run.reference_shift,
+    )
     limits = SafetyLimits()
     if config.clock == "lockstep":
         # no wall-clock deadline in lockstep: a status is stale only past the sample timeout
@@ -129,8 +146,17 @@ def run_command(args: argparse.Namespace) -> int:
         seed=args.seed,
         rise_time_s=args.rise_time,
         plant_factory=resolve_fault_factory(args, resolve_plant_factory(args.plant)),
+        reference_shift=args.pilot_line_delay,
     )
     profile = run.profile  # validates the profile before anything is recorded
+    if not 0 <= args.pilot_line_delay < profile.period_samples:
+        from drivers.errors import ConfigError
+
+        raise ConfigError(
+            f"{args.pilot_line_delay} samples",
+            where="--pilot-line-delay",
+            accepted=f"0 to {profile.period_samples - 1} samples (less than one breath)",
+        )
     controllers = ("integral", "rc") if args.controller == "both" else (args.controller,)
     design_path = Path(args.design) if args.design else default_design_path()
     design = load_run_design(design_path) if "rc" in controllers else None
@@ -156,6 +182,7 @@ def run_command(args: argparse.Namespace) -> int:
             "plant": args.plant or "virtual_bench.plant:make_plant",
             "rig": args.rig,
             "faults": args.fault_options + ([args.faults] if args.faults else []),
+            "pilot_line_delay_samples": args.pilot_line_delay,
             "design_file": str(design_path) if design else None,
             "versions": software_versions(),
         }
