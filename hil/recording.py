@@ -59,7 +59,7 @@ from typing import Any
 import numpy as np
 
 from drivers.errors import BenchError, ConfigError
-from hil.records import CHANNEL_INDEX, SAMPLE_CHANNELS, RunEvent, SampleBlock
+from hil.records import CHANNEL_INDEX, SAMPLE_CHANNELS, RunEvent, SampleBlock, json_safe
 
 # Bumped when the layout above changes in a way a reader must know about.
 RECORDING_FORMAT_VERSION = 1
@@ -230,38 +230,18 @@ def default_recording_path(directory: str | Path = "runs", prefix: str = "run") 
     return Path(directory) / f"{prefix}-{stamp}.mcap"
 
 
-def _json_safe(value: Any) -> Any:
-    """Replace non-finite floats (not JSON) by None, numpy scalars and arrays by Python values."""
-    if isinstance(value, float | np.floating):
-        value = float(value)
-        return value if math.isfinite(value) else None
-    if isinstance(value, np.integer | np.bool_):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return _json_safe(value.tolist())
-    if isinstance(value, Mapping):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, complex | np.complexfloating):
-        return [_json_safe(value.real), _json_safe(value.imag)]
-    if value is None or isinstance(value, bool | int | str):
-        return value
-    return str(value)
-
-
 def _metadata_records(metadata: Mapping[str, Any]) -> dict[str, dict[str, str]]:
     """MCAP metadata is str -> str maps: one record per nested table, scalars in ``run``."""
     records: dict[str, dict[str, str]] = {"run": {}}
     for key, value in metadata.items():
         if isinstance(value, Mapping):
             records[str(key)] = {
-                str(k): v if isinstance(v, str) else json.dumps(_json_safe(v))
+                str(k): v if isinstance(v, str) else json.dumps(json_safe(v))
                 for k, v in value.items()
             }
         else:
             records["run"][str(key)] = (
-                value if isinstance(value, str) else json.dumps(_json_safe(value))
+                value if isinstance(value, str) else json.dumps(json_safe(value))
             )
     return records
 
@@ -955,7 +935,7 @@ class McapRecorder:
         self._writer.add_metadata("recorder", recorder)
         for name, record in _metadata_records(metadata).items():
             self._writer.add_metadata(name, record)
-        full = json.dumps(_json_safe(metadata), indent=1, sort_keys=True).encode()
+        full = json.dumps(json_safe(metadata), indent=1, sort_keys=True).encode()
         self._writer.add_attachment(
             self._start_ns, self._start_ns, METADATA_ATTACHMENT, "application/json", full
         )
@@ -1011,7 +991,7 @@ class McapRecorder:
         name = topic(controller, "breath")
         channel = self._channel(name, "hil.Breath")
         t = self._last_t.get(controller, 0.0)
-        message = {"t": t, "controller": controller, **_json_safe(metrics)}
+        message = {"t": t, "controller": controller, **json_safe(metrics)}
         log_time = self._log_time(t)
         breath = metrics.get("breath", self.counts[name])
         seq = int(breath) if isinstance(breath, int | float) and math.isfinite(breath) else 0
@@ -1021,12 +1001,12 @@ class McapRecorder:
     def _write_event(self, event: RunEvent) -> None:
         log_time = self._log_time(event.t)
         message = {
-            "t": _json_safe(event.t),
+            "t": json_safe(event.t),
             "kind": event.kind,
             "severity": event.severity,
             "message": event.message,
             "controller": event.controller,
-            "detail": _json_safe(event.detail),
+            "detail": json_safe(event.detail),
         }
         channel = self._channel("/events", "hil.Event")
         self._writer.add_message(
@@ -1431,7 +1411,7 @@ def _describe(exc: BaseException) -> str:
 
 def _complex_to_json(values: Any) -> dict[str, list]:
     arr = np.asarray(values, dtype=complex)
-    return {"re": _json_safe(arr.real), "im": _json_safe(arr.imag)}
+    return {"re": json_safe(arr.real), "im": json_safe(arr.imag)}
 
 
 def _complex_from_json(obj: Any) -> np.ndarray:
@@ -1463,7 +1443,7 @@ def design_plots_json(plots: Mapping[str, Any]) -> bytes:
     out["frfs"] = [
         {
             "name": str(f.get("name", f"FRF {i + 1}")),
-            "freq_hz": _json_safe(np.asarray(f["freq_hz"], dtype=float)),
+            "freq_hz": json_safe(np.asarray(f["freq_hz"], dtype=float)),
             "response": _complex_to_json(f["response"]),
         }
         for i, f in enumerate(plots.get("frfs", []))
@@ -1472,21 +1452,21 @@ def design_plots_json(plots: Mapping[str, Any]) -> bytes:
         fit = plots["fit"]
         out["fit"] = {
             "name": str(fit.get("name", "fit")),
-            "freq_hz": _json_safe(np.asarray(fit["freq_hz"], dtype=float)),
+            "freq_hz": json_safe(np.asarray(fit["freq_hz"], dtype=float)),
             "response": _complex_to_json(fit["response"]),
         }
     out["stability"] = [
         {
             "name": str(s.get("name", f"FRF {i + 1}")),
-            "freq_hz": _json_safe(np.asarray(s["freq_hz"], dtype=float)),
-            "without_q": _json_safe(np.abs(np.asarray(s["without_q"]))),
-            "with_q": _json_safe(np.abs(np.asarray(s["with_q"]))),
+            "freq_hz": json_safe(np.asarray(s["freq_hz"], dtype=float)),
+            "without_q": json_safe(np.abs(np.asarray(s["without_q"]))),
+            "with_q": json_safe(np.abs(np.asarray(s["with_q"]))),
         }
         for i, s in enumerate(plots.get("stability", []))
     ]
     for key in ("q_cutoff_hz", "margin", "name"):
         if key in plots:
-            out[key] = _json_safe(plots[key])
+            out[key] = json_safe(plots[key])
     return json.dumps(out).encode()
 
 

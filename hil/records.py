@@ -8,6 +8,8 @@ pressure mbar, flow L/s, volume L.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -96,3 +98,24 @@ class RecordSink(Protocol):
 
     def close(self) -> None:
         """Drain the queue, write the summary/footer, and release the file or viewer."""
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` as strict JSON can hold it: non-finite floats as None, numpy scalars and arrays
+    as Python values, complex numbers as [re, im]; what is left as its ``str``."""
+    if isinstance(value, float | np.floating):
+        value = float(value)
+        return value if math.isfinite(value) else None
+    if isinstance(value, np.integer | np.bool_):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return json_safe(value.tolist())
+    if isinstance(value, Mapping):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    if isinstance(value, complex | np.complexfloating):
+        return [json_safe(value.real), json_safe(value.imag)]
+    if value is None or isinstance(value, bool | int | str):
+        return value
+    return str(value)

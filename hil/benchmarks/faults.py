@@ -44,7 +44,7 @@ import numpy as np
 
 from drivers.errors import ConfigError
 from hil.loop import RunLog, RunResult, run_direct
-from hil.records import RunEvent
+from hil.records import RunEvent, json_safe
 from hil.safety import SafetyLimits, SafetyMonitor
 from virtual_bench.faults import (
     FaultSchedule,
@@ -714,18 +714,6 @@ def _all_scenarios(args: argparse.Namespace) -> int:
         f"all pass: {'yes' if result['all_pass'] else 'no'}; {result['wall_time_s']:.0f} s"
     )
     return 0
-
-
-def json_safe(value):
-    """``value`` with NaN and infinite floats as None (strict JSON has no NaN; a breath of a
-    NaN sensor has a NaN error norm)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [json_safe(v) for v in value]
-    return value
 
 
 def _fmt(value, spec="{:.1f}", none="-") -> str:

@@ -351,7 +351,9 @@ def loop_command(args: argparse.Namespace) -> int:
     )
     faulted = any("error" in result.get(p, {}) for p in ("lockstep", "realtime"))
     if args.json:
-        print(json.dumps(result))
+        from hil.records import json_safe
+
+        print(json.dumps(json_safe(result), allow_nan=False))
         return 3 if faulted else 0
     from rich.console import Console
     from rich.table import Table

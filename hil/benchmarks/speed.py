@@ -126,7 +126,9 @@ def speed_command(args: argparse.Namespace) -> int:
         },
     }
     if args.json:
-        print(json.dumps(out))
+        from hil.records import json_safe
+
+        print(json.dumps(json_safe(out), allow_nan=False))
         return 0
     from rich.console import Console
     from rich.table import Table

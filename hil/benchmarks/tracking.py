@@ -105,8 +105,8 @@ def run_case(
 
 def tracking_command(args: argparse.Namespace) -> int:
     from hil.commands._options import resolve_plant_factory
-    from hil.commands.run import json_safe
     from hil.progress import progress_bar
+    from hil.records import json_safe
     from hil.session import load_run_design
     from virtual_bench.scenarios import get_scenario, scenario_names
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -136,6 +135,7 @@ def run_command(args: argparse.Namespace) -> int:
     from hil.metrics import convergence_breath
     from hil.progress import progress_bar
     from hil.recording import DESIGN_PLOTS_ATTACHMENT, design_plots_json, software_versions
+    from hil.records import json_safe
     from hil.session import DirectRun, default_design_path, load_run_design
 
     n_breaths = _check_breaths(args.breaths)
@@ -226,17 +226,6 @@ def run_command(args: argparse.Namespace) -> int:
         console = Console(width=120)  # a log or a pipe: no need to squeeze the table
     _print_table(console, results, summary, profile)
     return 0
-
-
-def json_safe(value):
-    """``value`` with every NaN or infinite float replaced by None (strict JSON has no NaN)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [json_safe(v) for v in value]
-    return value
 
 
 def _print_table(console, results, summary, profile) -> None:
