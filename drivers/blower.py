@@ -11,6 +11,7 @@ gaps and repeats, checksum errors, fault bits, unknown, malformed and error fram
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -87,6 +88,11 @@ class CanBlower:
         Oldest status, s, that :meth:`check` accepts before raising ``BenchTimeoutError``.
     name
         Used in error messages (e.g. ``"socketcan:vcan0"``).
+    clock
+        The clock a status's age is measured on, s: ``time.monotonic`` (default; hardware and
+        real time), or the loop's sample clock in lockstep (``k * Ts``), where a stall of the
+        host process must not age a status the rig answered in time. The driver reports the
+        age; judging it is the safety monitor's job.
     """
 
     def __init__(
@@ -101,6 +107,7 @@ class CanBlower:
         setpoint_offset: float = 0.0,
         status_timeout_s: float = 0.05,
         name: str = "blower",
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.bus = bus
         self.codec = codec if codec is not None else BlowerCodec(dbc, signals)
@@ -117,7 +124,8 @@ class CanBlower:
         self.fault_history = 0
         self._counter = 0
         self._status = None  # codec Status of the latest valid frame
-        self._status_time = 0.0  # monotonic arrival time of it
+        self._status_time = 0.0  # arrival time of it, on self.clock
+        self.clock = clock
         self._closed = False
         # Reused message objects: no allocation of a can.Message per 2 ms tick.
         self._command_msg = can.Message(
@@ -224,11 +232,15 @@ class CanBlower:
             stats.fault_changes += 1
         self._status = status
         self.fault_history |= status.fault_bits
-        now = time.monotonic()
-        # Age from the frame's receive timestamp (epoch seconds on socketcan and virtual) when
-        # it is plausible: a frame that waited in the queue is as old as it is, not as fresh
-        # as the moment it was drained.
-        waited = time.time() - msg.timestamp if msg.timestamp else 0.0
+        now = self.clock()
+        # On the wall clock, age from the frame's receive timestamp (epoch seconds on socketcan
+        # and virtual) when it is plausible: a frame that waited in the queue is as old as it
+        # is, not as fresh as the moment it was drained.
+        waited = (
+            time.time() - msg.timestamp
+            if msg.timestamp and self.clock is time.monotonic
+            else 0.0
+        )
         self._status_time = now - waited if 0.0 < waited < 10.0 else now
         stats.status_frames += 1
         return True
@@ -244,7 +256,7 @@ class CanBlower:
             s.speed_rpm,
             s.fault_bits,
             s.counter,
-            time.monotonic() - self._status_time,
+            self.clock() - self._status_time,
         )
 
     def wait_status(self, timeout_s: float) -> BlowerStatus:
@@ -283,7 +295,7 @@ class CanBlower:
         self.poll()
         limit = self.status_timeout_s if max_age_s is None else max_age_s
         s = self._status
-        age_s = time.monotonic() - self._status_time
+        age_s = self.clock() - self._status_time
         if s is not None and age_s <= limit and not s.fault_bits & _LATCHED:
             return s  # the 2 ms path: no object built
         status = self.status()

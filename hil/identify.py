@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.errors import ConfigError
-from hil.loop import RunLog, run_direct
+from hil.loop import BreathSchedule, FixedReference, RunLog, make_tick, run_direct
 from hil.records import RecordSink
 from rc.controllers import IntegralController
 from rc.frf import FRF, estimate_frf, multisine
@@ -90,18 +90,10 @@ def identify_level(
     controller = IntegralController(u_max=scenario.blower.p_max_mbar)
     label = label or f"{scenario.name}@{level_mbar:g}mbar"
     # The experiment is one long "period" (no breaths); the log only records and hands over.
-    log = RunLog(
-        f"identify-{label}",
-        r,
-        r.size,
-        peep=level_mbar,
-        ipap=level_mbar,
-        inspiratory_samples=r.size,
-        ts=ts,
-        sinks=sinks,
-        breath_metrics=False,
-    )
-    result = run_direct(plant, controller, log, r.size, seed=settings.seed)
+    reference = FixedReference(r, ts, level_mbar)
+    log = RunLog(f"identify-{label}", reference, sinks=sinks, breath_metrics=False)
+    tick = make_tick(controller, controller, log, BreathSchedule.constant(reference, 1))
+    result = run_direct(plant, tick, log, r.size, seed=settings.seed)
     y = result.channel("measured")
     saturated = int(np.count_nonzero(result.channel("saturated")[n_settle:]))
     # A saturated loop is not the linear T the FRF stands for: refuse rather than mislead.

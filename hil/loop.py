@@ -1,18 +1,26 @@
-"""The direct loop: plant and controller in-process, one control step per sample, as fast as the
-machine allows; and :class:`RunLog`, the bookkeeping every loop (direct, lockstep, real time)
-shares: the sample record, per-breath metrics, events, and hand-off to the record sinks.
+"""The control step every loop runs, the direct loop, and the bookkeeping all loops share.
 
-Tick k (Ts = 2 ms): the loop holds the measured pressure y[k]; the controller returns the
-command u[k] = controller.step(r[k], y[k]); the plant advances, y[k+1] = plant.step(u[k]).
+- :func:`make_tick`: the one control step (reference lookup, safety monitor and controller, the
+  record row, the period change at a breath boundary). The direct loop (:func:`run_direct`), the
+  rig loops (:mod:`hil.rig_loop`, lockstep and real time, bridged samples included), the
+  benchmarks and the campaigns all call it; nothing else builds a sample row.
+- :class:`RunLog`: the sample record in blocks (streamed to the sinks; kept in memory only when
+  asked), per-breath metrics, events.
+- :func:`run_direct`: plant and controller in-process, one tick per sample, as fast as the
+  machine allows.
+
+Tick k (Ts = 2 ms): the loop holds the measured pressure y[k]; the tick returns the command
+u[k] = monitor.step(r[k], y[k]); the plant advances, y[k+1] = plant.step(u[k]).
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -24,6 +32,7 @@ from virtual_bench.protocol import Plant
 # Samples per block handed to the sinks: 0.5 s at 2 ms, so data reaches a recorder twice a second.
 BLOCK_SAMPLES = 250
 _N_CHANNELS = len(SAMPLE_CHANNELS)
+NAN_TRUTH = (math.nan,) * (_N_CHANNELS - CHANNEL_INDEX["p_aw"])  # no ground truth for a tick
 
 
 class Controller(Protocol):
@@ -37,6 +46,14 @@ class Controller(Protocol):
     def step(self, target: float, measured: float) -> float: ...
 
 
+class TickMonitor(Protocol):
+    """The per-tick guard around the controller (:class:`hil.safety.SafetyMonitor`)."""
+
+    def step(self, target: float, measured: float) -> float: ...
+
+    def set_period(self, period_samples: int) -> None: ...
+
+
 @dataclass
 class RunResult:
     """Everything one controller's run produced.
@@ -45,23 +62,41 @@ class RunResult:
     ----------
     controller
         ``"integral"`` or ``"rc"``.
+    ts
+        Sample time, s.
+    period_samples
+        N of the first breath, samples.
     data
-        Samples, shape ``(len(SAMPLE_CHANNELS), n_samples)``, one column per tick of ``ts`` s.
+        Samples, shape ``(len(SAMPLE_CHANNELS), n)``, one column per tick of ``ts`` s; all
+        ``n_samples`` of them when the run kept its samples (``RunLog(keep_samples=True)``),
+        none otherwise (they went to the sinks).
+    n_samples
+        Ticks run.
     breaths
         Per-breath metrics (see :func:`hil.metrics.breath_metrics`), one dict per full breath.
     events
-        Alarms, faults and safe-state entries, in time order.
+        Alarms, faults and safe-state entries, in the order they happened.
     wall_time_s
         Wall-clock duration of the loop, s.
+    breath_starts
+        Sample index at which each complete breath began.
+    monitor
+        The :class:`hil.safety.SafetyMonitor` of the run (its counters), or None.
+    error
+        What ended the run early (a :class:`drivers.errors.BenchError`, an interrupt), or None.
     """
 
     controller: str
     ts: float
     period_samples: int
     data: np.ndarray
+    n_samples: int = 0
     breaths: list[dict[str, float]] = field(default_factory=list)
     events: list[RunEvent] = field(default_factory=list)
     wall_time_s: float = 0.0
+    breath_starts: list[int] = field(default_factory=list)
+    monitor: Any = None
+    error: BaseException | None = None
 
     def channel(self, name: str) -> np.ndarray:
         return self.data[CHANNEL_INDEX[name]]
@@ -72,29 +107,24 @@ class RunResult:
 
     @property
     def speed_vs_real_time(self) -> float:
-        simulated = self.data.shape[1] * self.ts
+        simulated = self.n_samples * self.ts
         return simulated / self.wall_time_s if self.wall_time_s > 0 else math.inf
-
-
-class TickMonitor(Protocol):
-    """A per-tick guard around the controller (see :class:`hil.safety.SafetyMonitor`)."""
-
-    def step(self, target: float, measured: float) -> float: ...
 
 
 class RunLog:
     """Sample record, per-breath metrics and sink hand-off for one controller's run.
 
+    Samples are written in blocks of :data:`BLOCK_SAMPLES`; each full block goes to the sinks as
+    it is (no copy). Memory is bounded by the current breath and block unless
+    ``keep_samples`` asks for the whole run (tests, benchmarks that analyse the samples).
+
     Parameters
     ----------
     controller
         Controller name recorded with every block, breath and event.
-    target_period
-        One period of the target profile, mbar, shape ``(N,)``.
-    n_samples
-        Capacity of the record (the run's length in samples).
-    peep, ipap, inspiratory_samples, ts
-        Profile facts for the breath metrics (mbar, mbar, samples, s).
+    profile
+        The first breath's :class:`rc.profile.BreathProfile` (PEEP, IPAP, inspiratory samples,
+        Ts for the breath metrics); :meth:`set_profile` changes it at a breath boundary.
     sinks
         Record sinks; each gets a :class:`SampleBlock` every :data:`BLOCK_SAMPLES` samples.
     on_breath
@@ -102,196 +132,347 @@ class RunLog:
     breath_metrics
         Compute and hand over per-breath metrics (False for runs that are not breaths, e.g.
         an identification experiment).
-    reference_shift
-        Samples by which the reference given to the controller lags the target (0: the target
-        itself). With the pilot line's delay here, the controller perfects the measured pressure
-        on the delayed target, so the true airway pressure, which the sensor shows that many
-        samples late, follows the target itself. Metrics always compare with the target.
+    keep_samples
+        Keep every sample in memory for :attr:`RunResult.data` (True), or only what the current
+        breath's metrics need (False: about ``11 * 8 * (N + 250)`` bytes whatever the run length).
     """
 
     def __init__(
         self,
         controller: str,
-        target_period: np.ndarray,
-        n_samples: int,
+        profile,
         *,
-        peep: float,
-        ipap: float,
-        inspiratory_samples: int,
-        ts: float,
         sinks: Sequence[RecordSink] = (),
         on_breath: Callable[[dict[str, float]], None] | None = None,
         breath_metrics: bool = True,
-        reference_shift: int = 0,
+        keep_samples: bool = True,
     ):
         self.controller = controller
         self.breath_metrics = breath_metrics
-        self.target_period = np.asarray(target_period, dtype=float)
-        self.period = self.target_period.size
-        if not 0 <= reference_shift < self.period:
-            raise ConfigError(
-                f"reference shift of {reference_shift} samples",
-                where="reference_shift",
-                accepted=f"0 to {self.period - 1} samples (less than one breath)",
-            )
-        self.reference_shift = reference_shift
-        # what the controller tracks: the target, delayed by reference_shift samples
-        self.reference_period = np.roll(self.target_period, reference_shift)
-        self.ts = ts
-        self.peep, self.ipap, self.inspiratory_samples = peep, ipap, inspiratory_samples
-        self.data = np.full((_N_CHANNELS, n_samples), np.nan)
-        self.n = 0
-        self._block_start = 0
-        self.breaths: list[dict[str, float]] = []
-        self.events: list[RunEvent] = []
+        self.keep_samples = keep_samples
         self.sinks = tuple(sinks)
         self.on_breath = on_breath
+        self.set_profile(profile)
+        self.period0 = self.period
+        self.n = 0
+        self.breaths: list[dict[str, float]] = []
+        self.breath_starts: list[int] = [0]
+        self.events: list[RunEvent] = []
+        self._blocks: list[np.ndarray] = []  # full blocks still needed, oldest first
+        self._first = 0  # sample index of _blocks[0]
+        self._block = np.empty((_N_CHANNELS, BLOCK_SAMPLES))
+        self._j = 0  # samples in _block
+        self._sent = 0  # samples of _block already handed to the sinks
 
-    @classmethod
-    def for_profile(
-        cls,
-        controller: str,
-        profile,
-        n_samples: int,
-        *,
-        sinks: Sequence[RecordSink] = (),
-        on_breath: Callable[[dict[str, float]], None] | None = None,
-        reference_shift: int = 0,
-    ) -> RunLog:
-        """The bookkeeping of a run of ``profile`` (an :class:`rc.profile.BreathProfile`)."""
-        return cls(
-            controller,
-            profile.samples(),
-            n_samples,
-            peep=profile.peep,
-            ipap=profile.ipap,
-            inspiratory_samples=profile.inspiratory_samples,
-            ts=profile.ts,
-            sinks=sinks,
-            on_breath=on_breath,
-            reference_shift=reference_shift,
-        )
+    def set_profile(self, profile) -> None:
+        """The profile of the breaths from the next one on (call at a breath boundary)."""
+        self.ts = profile.ts
+        self.period = profile.period_samples
+        self.peep, self.ipap = profile.peep, profile.ipap
+        self.inspiratory_samples = profile.inspiratory_samples
 
     def record(self, row: tuple[float, ...]) -> None:
         """Store one tick's values, in :data:`SAMPLE_CHANNELS` order."""
-        k = self.n
-        self.data[:, k] = row
-        self.n = k + 1
-        if self.n - self._block_start >= BLOCK_SAMPLES:
-            self.flush_block()
-        if self.breath_metrics and self.n % self.period == 0:
-            self._finish_breath(self.n // self.period - 1)
+        j = self._j
+        self._block[:, j] = row
+        self.n += 1
+        j += 1
+        if j == BLOCK_SAMPLES:
+            block = self._block
+            if self.sinks:
+                data = block if self._sent == 0 else block[:, self._sent :].copy()
+                sample_block = SampleBlock(self.controller, data)
+                for sink in self.sinks:
+                    sink.write_samples(sample_block)
+            self._blocks.append(block)
+            self._block = np.empty((_N_CHANNELS, BLOCK_SAMPLES))
+            j = self._sent = 0
+        self._j = j
 
     def flush_block(self) -> None:
-        """Hand the samples recorded since the last block to the sinks (a copy: sinks keep it)."""
-        if self.n > self._block_start and self.sinks:
-            block = SampleBlock(self.controller, self.data[:, self._block_start : self.n].copy())
+        """Hand the samples recorded since the last hand-off to the sinks (a copy)."""
+        if self._j > self._sent and self.sinks:
+            block = SampleBlock(self.controller, self._block[:, self._sent : self._j].copy())
             for sink in self.sinks:
                 sink.write_samples(block)
-        self._block_start = self.n
+        self._sent = self._j
 
     def event(self, event: RunEvent) -> None:
         self.events.append(event)
         for sink in self.sinks:
             sink.write_event(event)
 
-    def _finish_breath(self, breath: int) -> None:
-        s = slice(breath * self.period, (breath + 1) * self.period)
-        d, ci = self.data, CHANNEL_INDEX
-        metrics = breath_metrics(
-            breath,
-            d[ci["target"], s],
-            d[ci["measured"], s],
-            d[ci["p_aw"], s],
-            d[ci["volume"], s],
-            peep=self.peep,
-            ipap=self.ipap,
-            inspiratory_samples=self.inspiratory_samples,
-            ts=self.ts,
-        )
-        self.breaths.append(metrics)
-        for sink in self.sinks:
-            sink.write_breath(self.controller, metrics)
-        if self.on_breath is not None:
-            self.on_breath(metrics)
+    def _samples(self, start: int, stop: int, rows: Sequence[int]) -> np.ndarray:
+        """Channels ``rows`` of samples ``start .. stop - 1`` (all still held), shape
+        ``(len(rows), stop - start)``."""
+        b0 = (start - self._first) // BLOCK_SAMPLES  # the block holding sample `start`
+        parts = [b[rows] for b in self._blocks[b0:]]
+        parts.append(self._block[rows, : self._j])
+        data = np.concatenate(parts, axis=1)
+        offset = self._first + b0 * BLOCK_SAMPLES
+        return data[:, start - offset : stop - offset]
 
-    def result(self, wall_time_s: float) -> RunResult:
+    def end_breath(self) -> None:
+        """The breath that began at ``breath_starts[-1]`` is complete: its metrics, then (samples
+        not kept) drop the blocks no later breath needs."""
+        start, stop = self.breath_starts[-1], self.n
+        self.breath_starts.append(stop)
+        if self.breath_metrics:
+            ci = CHANNEL_INDEX
+            target, measured, p_aw, volume = self._samples(
+                start, stop, [ci["target"], ci["measured"], ci["p_aw"], ci["volume"]]
+            )
+            metrics = breath_metrics(
+                len(self.breaths),
+                target,
+                measured,
+                p_aw,
+                volume,
+                peep=self.peep,
+                ipap=self.ipap,
+                inspiratory_samples=self.inspiratory_samples,
+                ts=self.ts,
+            )
+            self.breaths.append(metrics)
+            for sink in self.sinks:
+                sink.write_breath(self.controller, metrics)
+            if self.on_breath is not None:
+                self.on_breath(metrics)
+        if not self.keep_samples:
+            while self._blocks and self._first + BLOCK_SAMPLES <= stop:
+                self._blocks.pop(0)
+                self._first += BLOCK_SAMPLES
+
+    def data(self) -> np.ndarray:
+        """Every sample held, shape ``(len(SAMPLE_CHANNELS), n)`` (all of them if kept)."""
+        if not self.keep_samples:
+            return np.empty((_N_CHANNELS, 0))
+        return np.concatenate([*self._blocks, self._block[:, : self._j]], axis=1)
+
+    def result(self, wall_time_s: float, *, monitor=None, error=None) -> RunResult:
         self.flush_block()
         return RunResult(
             controller=self.controller,
             ts=self.ts,
-            period_samples=self.period,
-            data=self.data[:, : self.n],
+            period_samples=self.period0,
+            data=self.data(),
+            n_samples=self.n,
             breaths=self.breaths,
             events=self.events,
             wall_time_s=wall_time_s,
+            breath_starts=self.breath_starts[:-1],
+            monitor=monitor,
+            error=error,
         )
+
+
+@dataclass(frozen=True)
+class FixedReference:
+    """A reference that is not breaths (an identification experiment): one "breath" of all of
+    ``reference``, with the profile attributes the loop reads.
+
+    Attributes
+    ----------
+    reference
+        The reference, mbar, one value per tick, shape ``(n,)``.
+    ts
+        Sample time, s.
+    level
+        Operating pressure, mbar (stands for PEEP and IPAP).
+    """
+
+    reference: np.ndarray
+    ts: float
+    level: float
+
+    def samples(self) -> np.ndarray:
+        return np.asarray(self.reference, dtype=float)
+
+    @property
+    def period_samples(self) -> int:
+        return int(np.size(self.reference))
+
+    @property
+    def inspiratory_samples(self) -> int:
+        return self.period_samples
+
+    @property
+    def peep(self) -> float:
+        return self.level
+
+    @property
+    def ipap(self) -> float:
+        return self.level
+
+
+@dataclass(frozen=True)
+class BreathSchedule:
+    """Which profile each breath of a run follows: ``segments[i] = (first_breath, profile)``,
+    first breaths strictly increasing from 0 (a rate change starts a new segment).
+
+    Attributes
+    ----------
+    segments
+        ``((0, profile), (b1, profile1), ...)``, :class:`rc.profile.BreathProfile` each.
+    n_breaths
+        Breaths in the run.
+    """
+
+    segments: tuple[tuple[int, Any], ...]
+    n_breaths: int
+
+    def __post_init__(self) -> None:
+        starts = [b for b, _ in self.segments]
+        if not starts or starts[0] != 0 or any(b >= c for b, c in itertools.pairwise(starts)):
+            raise ConfigError(
+                f"breath segments starting at {starts}",
+                where="breath schedule",
+                accepted="first breaths strictly increasing from 0",
+            )
+        if starts[-1] >= self.n_breaths:
+            raise ConfigError(
+                f"a profile change at breath {starts[-1] + 1} of a {self.n_breaths}-breath run",
+                where="breath schedule",
+                accepted=f"a change before breath {self.n_breaths}",
+            )
+
+    @classmethod
+    def constant(cls, profile, n_breaths: int) -> BreathSchedule:
+        return cls(((0, profile),), n_breaths)
+
+    @property
+    def profile(self):
+        """The first breath's profile."""
+        return self.segments[0][1]
+
+    @property
+    def n_samples(self) -> int:
+        """Ticks of the whole run."""
+        ends = [b for b, _ in self.segments[1:]] + [self.n_breaths]
+        pairs = zip(self.segments, ends, strict=True)
+        return sum((e - b) * p.period_samples for (b, p), e in pairs)
+
+
+def make_tick(
+    monitor: TickMonitor,
+    controller: Controller,
+    log: RunLog,
+    schedule: BreathSchedule,
+    *,
+    reference_shift: int = 0,
+) -> Callable[[int, float, float, tuple[float, ...]], float]:
+    """The control step of a run: ``tick(k, y, latency_s, truth) -> u``.
+
+    Called once per tick, k = 0, 1, 2, ... consecutively (a tick whose sample was lost is still
+    called, on the held measurement). It looks up the reference of the breath's phase, steps
+    ``monitor`` (which checks the sample and steps ``controller``), records the row in ``log``
+    (``truth``: the plant's ground truth, or :data:`NAN_TRUTH`), ends the breath when its
+    phase wraps and, at a breath where ``schedule`` starts a new profile, changes the period of
+    the controller, the monitor and the log.
+
+    Parameters
+    ----------
+    reference_shift
+        Samples by which the reference given to the controller lags the target (0: the target
+        itself). With the pilot line's delay here, the controller perfects the measured pressure
+        on the delayed target, so the true airway pressure, which the sensor shows that many
+        samples late, follows the target itself. Metrics always compare with the target.
+    """
+    segments = list(schedule.segments[1:])
+    ts = log.ts
+    record, step, end_breath = log.record, monitor.step, log.end_breath
+
+    def lists(profile) -> tuple[list[float], list[float]]:
+        target = profile.samples()
+        if not 0 <= reference_shift < target.size:
+            raise ConfigError(
+                f"reference shift of {reference_shift} samples",
+                where="--pilot-line-delay",
+                accepted=f"0 to {target.size - 1} samples (less than one breath)",
+            )
+        # python floats: no numpy scalar math per tick
+        return target.tolist(), np.roll(target, reference_shift).tolist()
+
+    target, reference = lists(schedule.profile)
+    period = len(target)
+    phase = breath = 0
+    next_change = segments[0][0] if segments else -1
+
+    def tick(k: int, y: float, latency_s: float, truth: tuple[float, ...]) -> float:
+        nonlocal phase, breath, target, reference, period, next_change
+        r = target[phase]
+        u = step(reference[phase], y)
+        record(
+            (
+                k * ts,
+                breath,
+                r,
+                y,
+                r - y,
+                u,
+                controller.rc_output,
+                1.0 if controller.saturated else 0.0,
+                1.0 if controller.learning else 0.0,
+                latency_s,
+                *truth,
+            )
+        )
+        phase += 1
+        if phase == period:
+            end_breath()
+            phase = 0
+            breath += 1
+            if breath == next_change:
+                _, profile = segments.pop(0)
+                next_change = segments[0][0] if segments else -1
+                target, reference = lists(profile)
+                period = len(target)
+                monitor.set_period(period)
+                log.set_profile(profile)
+        return u
+
+    return tick
 
 
 def run_direct(
     plant: Plant,
-    controller: Controller,
+    tick: Callable[[int, float, float, tuple[float, ...]], float],
     log: RunLog,
     n_samples: int,
     *,
     seed: int | None = 0,
-    monitor: TickMonitor | None = None,
+    monitor=None,
 ) -> RunResult:
-    """Run ``controller`` against ``plant`` in-process for ``n_samples`` ticks.
+    """Run ``tick`` (from :func:`make_tick`) against ``plant`` in-process for ``n_samples``.
 
     Parameters
     ----------
     plant
         Any :class:`virtual_bench.protocol.Plant`; reset with ``seed`` first.
-    controller
-        A run-time controller, freshly constructed or reset.
+    tick
+        The run's control step; it may raise :class:`drivers.errors.SafetyFault` (the monitor's
+        ``on_fault="end"``) or be interrupted: the run then ends there, ``log`` holds every
+        sample so far (handed to the sinks), and the exception propagates with the partial
+        :class:`RunResult` as its ``run_result`` attribute.
     log
-        The run's bookkeeping (its target period sets the profile, repeated).
+        The run's bookkeeping.
     n_samples
-        Ticks to run (``n_breaths * N`` for whole breaths).
+        Ticks to run (:attr:`BreathSchedule.n_samples`).
     seed
         Plant noise seed: the same seed gives the same run, sample for sample.
     monitor
-        Optional safety monitor (:class:`hil.safety.SafetyMonitor`) wrapping ``controller``:
-        its ``step(target, measured)`` is called instead of ``controller.step`` once per tick and
-        returns the command to send (0 in the safe state). It may raise
-        :class:`drivers.errors.SafetyFault` to end the run; ``log`` then holds the run so far.
+        Passed to the result (its counters), not used here.
     """
-    target = log.target_period.tolist()  # python floats: no numpy scalar math per tick
-    reference = log.reference_period.tolist()  # what the controller tracks
-    period = len(target)
     y = plant.reset(seed)
-    truth = plant.truth()
-    step_controller, step_plant, get_truth, record = (
-        controller.step if monitor is None else monitor.step,
-        plant.step,
-        plant.truth,
-        log.record,
-    )
-    ts = plant.ts
+    step_plant, get_truth = plant.step, plant.truth
+    truth = get_truth()
     start = time.perf_counter()
     try:
         for k in range(n_samples):
-            r = target[k % period]
-            u = step_controller(reference[k % period], y)
-            record(
-                (
-                    k * ts,
-                    k // period,
-                    r,
-                    y,
-                    r - y,
-                    u,
-                    controller.rc_output,
-                    1.0 if controller.saturated else 0.0,
-                    1.0 if controller.learning else 0.0,
-                    0.0,
-                    *truth,
-                )
-            )
-            y = step_plant(u)
+            y_next = step_plant(tick(k, y, 0.0, truth))
             truth = get_truth()
-    except BaseException:
-        log.flush_block()  # the sinks get every sample recorded before the fault
+            y = y_next
+    except BaseException as exc:
+        exc.run_result = log.result(time.perf_counter() - start, monitor=monitor, error=exc)
         raise
-    return log.result(time.perf_counter() - start)
+    return log.result(time.perf_counter() - start, monitor=monitor)

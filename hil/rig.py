@@ -27,6 +27,9 @@ Example (see ``examples/rigs/``)::
     port = "/dev/ttyUSB0"
     baudrate = 921600
 
+    [safety]                      # hil.safety.SafetyLimits: thresholds of the safety monitor
+    high_pressure_abs_mbar = 60.0
+
 Unknown keys and wrong types are :class:`~drivers.errors.ConfigError` naming key and file.
 """
 
@@ -34,6 +37,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,6 +48,7 @@ from drivers.blower_codec import BlowerCodec, BlowerSignals
 from drivers.config import from_mapping, load_toml
 from drivers.errors import BenchError, ConfigError, DriverIOError
 from drivers.sensor import SerialPressureSensor
+from hil.safety import SafetyLimits
 from virtual_bench.protocol import Plant, PlantTruth
 from virtual_bench.rig.devices import BlowerNodeParams, SensorFaults
 
@@ -109,14 +114,6 @@ class SensorConfig:
 
 
 @dataclass(frozen=True)
-class LimitsConfig:
-    """Measured airway pressure outside [min, max] mbar is a SafetyFault (safe state, run ends)."""
-
-    max_pressure_mbar: float = 60.0
-    min_pressure_mbar: float = -10.0
-
-
-@dataclass(frozen=True)
 class VirtualConfig:
     """The virtual rig (embedded kind): what it simulates and how its devices behave.
 
@@ -177,7 +174,7 @@ class RigConfig:
     blower: BlowerConfig = field(default_factory=BlowerConfig)
     serial: SerialConfig = field(default_factory=SerialConfig)
     sensor: SensorConfig = field(default_factory=SensorConfig)
-    limits: LimitsConfig = field(default_factory=LimitsConfig)
+    safety: SafetyLimits = field(default_factory=SafetyLimits)
     virtual: VirtualConfig = field(default_factory=VirtualConfig)
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
     source: str = field(default="<defaults>", init=False, compare=False)
@@ -226,10 +223,15 @@ class RigConfig:
                 f"{self.sensor.sample_timeout_s!r} is not > 0",
                 where=f"{where}:sensor.sample_timeout_s",
             )
-        if self.limits.min_pressure_mbar >= self.limits.max_pressure_mbar:
-            raise ConfigError(
-                "min_pressure_mbar must be below max_pressure_mbar", where=f"{where}:limits"
-            )
+        if self.kind == EMBEDDED:
+            from virtual_bench.scenarios import get_scenario
+
+            try:  # the scenario it would serve: an unknown name is an error now, not at run time
+                get_scenario(self.virtual.scenario)
+            except ConfigError as exc:
+                raise ConfigError(
+                    exc.message, where=f"{where}:virtual.scenario", accepted=exc.accepted
+                ) from None
 
 
 def rig_config_from_mapping(data: dict[str, Any], where: str) -> RigConfig:
@@ -271,6 +273,23 @@ def resolve_rig(spec: str | Path | RigConfig | None) -> RigConfig:
     return load_rig_config(spec)
 
 
+class SampleClock:
+    """The loop's clock in lockstep: ``now() = k * ts`` s, where the loop sets ``k`` every tick.
+
+    A lockstep rig answers every command before its next sample, so ages measured on this clock
+    (the blower status's) count samples, not the wall time a busy host spent elsewhere.
+    """
+
+    __slots__ = ("k", "ts")
+
+    def __init__(self, ts: float = 0.002) -> None:
+        self.ts = ts  # the run's Ts: the loop sets it
+        self.k = 0
+
+    def now(self) -> float:
+        return self.k * self.ts
+
+
 @dataclass
 class Rig:
     """An open rig: what the loop drives.
@@ -296,6 +315,9 @@ class Rig:
         frames sent so far (the loop calls it after each command); None otherwise.
     name
         For messages, e.g. ``"embedded"`` or ``"socketcan:vcan0 + /dev/ttyUSB0"``.
+    sample_clock
+        Lockstep: the :class:`SampleClock` the blower driver measures status ages on (the loop
+        advances it); None in real time (the wall clock).
     """
 
     config: RigConfig
@@ -308,6 +330,8 @@ class Rig:
     pump: Callable[[], int] | None = None
     name: str = ""
     safe_state_error: Exception | None = None
+    sample_clock: SampleClock | None = None
+    sample_status: int = 0  # status bits of the sample the loop is on (the monitor reads them)
 
 
 def open_bus(can_config: CanConfig, where: str = "can"):
@@ -403,6 +427,7 @@ def open_rig(config: RigConfig, *, plant: Plant | None = None) -> Iterator[Rig]:
         stack.callback(bus.shutdown)
         port = open_port(port_url, config.serial.baudrate)
         stack.callback(port.close)
+        sample_clock = SampleClock() if config.clock == "lockstep" else None
         blower = CanBlower(
             bus,
             codec=codec,
@@ -411,6 +436,7 @@ def open_rig(config: RigConfig, *, plant: Plant | None = None) -> Iterator[Rig]:
             setpoint_offset=config.blower.setpoint_offset_mbar,
             status_timeout_s=config.blower.status_timeout_s,
             name=f"blower on {bus_config.interface}:{bus_config.channel}",
+            clock=time.monotonic if sample_clock is None else sample_clock.now,
         )
         sensor = SerialPressureSensor(
             port,
@@ -450,6 +476,7 @@ def open_rig(config: RigConfig, *, plant: Plant | None = None) -> Iterator[Rig]:
             virtual=virtual,
             name=name,
             pump=virtual.pump if virtual is not None else None,
+            sample_clock=sample_clock,
         )
         try:
             yield rig

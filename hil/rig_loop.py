@@ -1,14 +1,19 @@
-"""The loop over a rig: the same controller and bookkeeping as the direct loop
-(:class:`hil.loop.RunLog`, :class:`hil.loop.RunResult`), but through the drivers, so the commands
-go out as CAN frames and the measurements come back as serial frames.
+"""The loop over a rig: the same control step (:func:`hil.loop.make_tick`) and bookkeeping as
+the direct loop, but through the drivers, so the commands go out as CAN frames and the
+measurements come back as serial frames. The safety monitor inside the tick is the one judge:
+this loop reports what the links say (samples, their status bits, the blower's status and its
+age) and decides nothing about them, except that a rig which falls silent ends the run.
 
-Tick k (Ts = 2 ms): the loop holds sample y[k] from the sensor; u[k] = controller.step(r[k], y[k])
-goes to the blower; the plant's next sample is y[k + 1].
+Tick k (Ts = 2 ms): the loop holds sample y[k] from the sensor; u[k] = tick(k, y[k]) goes to the
+blower; the plant's next sample is y[k + 1].
 
 Lockstep
     The virtual rig steps its plant once per command, so tick k + 1 starts when sample k + 1
     arrives: deterministic and as fast as the transports allow. Same seed, same per-breath errors
-    as the direct loop (the set-point travels in 0.0001 mbar steps).
+    as the direct loop (the set-point travels in 0.0001 mbar steps). Time is the sample count:
+    a blower status's age is measured on the loop's sample clock (``k * Ts``), so a stalled
+    host process (a busy machine, SIGSTOP) ages nothing; only a rig that does not answer for
+    :data:`LOCKSTEP_TIMEOUT_S` of wall time is a fault (it hung).
 Real time
     Tick k is due at ``start + k * Ts`` (absolute deadlines, :class:`hil.realtime.DeadlineClock`),
     with ``start`` = arrival of sample 0 + a phase margin. The latency of every tick (command sent
@@ -28,52 +33,55 @@ exception then propagates with the partial :class:`RunResult` as its ``run_resul
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import Any
 
 from drivers.blower_codec import LATCHED_FAULTS, Fault
-from drivers.errors import BenchError, BenchTimeoutError, SafetyFault
-from drivers.sensor_codec import SEQUENCE_MODULO, SensorStatus, sequence_delta
-from hil.loop import Controller, RunLog, RunResult
+from drivers.errors import BenchError, BenchTimeoutError
+from drivers.sensor_codec import SEQUENCE_MODULO, sequence_delta
+from hil.loop import NAN_TRUTH, RunLog, RunResult
 from hil.realtime import DeadlineClock, LatencyRecord, realtime_thread
-from hil.records import RecordSink, RunEvent
-from hil.rig import Rig, RigConfig, open_rig, resolve_rig
-from virtual_bench.protocol import Plant
+from hil.records import RunEvent
+from hil.rig import Rig
+from hil.safety import SAMPLE_HELD
 
-_NAN_TRUTH = (math.nan,) * 6
 # A late sample is waited for until this long before the plant's next sample is taken.
 HOLD_GUARD_S = 0.0002
-# Shortest sample timeout in lockstep, s.
-LOCKSTEP_TIMEOUT_S = 2.0
-_SENSOR_FAULT = int(SensorStatus.SENSOR_FAULT)
+# Shortest sample timeout in lockstep, s of wall time: the rig answers every command, so only a
+# hung rig is this slow (a stalled host process only delays the reading, not the answer).
+LOCKSTEP_TIMEOUT_S = 5.0
+
+Tick = Callable[[int, float, float, tuple], float]
 
 
 def run_rig_loop(
     rig: Rig,
-    controller: Controller,
+    tick: Tick,
     log: RunLog,
     n_samples: int,
     *,
     seed: int = 0,
+    monitor=None,
 ) -> RunResult:
-    """Run ``controller`` on an open ``rig`` for ``n_samples`` ticks, recording into ``log``.
+    """Run the control step ``tick`` on an open ``rig`` for ``n_samples`` ticks.
 
     Parameters
     ----------
     rig
         From :func:`hil.rig.open_rig`; its clock (lockstep or real time) sets the loop's mode.
-    controller
-        A run-time controller (``rc.IntegralController`` or ``rc.RepetitiveController``), fresh
-        or reset.
+    tick
+        The run's control step (:func:`hil.loop.make_tick`, with the safety monitor, whose
+        ``blower_status`` and ``sensor_status`` sources are this rig's drivers).
     log
-        The run's bookkeeping (target period, sinks); see :class:`hil.loop.RunLog`.
+        The run's bookkeeping (the one the tick records into).
     n_samples
         Ticks to run.
     seed
         Plant seed for a virtual rig's reset (ignored on hardware).
+    monitor
+        The run's :class:`hil.safety.SafetyMonitor`: if it already took the rig to the safe
+        state (and said why), the loop's own ``safe_state`` event is not repeated.
 
     Returns
     -------
@@ -84,23 +92,20 @@ def run_rig_loop(
     Raises
     ------
     BenchError
-        ``BenchTimeoutError`` (no sample / stale blower status), ``SafetyFault`` (pressure
-        limit, blower or sensor fault), ``DriverIOError`` (a bus or port vanished): after the
-        safe state, with ``.run_result`` holding the run up to that point.
+        ``BenchTimeoutError`` (no sample), ``SafetyFault`` (from the monitor),
+        ``DriverIOError`` (a bus or port vanished): after the safe state, with ``.run_result``
+        holding the run up to that point. ``KeyboardInterrupt`` likewise.
     """
     cfg = rig.config
     ts = log.ts
     realtime = rig.clock == "realtime"
     blower, sensor = rig.blower, rig.sensor
-    # Lockstep: the virtual rig answers every command, so a long wait only means a loaded
-    # machine, and a hung rig is still caught within LOCKSTEP_TIMEOUT_S.
     timeout = (
         cfg.sensor.sample_timeout_s
         if realtime
         else max(cfg.sensor.sample_timeout_s, LOCKSTEP_TIMEOUT_S)
     )
-    p_min, p_max = cfg.limits.min_pressure_mbar, cfg.limits.max_pressure_mbar
-    latency = LatencyRecord(n_samples, ts)
+    latency = LatencyRecord(n_samples if realtime else 0, ts)
     notes: list[str] = []
     reason = "run complete"
     severity = "info"
@@ -109,6 +114,9 @@ def run_rig_loop(
     held_ticks = late_samples = 0  # real time: ticks run on a held measurement, samples too late
     start_wall = time.perf_counter()
     rt = cfg.realtime
+    sample_clock = rig.sample_clock
+    if sample_clock is not None:
+        sample_clock.ts, sample_clock.k = ts, 0
     try:
         with realtime_thread(
             priority=rt.priority if realtime else 0,
@@ -123,22 +131,11 @@ def run_rig_loop(
             start_wall = time.perf_counter()
             clock = DeadlineClock(ts, time.perf_counter_ns() + round(rt.phase_margin_s * 1e9))
             seq0 = sample.sequence
-            target = log.target_period.tolist()
-            reference = log.reference_period.tolist()  # what the controller tracks
-            period = len(target)
             truth_of, pump = rig.truth, rig.pump
-            step, send, check, record = (
-                controller.step,
-                blower.send_command,
-                blower.check,
-                log.record,
-            )
+            send, poll_status = blower.send_command, blower.poll
             read, poll = sensor.read_sample, sensor.poll_sample
             hold_after_ns = round((ts - rt.phase_margin_s - HOLD_GUARD_S) * 1e9)
             holding = False
-            # Lockstep: the status of each command arrives before the next sample, so a stall of
-            # this process (not of the blower) is what ages it; allow it the sample timeout.
-            status_age = None if realtime else cfg.blower.status_timeout_s + timeout
             now_ns = time.perf_counter_ns
             last_sample_ns = now_ns()
             y = sample.pressure
@@ -163,7 +160,7 @@ def run_rig_loop(
                             late_samples += 1
                             continue
                         if ahead:  # samples lost on the line: bridge their ticks
-                            k = _bridge(log, controller, target, k, ahead, y, n_samples)
+                            k = _bridge(log, tick, k, ahead, y, n_samples)
                             if k < n_samples:
                                 deadline = clock.wait(k)  # this sample's own tick
                         sample, y = new, new.pressure
@@ -190,49 +187,37 @@ def run_rig_loop(
                                 where=sensor.name,
                             )
                     holding = held
-                if not p_min <= y <= p_max or sample.status & _SENSOR_FAULT:
-                    raise SafetyFault(
-                        _pressure_fault(y, sample.status, p_min, p_max), where=sensor.name
-                    )
-                r = target[k % period]
-                u = step(reference[k % period], y)
+                if sample_clock is not None:
+                    sample_clock.k = k
+                # a held tick has no new sample: the monitor is told so
+                rig.sample_status = sample.status | SAMPLE_HELD if held else sample.status
+                poll_status()  # drain the status frames: the monitor reads the latest
+                truth = truth_of(sample.sequence) if truth_of is not None and not held else None
+                lat_ns = now_ns() - deadline if realtime else 0
+                u = tick(k, y, lat_ns * 1e-9, truth if truth is not None else NAN_TRUTH)
                 send(u)
                 if pump is not None:
                     pump()
-                lat = (now_ns() - deadline) * 1e-9 if realtime else 0.0
                 if realtime:
-                    latency.add(lat)
-                truth = truth_of(sample.sequence) if truth_of is not None and not held else None
-                record(
-                    (
-                        k * ts,
-                        k // period,
-                        r,
-                        y,
-                        r - y,
-                        u,
-                        controller.rc_output,
-                        1.0 if controller.saturated else 0.0,
-                        1.0 if controller.learning else 0.0,
-                        lat,
-                        *(truth if truth is not None else _NAN_TRUTH),
-                    )
-                )
-                check(status_age)
+                    latency.add((now_ns() - deadline) * 1e-9)
                 k += 1
     except KeyboardInterrupt as exc:
-        reason, severity, error = "interrupted (Ctrl-C)", "warning", exc
+        reason, severity, error = "interrupted", "warning", exc
     except BenchError as exc:
         reason, severity, error = f"{type(exc).__name__}: {exc}", "fault", exc
     except Exception as exc:  # a bug must still leave the blower safe, and say so
         reason, severity, error = f"unexpected {type(exc).__name__}: {exc}", "fault", exc
     wall = time.perf_counter() - start_wall
     t_end = k * ts
+    judged = monitor is not None and getattr(monitor, "fault", None) is not None
     try:
         blower.enter_safe_state(reason)
         if rig.pump is not None:
             rig.pump()  # a thread-less lockstep rig handles the safe-state frame now
-        log.event(RunEvent(t_end, "safe_state", severity, f"safe state: {reason}", log.controller))
+        if not judged:  # the monitor already recorded its safe state, with the cause
+            log.event(
+                RunEvent(t_end, "safe_state", severity, f"safe state: {reason}", log.controller)
+            )
     except BenchError as exc:
         log.event(
             RunEvent(
@@ -262,7 +247,7 @@ def run_rig_loop(
             ),
         )
     )
-    result = log.result(wall)
+    result = log.result(wall, monitor=monitor, error=error)
     if error is not None:
         error.run_result = result
         raise error
@@ -313,14 +298,12 @@ def _start(rig: Rig, log: RunLog, seed: int, timeout: float):
     return sensor.read_sample(max(timeout, wait))
 
 
-def _bridge(log, controller, target, k, behind, y, n_samples) -> int:
-    """Samples k .. k + behind - 1 were lost: step the controller on the last measurement so it
-    stays aligned with the breath, record the ticks (latency NaN, command not sent)."""
-    period, ts = len(target), log.ts
-    reference = log.reference_period
+def _bridge(log: RunLog, tick: Tick, k: int, behind: int, y: float, n_samples: int) -> int:
+    """Samples k .. k + behind - 1 were lost: run their ticks on the last measurement so the
+    controller stays aligned with the breath (latency NaN, no ground truth, command not sent)."""
     log.event(
         RunEvent(
-            k * ts,
+            k * log.ts,
             "samples_lost",
             "warning",
             f"{behind} sensor sample(s) lost before tick {k}; held the last measurement",
@@ -331,31 +314,9 @@ def _bridge(log, controller, target, k, behind, y, n_samples) -> int:
     for _ in range(behind):
         if k >= n_samples:
             break
-        r = target[k % period]
-        u = controller.step(float(reference[k % period]), y)
-        log.record(
-            (
-                k * ts,
-                k // period,
-                r,
-                y,
-                r - y,
-                u,
-                controller.rc_output,
-                1.0 if controller.saturated else 0.0,
-                1.0 if controller.learning else 0.0,
-                math.nan,
-                *_NAN_TRUTH,
-            )
-        )
+        tick(k, y, float("nan"), NAN_TRUTH)
         k += 1
     return k
-
-
-def _pressure_fault(y: float, status: int, p_min: float, p_max: float) -> str:
-    if status & SensorStatus.SENSOR_FAULT:
-        return f"sensor reports a fault (status {status:#04x}); its pressure is not valid"
-    return f"measured airway pressure {y:.2f} mbar outside the limits [{p_min:g}, {p_max:g}] mbar"
 
 
 def link_stats(
@@ -387,50 +348,3 @@ def link_stats(
         detail["realtime_notes"] += rig.virtual.rig.notes
     detail["realtime_notes"] += rig.sensor.reader_notes
     return detail
-
-
-def run_on_rig(
-    rig_config: RigConfig | str | Path | None,
-    controller: Controller,
-    profile,
-    n_breaths: int,
-    sinks: Sequence[RecordSink] = (),
-    *,
-    controller_name: str = "rc",
-    seed: int | None = None,
-    plant: Plant | None = None,
-    on_breath: Callable[[dict[str, float]], None] | None = None,
-) -> RunResult:
-    """Open a rig, run ``controller`` on it for ``n_breaths`` breaths of ``profile``, close it.
-
-    Parameters
-    ----------
-    rig_config
-        A :class:`hil.rig.RigConfig`, a rig file path, or ``"embedded"``/None for the default
-        embedded virtual rig (pediatric scenario, lockstep).
-    controller
-        Run-time controller (fresh or reset).
-    profile
-        ``rc.profile.BreathProfile``: target, PEEP/IPAP, inspiratory samples, Ts.
-    n_breaths
-        Whole breaths to run.
-    sinks
-        Record sinks (MCAP, Rerun); they get the same blocks, breaths and events as in a direct
-        run, plus the ``safe_state`` and ``link_stats`` events.
-    controller_name
-        ``"rc"`` or ``"integral"``: recorded with every block, breath and event.
-    seed
-        Plant seed of a virtual rig (default: the rig file's ``virtual.seed``).
-    plant
-        For an embedded rig, the plant to serve (default: the rig file's scenario and factory),
-        e.g. the scenario ``hil run`` resolved with its overrides.
-    on_breath
-        Callback per finished breath (progress display).
-    """
-    config = resolve_rig(rig_config)
-    n = n_breaths * profile.period_samples
-    log = RunLog.for_profile(controller_name, profile, n, sinks=sinks, on_breath=on_breath)
-    with open_rig(config, plant=plant) as rig:
-        return run_rig_loop(
-            rig, controller, log, n, seed=config.virtual.seed if seed is None else seed
-        )

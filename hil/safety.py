@@ -136,6 +136,9 @@ from drivers.protocols import BlowerStatus
 from drivers.sensor_codec import SensorStatus
 from hil.records import RunEvent
 
+# Not a wire bit: the loop's mark of a tick that got no new sample (real time: held the last
+# one). The monitor neither judges nor counts it; the loop's sample timeout bounds such silence.
+SAMPLE_HELD = 0x100
 _BAD_SENSOR_BITS = int(SensorStatus.SENSOR_FAULT | SensorStatus.OVER_RANGE | SensorStatus.STALE)
 ROUGH_WINDOW = 32  # samples over which rough (large second difference) samples are counted
 _HISTORY = 64  # command history ring (>= every delay used below), power of two
@@ -148,6 +151,12 @@ SAFE_STATE_ALARMS = (
     "blower_fault",
 )
 ALARMS = (*SAFE_STATE_ALARMS, "sensor_invalid", "sensor_noisy", "disconnection")
+
+
+def _describe_bits(bits: int) -> str:
+    """Sensor status bits in words, e.g. ``SENSOR_FAULT|STALE (0x05)``."""
+    flags = SensorStatus(bits & 0xFF)
+    return f"{flags.name or 'none'} ({bits:#04x})"
 
 
 @dataclass(frozen=True)
@@ -370,6 +379,14 @@ class SafetyMonitor:
             controller_name=controller_name,
         )
 
+    def set_period(self, period_samples: int) -> None:
+        """The breath period changes (at a breath boundary): the controller follows it
+        (``set_period``, where it has one) and the disconnection hand-over uses the new phase."""
+        self.period_samples = period_samples
+        set_period = getattr(self.controller, "set_period", None)
+        if set_period is not None:
+            set_period(period_samples)
+
     def reset(self) -> None:
         """Back to the start of a run: no alarm, no safe state, tick 0 (the controller is not
         touched)."""
@@ -480,7 +497,12 @@ class SafetyMonitor:
         bits = self._sensor_status() if self._sensor_status is not None else 0
         y_good = self._y_good
         bad = ""
-        if y != y:
+        held = bits & SAMPLE_HELD
+        if held:
+            # no new sample this tick: nothing to judge (the loop times out silence), but the
+            # next one may have moved further
+            self._gap += 1
+        elif y != y:
             bad = "NaN sample"
         elif not lim.sensor_min_mbar <= y <= lim.sensor_max_mbar:
             bad = (
@@ -488,7 +510,7 @@ class SafetyMonitor:
                 f"[{lim.sensor_min_mbar:g}, {lim.sensor_max_mbar:g}] mbar"
             )
         elif bits & _BAD_SENSOR_BITS:
-            bad = f"sensor status {SensorStatus(bits & 0xFF)!r}"
+            bad = f"sensor status {_describe_bits(bits)}"
         elif y > self.p_high:
             # 2. High pressure, on any in-range sample (plausible or not: a spike this high is
             # not worth the risk of being real): cut at the first sample above the limit.
@@ -532,10 +554,10 @@ class SafetyMonitor:
                     measured=y,
                 )
             y = y_good if y_good == y_good else target
-        else:
+        elif not held:
+            self._gap = 0
             if self._rejected:
                 self._rejected = 0
-                self._gap = 0
                 self._alarm_end("sensor_invalid", f"sensor plausible again ({y:.2f} mbar)")
             # Roughness: a pressure through the pilot line is smooth; count the samples of the
             # last ROUGH_WINDOW whose second difference is large (an abrupt but physical change,
@@ -569,7 +591,7 @@ class SafetyMonitor:
 
         u_hist = self._u_hist
         u_prev = self._u
-        if not bad:
+        if not bad and not held:
             # 3. Stuck sensor: identical samples while the (delayed) command moved.
             if y == self._y_prev:
                 self._same += 1

@@ -1,25 +1,33 @@
-"""From a scenario, a plant factory and a design to the objects one run needs.
+"""From a run spec to a finished run: the one place a run is composed.
 
-The one place that maps a scenario's ventilator settings to the target profile, and a controller
-name to a controller, so ``hil run``, ``hil identify`` and the benchmarks build runs the same way.
+``hil run``, the benchmarks (tracking, speed, faults, loop), identification and the tests all go
+through :func:`run_controller`: the target profile of the scenario, the breath schedule (rate
+changes), the controller, the plant (with injected faults), the rig (direct, embedded, standalone,
+hardware), the safety monitor with the limits of the rig and scenario, the control step and the
+loop. Options that cannot apply to a rig (a fault injected into hardware) are refused by name
+here, before anything runs.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
+from typing import Any, Literal
 
-from hil.loop import RunLog, RunResult, run_direct
+from drivers.errors import ConfigError
+from hil.loop import BreathSchedule, RunLog, RunResult, make_tick, run_direct
 from hil.records import RecordSink
 from rc.controllers import IntegralController, RepetitiveController
 from rc.design import RCDesign, load_design
 from rc.profile import BreathProfile
 from virtual_bench.plant import PlantFactory, build_plant, make_plant
-from virtual_bench.scenarios import Scenario
+from virtual_bench.scenarios import Scenario, with_overrides
 
 CONTROLLERS = ("integral", "rc")
+DIRECT = "direct"
 
 
 def default_design_path() -> Path:
@@ -47,67 +55,251 @@ def profile_for(scenario: Scenario, rise_time_s: float | None = None) -> BreathP
 
 
 def make_controller(
-    kind: str, scenario: Scenario, profile: BreathProfile, design: RCDesign | None
+    kind: str,
+    scenario: Scenario,
+    profile: BreathProfile,
+    design: RCDesign | None,
+    *,
+    u_max: float | None = None,
 ) -> IntegralController | RepetitiveController:
     """``"integral"``: C(z) = 0.01257/(z - 1); ``"rc"``: the same plus the design's memory loop.
-    Commands are limited to [0, p_max] of the scenario's blower."""
-    u_max = scenario.blower.p_max_mbar
+    Commands are limited to [0, ``u_max``] mbar (default: p_max of the scenario's blower)."""
+    u_max = scenario.blower.p_max_mbar if u_max is None else u_max
     if kind == "integral":
         return IntegralController(u_max=u_max)
     if kind == "rc":
         if design is None:
             raise ValueError("the RC needs a design")
+        if abs(design.ts - profile.ts) > 1e-12:
+            raise ConfigError(
+                f"a design for Ts = {design.ts * 1e3:g} ms on a run at Ts = "
+                f"{profile.ts * 1e3:g} ms",
+                where="--design",
+                accepted=f"a design identified at Ts = {profile.ts * 1e3:g} ms "
+                "(hil identify + hil design at the run's ts)",
+            )
         return RepetitiveController(design, profile.period_samples, u_max=u_max)
     raise ValueError(f"unknown controller {kind!r}; accepted: {', '.join(CONTROLLERS)}")
 
 
 @dataclass(frozen=True)
-class DirectRun:
-    """One direct (in-process) run's inputs. Times in s, pressures in mbar."""
+class RunSpec:
+    """One run's inputs: the ventilation (scenario, profile), the virtual plant, the rig.
+
+    Times in s, pressures in mbar.
+
+    Attributes
+    ----------
+    scenario
+        Patient, hose, leak and ventilator settings (with any ``--set`` overrides applied).
+    n_breaths
+        Breaths to run.
+    seed
+        Plant noise seed (a virtual plant's; ignored on hardware).
+    rise_time_s
+        Target rise/fall time (default: the scenario's).
+    plant_factory
+        The virtual plant model (``--plant``).
+    reference_shift
+        Samples the controller's reference lags the target (see :func:`hil.loop.make_tick`): 0
+        tracks the measured pressure as the paper does; the pilot line's delay (6 here) tracks
+        at the patient.
+    rig
+        ``"direct"`` (plant and controller in-process, no wire), ``"embedded"``, a rig file or a
+        :class:`hil.rig.RigConfig`.
+    faults
+        A :class:`virtual_bench.faults.FaultSchedule` injected into the virtual plant; its rate
+        changes change the breath period at a breath boundary.
+    limits
+        Safety thresholds (:class:`hil.safety.SafetyLimits`); default: the rig file's
+        ``[safety]`` table, or the defaults.
+    virtual_options
+        Which options given by the user only a virtual plant can honour (``"--set"``,
+        ``"--plant"``, ...): a hardware or standalone rig refuses them by name.
+    """
 
     scenario: Scenario
     n_breaths: int
     seed: int = 0
     rise_time_s: float | None = None
     plant_factory: PlantFactory = make_plant
-    # samples the controller's reference lags the target (see hil.loop.RunLog): 0 tracks the
-    # measured pressure as the paper does; the pilot line's delay (6 here) tracks at the patient
     reference_shift: int = 0
+    rig: Any = DIRECT
+    faults: Any = None
+    limits: Any = None
+    virtual_options: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.n_breaths <= 100_000:
+            raise ConfigError(
+                f"{self.n_breaths} breaths", where="--breaths", accepted="1 to 100000"
+            )
+        if self.faults is not None and self.faults.fault:
+            object.__setattr__(
+                self, "virtual_options", (*self.virtual_options, "--fault/--faults")
+            )
 
     @property
     def profile(self) -> BreathProfile:
+        """The first breath's profile."""
         return profile_for(self.scenario, self.rise_time_s)
+
+    def breath_schedule(self) -> BreathSchedule:
+        """Breaths and their profiles: a rate change (fault kind ``rate``) starts a new profile at
+        the breath boundary nearest its time (times in breaths of the first profile)."""
+        profile = self.profile
+        segments: list[tuple[int, BreathProfile]] = [(0, profile)]
+        if self.faults is not None:
+            period_s = profile.period_samples * profile.ts
+            for t, rate in self.faults.rate_changes(period_s):
+                b = round(t / period_s)
+                scenario = with_overrides(self.scenario, {"ventilation.rate_per_min": rate})
+                p = profile_for(scenario, self.rise_time_s)
+                if b <= segments[-1][0]:
+                    raise ConfigError(
+                        f"rate change at breath {b + 1} (t = {t:g} s)",
+                        where="--fault rate",
+                        accepted=f"one rate change per breath, after breath {segments[-1][0] + 1}",
+                    )
+                if b >= self.n_breaths:
+                    raise ConfigError(
+                        f"rate change at breath {b + 1} of a {self.n_breaths}-breath run",
+                        where="--fault rate",
+                        accepted=f"a start before breath {self.n_breaths}",
+                    )
+                segments.append((b, p))
+        return BreathSchedule(tuple(segments), self.n_breaths)
+
+    def build_plant(self):
+        """The virtual plant: the factory's, with the faults injected."""
+        plant = build_plant(self.scenario, self.plant_factory)
+        if self.faults is not None and self.faults.fault:
+            from virtual_bench.faults import FaultyPlant
+
+            profile = self.profile
+            plant = FaultyPlant(plant, self.faults, profile.period_samples * profile.ts)
+        return plant
+
+    def rig_config(self):
+        """The :class:`hil.rig.RigConfig` of a rig run, checked against the options given
+        (None for a direct run)."""
+        if isinstance(self.rig, str) and self.rig == DIRECT:
+            return None
+        from hil.rig import EMBEDDED, resolve_rig
+
+        config = resolve_rig(self.rig)
+        if config.kind != EMBEDDED and self.virtual_options:
+            raise ConfigError(
+                f"{', '.join(self.virtual_options)} cannot apply to a {config.kind} rig "
+                f"({config.source}): a fault, plant model or scenario override can only be "
+                "injected into a virtual plant this process serves",
+                where=self.virtual_options[0],
+                accepted="--rig embedded, direct or an embedded rig file; on a standalone rig, "
+                "give them to `hil bench serve`",
+            )
+        return config
+
+
+# Kept for callers of the first landing: a direct run is a RunSpec with rig "direct".
+DirectRun = RunSpec
 
 
 def run_controller(
-    run: DirectRun,
+    run: RunSpec,
     kind: str,
     design: RCDesign | None,
     *,
     sinks: Sequence[RecordSink] = (),
     on_breath: Callable[[dict[str, float]], None] | None = None,
     monitored: bool = True,
+    on_fault: Literal["hold", "end"] = "end",
+    keep_samples: bool = True,
 ) -> RunResult:
-    """Run controller ``kind`` on a fresh plant of ``run.scenario``, ``run.n_breaths`` breaths.
+    """Run controller ``kind`` for ``run.n_breaths`` breaths, on ``run.rig``.
 
-    ``monitored``: behind the :class:`hil.safety.SafetyMonitor` (limits, alarms, learning stop);
-    a safety fault then ends the run with :class:`drivers.errors.SafetyFault` after the safe
-    state, with every sample so far handed to the sinks.
+    Parameters
+    ----------
+    run
+        The run spec.
+    kind
+        ``"integral"`` or ``"rc"`` (which needs ``design``).
+    sinks
+        Record sinks: every block, breath and event.
+    on_breath
+        Callback per finished breath (progress display).
+    monitored
+        Behind the :class:`hil.safety.SafetyMonitor` (limits, alarms, learning stop); False only
+        for the speed benchmark's bare loop on the direct rig.
+    on_fault
+        The monitor's reaction to a safe-state alarm: ``"end"`` ends the run with
+        :class:`drivers.errors.SafetyFault` after the safe state (every sample so far handed to
+        the sinks, the partial result as the exception's ``run_result``); ``"hold"`` keeps the
+        command at 0 to the end of the run.
+    keep_samples
+        Keep every sample in :attr:`RunResult.data` (False: bounded memory, samples only in the
+        sinks).
     """
-    from hil.safety import SafetyMonitor
+    from hil.safety import SafetyLimits, SafetyMonitor
 
-    profile = run.profile
-    plant = build_plant(run.scenario, run.plant_factory)
-    controller = make_controller(kind, run.scenario, profile, design)
-    n = run.n_breaths * profile.period_samples
-    log = RunLog.for_profile(
-        kind, profile, n, sinks=sinks, on_breath=on_breath, reference_shift=run.reference_shift
-    )
-    monitor = (
-        SafetyMonitor.for_direct_run(
-            controller, profile, plant, emit=log.event, on_fault="end", controller_name=kind
+    config = run.rig_config()  # refuses what cannot apply, before anything runs
+    schedule = run.breath_schedule()
+    profile = schedule.profile
+    u_max = None
+    if config is not None and config.kind != "embedded":
+        u_max = config.blower.max_setpoint_mbar  # the rig's blower, not the simulated one
+    controller = make_controller(kind, run.scenario, profile, design, u_max=u_max)
+    log = RunLog(kind, profile, sinks=sinks, on_breath=on_breath, keep_samples=keep_samples)
+    n = schedule.n_samples
+    limits = run.limits
+    if limits is None and config is not None:
+        limits = config.safety
+    limits = limits or SafetyLimits()
+
+    def monitor_for(blower_status, sensor_status):
+        if not monitored:
+            if config is not None:
+                raise ConfigError("an unmonitored rig run", where="monitored", accepted="True")
+            return None
+        return SafetyMonitor(
+            controller,
+            peep=profile.peep,
+            ipap=profile.ipap,
+            ts=profile.ts,
+            limits=limits,
+            blower_status=blower_status,
+            sensor_status=sensor_status,
+            emit=log.event,
+            on_fault=on_fault,
+            period_samples=profile.period_samples,
+            controller_name=kind,
         )
-        if monitored
-        else None
-    )
-    return run_direct(plant, controller, log, n, seed=run.seed, monitor=monitor)
+
+    if config is None:
+        plant = run.build_plant()
+        blower = getattr(plant, "blower_status", None)
+        monitor = monitor_for(
+            blower if callable(blower) else None,
+            (lambda: plant.sensor_status) if hasattr(plant, "sensor_status") else None,
+        )
+        tick = make_tick(
+            monitor or controller, controller, log, schedule, reference_shift=run.reference_shift
+        )
+        return run_direct(plant, tick, log, n, seed=run.seed, monitor=monitor)
+
+    from hil.rig import open_rig
+    from hil.rig_loop import run_rig_loop
+
+    plant = run.build_plant() if config.kind == "embedded" else None
+    if config.kind == "embedded" and plant.ts != profile.ts:
+        raise ConfigError(
+            f"plant Ts {plant.ts} s != profile Ts {profile.ts} s", where="ts", accepted="equal"
+        )
+    with open_rig(config, plant=plant) as rig:
+        monitor = monitor_for(rig.blower.status, lambda: rig.sample_status)
+        tick = make_tick(monitor, controller, log, schedule, reference_shift=run.reference_shift)
+        return run_rig_loop(rig, tick, log, n, seed=run.seed, monitor=monitor)
+
+
+def run_spec_with(run: RunSpec, **changes) -> RunSpec:
+    """``run`` with some fields changed (a frozen dataclass)."""
+    return dataclasses.replace(run, **changes)

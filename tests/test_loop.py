@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
-from hil.loop import BLOCK_SAMPLES, RunLog, run_direct
+from dataclasses import dataclass
+
+from hil.loop import BLOCK_SAMPLES, BreathSchedule, RunLog, make_tick, run_direct
 from hil.records import CHANNEL_INDEX, SAMPLE_CHANNELS
 from virtual_bench.protocol import PlantTruth
 
@@ -36,6 +38,10 @@ class Integral:
 
     def __init__(self, gain=0.01257):
         self.gain, self.u, self.e = gain, 0.0, 0.0
+        self.periods = []
+
+    def set_period(self, n):
+        self.periods.append(n)
 
     def step(self, r, y):
         self.u += self.gain * self.e
@@ -57,21 +63,29 @@ class Sink:
         self.events.append(event)
 
 
-def _run(n_breaths=4, period=600):
-    target = np.where(np.arange(period) < 200, 15.0, 5.0)
+@dataclass(frozen=True)
+class Profile:
+    """A square target: 15 mbar for 200 samples, then 5 mbar (the attributes the loop reads)."""
+
+    period_samples: int = 600
+    inspiratory_samples: int = 200
+    peep: float = 5.0
+    ipap: float = 15.0
+    ts: float = 0.002
+
+    def samples(self):
+        return np.where(np.arange(self.period_samples) < 200, self.ipap, self.peep)
+
+
+def _run(n_breaths=4, period=600, keep_samples=True, profile=None, schedule=None):
+    profile = profile or Profile(period_samples=period)
+    schedule = schedule or BreathSchedule.constant(profile, n_breaths)
     sink = Sink()
-    log = RunLog(
-        "integral",
-        target,
-        n_breaths * period,
-        peep=5.0,
-        ipap=15.0,
-        inspiratory_samples=200,
-        ts=0.002,
-        sinks=[sink],
-    )
-    result = run_direct(FirstOrderPlant(), Integral(), log, n_breaths * period)
-    return result, sink, target
+    log = RunLog("integral", profile, sinks=[sink], keep_samples=keep_samples)
+    controller = Integral()
+    tick = make_tick(controller, controller, log, schedule)
+    result = run_direct(FirstOrderPlant(), tick, log, schedule.n_samples)
+    return result, sink, profile.samples()
 
 
 def test_loop_matches_the_difference_equations_computed_by_scipy():
@@ -96,3 +110,51 @@ def test_every_sample_reaches_the_sinks_in_blocks_and_every_breath_is_reported()
     assert result.metric("e2_sensor")[-1] < result.metric("e2_sensor")[0]
     t = result.data[CHANNEL_INDEX["t"]]
     assert t[1] - t[0] == pytest.approx(0.002)
+
+
+def test_samples_not_kept_stream_to_the_sinks_with_bounded_memory_and_the_same_metrics():
+    kept, _, _ = _run(n_breaths=12)
+    streamed, sink, _ = _run(n_breaths=12, keep_samples=False)
+    assert streamed.data.shape[1] == 0 and streamed.n_samples == kept.n_samples == 7200
+    np.testing.assert_array_equal(np.hstack([b.data for b in sink.blocks]), kept.data)
+    assert streamed.breaths == kept.breaths  # the metrics saw the same samples
+    # what the log holds at the end: the current breath's blocks, never the run
+    log = RunLog("x", Profile(), keep_samples=False)
+    for k in range(100 * 600):
+        log.record((float(k),) * len(SAMPLE_CHANNELS))
+        if (k + 1) % 600 == 0:
+            log.end_breath()
+    held = sum(b.shape[1] for b in log._blocks) + BLOCK_SAMPLES
+    assert held <= 600 + 2 * BLOCK_SAMPLES
+
+
+def test_a_period_change_at_a_breath_boundary_reaches_controller_log_and_metrics():
+    short = Profile(period_samples=400)
+    schedule = BreathSchedule(((0, Profile()), (2, short)), 4)
+    result, sink, _ = _run(schedule=schedule)
+    assert schedule.n_samples == 2 * 600 + 2 * 400 == result.n_samples
+    assert result.breath_starts == [0, 600, 1200, 1600]
+    breath = result.channel("breath")
+    assert list(np.unique(breath)) == [0, 1, 2, 3]
+    assert np.count_nonzero(breath == 3) == 400
+    # the target of breath 3 is the short profile's, sample for sample
+    np.testing.assert_array_equal(result.channel("target")[1600:], short.samples())
+    assert len(result.breaths) == 4 and len(sink.breaths) == 4
+    # computed independently: the closed loop's difference equations on the joined target
+    from scipy import signal
+
+    r = np.concatenate([np.tile(Profile().samples(), 2), np.tile(short.samples(), 2)])
+    g = 0.01257
+    num = np.polymul([0.1], [g])
+    den = np.polyadd(np.polymul([1, -0.9], [1, -1]), num)
+    _, y = signal.dlsim((num, den, 0.002), r)
+    np.testing.assert_allclose(result.channel("measured"), y[:, 0], atol=1e-9)
+
+
+def test_a_schedule_that_changes_after_the_run_or_out_of_order_is_refused():
+    from drivers.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="before breath 4"):
+        BreathSchedule(((0, Profile()), (4, Profile())), 4)
+    with pytest.raises(ConfigError, match="strictly increasing"):
+        BreathSchedule(((0, Profile()), (2, Profile()), (2, Profile())), 4)

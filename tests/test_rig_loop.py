@@ -15,10 +15,11 @@ import pytest
 
 from drivers.blower_codec import Mode
 from drivers.errors import BenchTimeoutError, DriverIOError, SafetyFault
-from hil.loop import RunLog
+from hil.loop import BreathSchedule, RunLog, make_tick
 from hil.rig import CanConfig, RigConfig, SerialConfig, VirtualConfig, open_rig
-from hil.rig_loop import run_on_rig, run_rig_loop
-from hil.session import DirectRun, load_run_design, make_controller, profile_for, run_controller
+from hil.rig_loop import run_rig_loop
+from hil.safety import SafetyLimits
+from hil.session import DirectRun, RunSpec, load_run_design, profile_for, run_controller
 from virtual_bench.plant import make_plant
 from virtual_bench.protocol import PlantTruth
 from virtual_bench.rig.devices import BlowerNodeParams, SensorFaults
@@ -97,27 +98,30 @@ class FirstOrderPlant:
         return PlantTruth(self.y, self.y, 0.0, 0.0, 0.0, self.y)
 
 
-def log_for(name: str, n_breaths: int, sinks=()) -> RunLog:
-    return RunLog(
-        name,
-        PROFILE.samples(),
-        n_breaths * PROFILE.period_samples,
-        peep=PROFILE.peep,
-        ipap=PROFILE.ipap,
-        inspiratory_samples=PROFILE.inspiratory_samples,
-        ts=PROFILE.ts,
-        sinks=sinks,
-    )
+def log_for(name: str, sinks=()) -> RunLog:
+    return RunLog(name, PROFILE, sinks=sinks)
+
+
+def raw_loop(rig, controller, n_breaths: int = 1):
+    """The rig loop with ``controller`` as its own tick's guard (no safety monitor): the loop's
+    mechanics alone."""
+    log = log_for("integral")
+    tick = make_tick(controller, controller, log, BreathSchedule.constant(PROFILE, n_breaths))
+    return run_rig_loop(rig, tick, log, n_breaths * PROFILE.period_samples)
+
+
+def on_rig(config, kind, n_breaths, *, plant=None, seed=0, design=None):
+    """A whole run on a rig, composed as ``hil run --rig`` composes it."""
+    factory = make_plant if plant is None else (lambda scenario: plant)
+    spec = RunSpec(SCENARIO, n_breaths, seed=seed, plant_factory=factory, rig=config)
+    return run_controller(spec, kind, design)
 
 
 @pytest.mark.parametrize("kind", ["integral", "rc"])
 def test_lockstep_over_the_wire_equals_the_direct_loop(kind):
     design = load_run_design(None) if kind == "rc" else None
     direct = run_controller(DirectRun(SCENARIO, n_breaths=3, seed=5), kind, design)
-    controller = make_controller(kind, SCENARIO, PROFILE, design)
-    rig = run_on_rig(
-        "embedded", controller, PROFILE, 3, controller_name=kind, seed=5, plant=make_plant(SCENARIO)
-    )
+    rig = on_rig(RigConfig(), kind, 3, seed=5, design=design)
     # Only the set-point's 0.0001 mbar step on CAN separates the runs; the modelled sensor
     # quantises at 0.01 mbar, so a sample may land one quantisation step apart.
     np.testing.assert_allclose(rig.metric("e2_sensor"), direct.metric("e2_sensor"), rtol=1e-3)
@@ -134,8 +138,7 @@ def test_lockstep_over_the_wire_equals_the_direct_loop(kind):
 def test_normal_end_leaves_the_virtual_blower_off():
     config = RigConfig()
     with open_rig(config, plant=FirstOrderPlant()) as rig:
-        controller = make_controller("integral", SCENARIO, PROFILE, None)
-        result = run_rig_loop(rig, controller, log_for("integral", 1), PROFILE.period_samples)
+        result = raw_loop(rig, CallbackController(-1, None))
         deadline = time.monotonic() + 2
         while rig.virtual.rig.node.mode != Mode.OFF and time.monotonic() < deadline:
             time.sleep(0.01)
@@ -147,13 +150,10 @@ def test_normal_end_leaves_the_virtual_blower_off():
 def test_a_sensor_that_stops_mid_run_is_a_timeout_with_the_safe_state():
     config = RigConfig(virtual=VirtualConfig(sensor_faults=SensorFaults(stop_after_samples=500)))
     config = replace(config, sensor=replace(config.sensor, sample_timeout_s=0.05))
-    controller = make_controller("integral", SCENARIO, PROFILE, None)
     start = time.monotonic()
     with pytest.raises(BenchTimeoutError) as info:
-        run_on_rig(
-            config, controller, PROFILE, 2, controller_name="integral", plant=FirstOrderPlant()
-        )
-    assert time.monotonic() - start < 10
+        on_rig(config, "integral", 2, plant=FirstOrderPlant())
+    assert time.monotonic() - start < 15  # the lockstep hang limit (5 s) and the set-up
     result = info.value.run_result
     assert result.data.shape[1] == 500  # every sample that arrived was used and recorded
     safe = next(e for e in result.events if e.kind == "safe_state")
@@ -177,31 +177,26 @@ class InterruptingController:
 
 def test_ctrl_c_reaches_the_safe_state_and_is_recorded():
     with open_rig(RigConfig(), plant=FirstOrderPlant()) as rig:
-        log = log_for("integral", 1)
         with pytest.raises(KeyboardInterrupt) as info:
-            run_rig_loop(rig, InterruptingController(100), log, PROFILE.period_samples)
-        assert rig.blower.safe_state_reason == "interrupted (Ctrl-C)"
+            raw_loop(rig, InterruptingController(100))
+        assert rig.blower.safe_state_reason == "interrupted"
     events = info.value.run_result.events
     assert next(e for e in events if e.kind == "safe_state").severity == "warning"
 
 
-def test_pressure_above_the_limit_is_a_safety_fault():
-    config = RigConfig()
-    config = replace(config, limits=replace(config.limits, max_pressure_mbar=8.0))
-    controller = make_controller("integral", SCENARIO, PROFILE, None)
-    with pytest.raises(SafetyFault, match="outside the limits"):
-        run_on_rig(
-            config, controller, PROFILE, 2, controller_name="integral", plant=FirstOrderPlant()
-        )
+def test_pressure_above_the_rig_files_limit_is_a_safety_fault_judged_by_the_monitor():
+    config = replace(RigConfig(), safety=SafetyLimits(high_pressure_abs_mbar=8.0))
+    with pytest.raises(SafetyFault, match="high_pressure") as info:
+        on_rig(config, "integral", 2, plant=FirstOrderPlant())
+    events = info.value.run_result.events
+    kinds = [e.kind for e in events if e.severity == "fault"]
+    assert kinds == ["high_pressure", "safe_state"]  # cause first, then its safe state, once
 
 
 def test_realtime_records_every_tick_latency_and_loses_nothing():
     config = realtime_config()
-    controller = make_controller("integral", SCENARIO, PROFILE, None)
     start = time.monotonic()
-    result = run_on_rig(
-        config, controller, PROFILE, 1, controller_name="integral", plant=make_plant(SCENARIO)
-    )
+    result = on_rig(config, "integral", 1)
     wall = time.monotonic() - start
     n = PROFILE.period_samples
     assert wall >= 0.9 * n * PROFILE.ts  # it really ran on the wall clock
@@ -235,8 +230,7 @@ def test_standalone_rig_is_driven_like_hardware():
             serial=SerialConfig(port=path),
             virtual=VirtualConfig(seed=2),
         )
-        controller = make_controller("integral", SCENARIO, PROFILE, None)
-        result = run_on_rig(config, controller, PROFILE, 2, controller_name="integral")
+        result = run_controller(RunSpec(SCENARIO, 2, seed=2, rig=config), "integral", None)
         direct = run_controller(DirectRun(SCENARIO, n_breaths=2, seed=2), "integral", None)
         np.testing.assert_allclose(
             result.metric("e2_sensor"), direct.metric("e2_sensor"), rtol=1e-4
@@ -250,10 +244,7 @@ def test_standalone_rig_is_driven_like_hardware():
 
 def test_realtime_meets_lost_samples_by_holding_or_bridging():
     config = realtime_config(SensorFaults(drop_rate=0.01, seed=4))
-    controller = make_controller("integral", SCENARIO, PROFILE, None)
-    result = run_on_rig(
-        config, controller, PROFILE, 1, controller_name="integral", plant=FirstOrderPlant()
-    )
+    result = on_rig(config, "integral", 1, plant=FirstOrderPlant())
     assert result.data.shape[1] == PROFILE.period_samples  # the breath is whole
     stats = result.events[-1].detail
     bridged = sum(e.detail["lost"] for e in result.events if e.kind == "samples_lost")
@@ -274,10 +265,8 @@ def test_realtime_holds_through_a_stalled_line_and_keeps_the_blower_alive():
     # 40 samples (80 ms) held back then delivered at once: longer than the 50 ms device watchdog.
     faults = SensorFaults(stall_after_samples=300, stall_samples=40)
     config = realtime_config(faults, watchdog_s=0.05)
-    controller = make_controller("integral", SCENARIO, PROFILE, None)
-    result = run_on_rig(
-        config, controller, PROFILE, 1, controller_name="integral", plant=FirstOrderPlant()
-    )
+    with open_rig(config, plant=FirstOrderPlant()) as rig:
+        result = raw_loop(rig, CallbackController(-1, None))
     stats = result.events[-1].detail
     assert result.data.shape[1] == PROFILE.period_samples  # the run went on
     # most of the 40 stalled ticks are held (how many exactly depends on where the wall clock
@@ -291,11 +280,8 @@ def test_realtime_holds_through_a_stalled_line_and_keeps_the_blower_alive():
 def test_realtime_sensor_that_stops_is_a_timeout_after_holding():
     config = realtime_config(SensorFaults(stop_after_samples=200))
     config = replace(config, sensor=replace(config.sensor, sample_timeout_s=0.05))
-    controller = make_controller("integral", SCENARIO, PROFILE, None)
     with pytest.raises(BenchTimeoutError, match="no pressure sample for 50 ms") as info:
-        run_on_rig(
-            config, controller, PROFILE, 1, controller_name="integral", plant=FirstOrderPlant()
-        )
+        on_rig(config, "integral", 1, plant=FirstOrderPlant())
     result = info.value.run_result
     assert 200 <= result.data.shape[1] <= 240  # ~25 held ticks, then the fault
     assert next(e for e in result.events if e.kind == "safe_state").severity == "fault"
@@ -314,12 +300,15 @@ class CallbackController(InterruptingController):
             self.action()
         return 5.0
 
+    def set_period(self, period_samples):
+        pass
+
 
 def test_a_port_that_vanishes_mid_run_is_a_driver_error_with_the_safe_state():
     with open_rig(RigConfig(), plant=FirstOrderPlant()) as rig:
         controller = CallbackController(300, rig.virtual.vanish_sensor)
         with pytest.raises(DriverIOError, match="serial port failed") as info:
-            run_rig_loop(rig, controller, log_for("integral", 1), PROFILE.period_samples)
+            raw_loop(rig, controller)
     result = info.value.run_result
     assert result.data.shape[1] == 300
     safe = next(e for e in result.events if e.kind == "safe_state")
@@ -330,6 +319,6 @@ def test_a_bus_that_vanishes_mid_run_leaves_the_safe_state_to_the_device_watchdo
     with open_rig(RigConfig(), plant=FirstOrderPlant()) as rig:
         controller = CallbackController(300, rig.blower.bus.shutdown)
         with pytest.raises(DriverIOError, match="cannot send") as info:
-            run_rig_loop(rig, controller, log_for("integral", 1), PROFILE.period_samples)
+            raw_loop(rig, controller)
     safe = next(e for e in info.value.run_result.events if e.kind == "safe_state")
     assert safe.severity == "fault" and "watchdog" in safe.message  # says who takes over

@@ -13,9 +13,8 @@ from drivers.config import from_mapping
 from drivers.errors import ConfigError, SafetyFault
 from drivers.protocols import BlowerStatus
 from drivers.sensor_codec import SensorStatus
-from hil.loop import RunLog, run_direct
 from hil.safety import ALARMS, ROUGH_WINDOW, SafetyLimits, SafetyMonitor
-from hil.session import DirectRun, load_run_design, make_controller
+from hil.session import DirectRun, load_run_design, make_controller, run_controller
 from virtual_bench.faults import FaultSchedule, FaultyPlant, parse_fault_option
 from virtual_bench.plant import make_plant
 from virtual_bench.scenarios import get_scenario
@@ -362,34 +361,14 @@ def test_every_alarm_kind_is_named():
 
 # -- on the simulated plant ----------------------------------------------------------------------
 def _run(scenario_name, n_breaths, schedule=None, *, monitored=True):
-    scenario = get_scenario(scenario_name)
-    profile = DirectRun(scenario, n_breaths).profile
-    controller = make_controller("rc", scenario, profile, load_run_design(None))
-    plant = make_plant(scenario)
-    if schedule is not None:
-        plant = FaultyPlant(plant, schedule, profile.period_samples * profile.ts)
-    n = n_breaths * profile.period_samples
-    log = RunLog(
-        "rc",
-        profile.samples(),
-        n,
-        peep=profile.peep,
-        ipap=profile.ipap,
-        inspiratory_samples=profile.inspiratory_samples,
-        ts=profile.ts,
+    """A direct run composed as ``hil run --rig direct`` composes it, the monitor holding any
+    safe state to the end of the run."""
+    spec = DirectRun(get_scenario(scenario_name), n_breaths, faults=schedule)
+    result = run_controller(
+        spec, "rc", load_run_design(None), monitored=monitored, on_fault="hold"
     )
-    mon = None
-    if monitored:
-        mon = SafetyMonitor(
-            controller,
-            peep=profile.peep,
-            ipap=profile.ipap,
-            blower_status=getattr(plant, "blower_status", None),
-            sensor_status=(lambda: plant.sensor_status) if schedule is not None else None,
-            emit=log.event,
-            period_samples=profile.period_samples,
-        )
-    return run_direct(plant, controller, log, n, monitor=mon), mon, controller
+    mon = result.monitor
+    return result, mon, None if mon is None else mon.controller
 
 
 @pytest.mark.parametrize("name", ["adult", "pediatric", "baby", "iso-15"])

@@ -43,13 +43,11 @@ from typing import Any
 import numpy as np
 
 from drivers.errors import ConfigError
-from hil.loop import RunLog, RunResult, run_direct
 from hil.records import RunEvent, json_safe
-from hil.safety import SafetyLimits, SafetyMonitor
+from hil.safety import SafetyLimits
 from virtual_bench.faults import (
     FaultSchedule,
     FaultSpec,
-    FaultyPlant,
     load_fault_file,
     parse_fault_option,
 )
@@ -224,50 +222,6 @@ def _profile(scenario, rate_per_min: float | None = None):
     return scenario, profile_for(scenario)
 
 
-def _new_log(profile, n, sinks, name="rc") -> RunLog:
-    return RunLog.for_profile(name, profile, n, sinks=sinks)
-
-
-def _run_segments(plant, controller, monitor, segments, seed) -> tuple[list[RunResult], float]:
-    """The direct loop over several segments of different breath periods (a rate change): the
-    plant is reset once; between segments the controller gets ``set_period`` at the breath
-    boundary. ``segments``: [(profile, n_breaths, log)]. Same tick as :func:`run_direct`."""
-    y = plant.reset(seed)
-    truth = plant.truth()
-    ts = plant.ts
-    results = []
-    k0 = 0
-    t_start = time.perf_counter()
-    for i, (profile, n_breaths, log) in enumerate(segments):
-        if i:
-            controller.set_period(profile.period_samples)
-        target = profile.samples().tolist()
-        period = len(target)
-        for k in range(n_breaths * period):
-            r = target[k % period]
-            u = monitor.step(r, y)
-            log.record(
-                (
-                    (k0 + k) * ts,
-                    k // period,
-                    r,
-                    y,
-                    r - y,
-                    u,
-                    controller.rc_output,
-                    1.0 if controller.saturated else 0.0,
-                    1.0 if controller.learning else 0.0,
-                    0.0,
-                    *truth,
-                )
-            )
-            y = plant.step(u)
-            truth = plant.truth()
-        k0 += n_breaths * period
-        results.append(log.result(0.0))
-    return results, time.perf_counter() - t_start
-
-
 def run_case(
     case: FaultCase,
     scenario,
@@ -280,14 +234,14 @@ def run_case(
     reference: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """Run one case and return its figures (see the module docstring), plus ``_data`` (the
-    recorded samples, shape (channels, n)) and ``_monitor`` for tests."""
-    from hil.session import make_controller
-    from virtual_bench.plant import make_plant
+    recorded samples, shape (channels, n)) and ``_monitor`` for tests. The run is an ordinary
+    :func:`hil.session.run_controller` run on the direct rig (``hil run --rig direct --fault
+    ...`` runs the same), with the monitor holding the safe state to the end."""
+    from hil.session import RunSpec, run_controller
 
-    scenario, profile = _profile(scenario)
+    spec = RunSpec(scenario, n_breaths, seed=seed, faults=case.schedule, limits=limits)
+    profile = spec.profile
     period_s = profile.period_samples * profile.ts
-    controller = make_controller("rc", scenario, profile, design)
-    plant = FaultyPlant(make_plant(scenario), case.schedule, period_s)
     sinks = []
     recorder = None
     if record_path is not None:
@@ -296,61 +250,14 @@ def run_case(
         recorder = McapRecorder(record_path, fsync=False, block_when_full=True)
         recorder.start({"benchmark": "faults", "case": case.name, "scenario": scenario.name}, {})
         sinks.append(recorder)
-    events: list[RunEvent] = []
-
-    def emit(event: RunEvent) -> None:
-        events.append(event)
-        for sink in sinks:
-            sink.write_event(event)
-
-    monitor = SafetyMonitor(
-        controller,
-        peep=profile.peep,
-        ipap=profile.ipap,
-        ts=profile.ts,
-        limits=limits,
-        blower_status=plant.blower_status,
-        sensor_status=lambda: plant.sensor_status,
-        emit=emit,
-        period_samples=profile.period_samples,
-        controller_name="rc",
-    )
-    rates = case.schedule.rate_changes(period_s)
     try:
-        if rates:
-            (t_rate, rate), *_ = rates
-            b1 = round(t_rate / period_s)
-            _, profile2 = _profile(scenario, rate)
-            segments = [
-                (profile, b1, _new_log(profile, b1 * profile.period_samples, sinks)),
-                (
-                    profile2,
-                    n_breaths - b1,
-                    _new_log(profile2, (n_breaths - b1) * profile2.period_samples, sinks),
-                ),
-            ]
-            parts, _ = _run_segments(plant, controller, monitor, segments, seed)
-            data = np.hstack([p.data for p in parts])
-            breaths = [b for p in parts for b in p.breaths]
-            breath_starts = [
-                *(i * profile.period_samples for i in range(b1)),
-                *(
-                    b1 * profile.period_samples + i * profile2.period_samples
-                    for i in range(n_breaths - b1)
-                ),
-            ]
-        else:
-            n = n_breaths * profile.period_samples
-            result = run_direct(
-                plant, controller, _new_log(profile, n, sinks), n, seed=seed, monitor=monitor
-            )
-            data, breaths = result.data, result.breaths
-            breath_starts = [i * profile.period_samples for i in range(n_breaths)]
+        result = run_controller(spec, "rc", design, sinks=sinks, on_fault="hold")
     finally:
         if recorder is not None:
             recorder.close()
+    data, breaths, events, monitor = result.data, result.breaths, result.events, result.monitor
     figures = _figures(
-        case, profile, monitor, events, data, breaths, breath_starts, period_s, reference
+        case, profile, monitor, events, data, breaths, result.breath_starts, period_s, reference
     )
     if record_path is not None:
         figures["record_complete"], figures["record_note"] = _check_record(
@@ -533,33 +440,16 @@ def loop_speed(scenario, design, n_breaths: int = 6, repeats: int = 3) -> dict[s
     reports a blower status every tick (what this benchmark runs)."""
     import statistics
 
-    from hil.session import make_controller, profile_for
-    from virtual_bench.plant import make_plant
+    from hil.session import RunSpec, run_controller
 
-    profile = profile_for(scenario)
-    n = n_breaths * profile.period_samples
     idle = FaultSchedule(fault=(FaultSpec(kind="sensor_offset", start_s=1e9),))
 
     def one(mode: str) -> float:
-        plant = make_plant(scenario)
-        controller = make_controller("rc", scenario, profile, design)
-        monitor = None
-        if mode == "faulty_plant_monitor":
-            plant = FaultyPlant(plant, idle, profile.period_samples * profile.ts)
-        if mode != "no_monitor":
-            monitor = SafetyMonitor(
-                controller,
-                peep=profile.peep,
-                ipap=profile.ipap,
-                ts=profile.ts,
-                period_samples=profile.period_samples,
-                blower_status=getattr(plant, "blower_status", None),
-                sensor_status=(lambda: plant.sensor_status)
-                if mode == "faulty_plant_monitor"
-                else None,
-            )
-        log = _new_log(profile, n, ())
-        return run_direct(plant, controller, log, n, monitor=monitor).speed_vs_real_time
+        spec = RunSpec(scenario, n_breaths, faults=idle if mode == "faulty_plant_monitor" else None)
+        result = run_controller(
+            spec, "rc", design, monitored=mode != "no_monitor", keep_samples=False
+        )
+        return result.speed_vs_real_time
 
     modes = ("no_monitor", "monitor", "faulty_plant_monitor")
     return {m: statistics.median(one(m) for _ in range(repeats)) for m in modes}

@@ -110,9 +110,7 @@ def run_benchmark(
     module docstring)."""
     from drivers.errors import BenchError, ConfigError
     from hil.rig import resolve_rig
-    from hil.rig_loop import run_on_rig
-    from hil.session import DirectRun, load_run_design, make_controller, run_controller
-    from virtual_bench.plant import make_plant
+    from hil.session import DirectRun, load_run_design, run_controller
     from virtual_bench.scenarios import get_scenario
 
     if not seconds > 0:
@@ -150,16 +148,8 @@ def run_benchmark(
     }
 
     def on_rig(config, breaths=n_breaths, sinks=()):
-        return run_on_rig(
-            config,
-            make_controller(controller, scenario, profile, design),
-            profile,
-            breaths,
-            sinks,
-            controller_name=controller,
-            seed=seed,
-            plant=make_plant(scenario),
-        )
+        spec = dataclasses.replace(run, n_breaths=breaths, rig=config)
+        return run_controller(spec, controller, design, sinks=sinks)
 
     le = np.full(n_breaths, math.nan)
     try:

@@ -8,15 +8,13 @@ import json
 import sys
 from pathlib import Path
 
+from drivers.errors import BenchError
 from hil.commands._options import (
     add_fault_options,
     add_plant_options,
     add_record_options,
     close_sinks,
     open_sinks,
-    resolve_fault_factory,
-    resolve_plant_factory,
-    resolve_scenario,
 )
 
 DEFAULT_SCENARIO = "pediatric"
@@ -39,7 +37,10 @@ def register(subparsers) -> None:
         help="which controller(s) to run (default both)",
     )
     parser.add_argument(
-        "--breaths", type=int, default=DEFAULT_BREATHS, help=f"breaths (default {DEFAULT_BREATHS})"
+        "--breaths",
+        type=int,
+        default=None,
+        help=f"breaths (default: the faults file's, else {DEFAULT_BREATHS})",
     )
     parser.add_argument(
         "--design", metavar="FILE", help="RC design file (default: the shipped one)"
@@ -69,86 +70,72 @@ def register(subparsers) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object, no table")
     add_fault_options(parser)
     add_record_options(parser)
-    parser.set_defaults(handler=run_command)
+    # None: not given, so the faults file, then the rig file, then the default decides
+    parser.set_defaults(handler=run_command, scenario=None, seed=None)
 
 
-def _run_one(rig_spec: str, run, kind: str, design, sinks, bar):
-    """One controller's run behind the safety monitor, in-process or on a rig (the one place
-    the two meet). A safety fault ends it with the rig in its safe state (SafetyFault, exit 3)."""
-    from hil.session import run_controller
+def _fault_schedule(args: argparse.Namespace):
+    """The faults of ``--fault`` and ``--faults`` as one schedule (None: no fault), and the
+    faults file's own ``scenario`` and ``breaths`` (None where it has none)."""
+    from virtual_bench.faults import FaultSchedule, load_fault_file, schedules_from_options
 
-    if rig_spec == "direct":
-        return run_controller(run, kind, design, sinks=sinks, on_breath=lambda m: bar.advance(1))
-    from hil.loop import RunLog
-    from hil.rig import open_rig, resolve_rig
-    from hil.rig_loop import run_rig_loop
-    from hil.safety import SafetyLimits, SafetyMonitor
-    from hil.session import make_controller
-    from virtual_bench.plant import build_plant
+    if not args.fault_options and not args.faults:
+        return None, None, None
+    specs = schedules_from_options(args.fault_options).fault
+    scenario = breaths = None
+    if args.faults:
+        from_file = load_fault_file(args.faults)
+        specs = from_file.fault + specs
+        scenario, breaths = from_file.scenario, from_file.breaths
+    return FaultSchedule(name="hil run", fault=specs), scenario, breaths
 
-    config = resolve_rig(rig_spec)
-    profile = run.profile
-    # A virtual rig serves the scenario resolved here (with --set overrides and --plant).
-    plant = build_plant(run.scenario, run.plant_factory) if config.kind == "embedded" else None
-    controller = make_controller(kind, run.scenario, profile, design)
-    n = run.n_breaths * profile.period_samples
-    log = RunLog.for_profile(
-        kind,
-        profile,
-        n,
-        sinks=sinks,
-        on_breath=lambda m: bar.advance(1),
-        reference_shift=run.reference_shift,
-    )
-    limits = SafetyLimits()
-    if config.clock == "lockstep":
-        # no wall-clock deadline in lockstep: a status is stale only past the sample timeout
-        limits = dataclasses.replace(limits, status_max_age_s=config.sensor.sample_timeout_s)
-    with open_rig(config, plant=plant) as rig:
-        monitor = SafetyMonitor(
-            controller,
-            peep=profile.peep,
-            ipap=profile.ipap,
-            ts=profile.ts,
-            limits=limits,
-            blower_status=rig.blower.status,
-            emit=log.event,
-            on_fault="end",
-            period_samples=profile.period_samples,
-            controller_name=kind,
+
+def build_run_spec(args: argparse.Namespace):
+    """The run spec of ``hil run``'s options: command line over rig file and faults file over
+    defaults. Everything is checked here, before a sample runs or a file is opened."""
+    from hil.commands._options import resolve_plant_factory, resolve_scenario
+    from hil.session import DIRECT, RunSpec
+
+    faults, faults_scenario, faults_breaths = _fault_schedule(args)
+    rig = args.rig
+    config = None
+    if rig != DIRECT:
+        from hil.rig import EMBEDDED, resolve_rig
+
+        config = resolve_rig(rig)
+    embedded = config is not None and config.kind == EMBEDDED
+    rig_scenario = config.virtual.scenario if embedded else None
+    scenario_name = args.scenario or faults_scenario or rig_scenario or DEFAULT_SCENARIO
+    scenario = resolve_scenario(scenario_name, args.overrides)
+    seed = args.seed
+    if seed is None:
+        seed = config.virtual.seed if embedded else 0
+    plant_spec = args.plant or (config.virtual.plant if config is not None else "") or None
+    # The ventilation settings apply to any rig; the patient, hose, leak and plant only to a
+    # virtual plant this process serves.
+    plant_keys = [o.split("=", 1)[0].strip() for o in args.overrides]
+    virtual_options = tuple(
+        name
+        for name, given in (
+            ("--set", any(not k.startswith("ventilation.") for k in plant_keys)),
+            ("--plant", bool(args.plant)),
         )
-        return run_rig_loop(rig, monitor, log, n, seed=run.seed)
-
-
-def _check_breaths(n: int) -> int:
-    from drivers.errors import ConfigError
-
-    if not 1 <= n <= 100_000:
-        raise ConfigError(f"{n} breaths", where="--breaths", accepted="1 to 100000")
-    return n
-
-
-def run_command(args: argparse.Namespace) -> int:
-    from rich.console import Console
-
-    from hil.design_plots import design_plot_data
-    from hil.metrics import convergence_breath
-    from hil.progress import progress_bar
-    from hil.recording import DESIGN_PLOTS_ATTACHMENT, design_plots_json, software_versions
-    from hil.records import json_safe
-    from hil.session import DirectRun, default_design_path, load_run_design
-
-    n_breaths = _check_breaths(args.breaths)
-    scenario = resolve_scenario(args.scenario, args.overrides)
-    run = DirectRun(
-        scenario=scenario,
-        n_breaths=n_breaths,
-        seed=args.seed,
-        rise_time_s=args.rise_time,
-        plant_factory=resolve_fault_factory(args, resolve_plant_factory(args.plant)),
-        reference_shift=args.pilot_line_delay,
+        if given
     )
-    profile = run.profile  # validates the profile before anything is recorded
+    spec = RunSpec(
+        scenario=scenario,
+        n_breaths=args.breaths if args.breaths is not None else faults_breaths or DEFAULT_BREATHS,
+        seed=seed,
+        rise_time_s=args.rise_time,
+        plant_factory=resolve_plant_factory(plant_spec),
+        reference_shift=args.pilot_line_delay,
+        rig=config if config is not None else DIRECT,
+        faults=faults,
+        virtual_options=virtual_options,
+    )
+    spec.rig_config()  # refuses options the rig cannot honour
+    spec.breath_schedule()  # and impossible rate changes
+    profile = spec.profile
     if not 0 <= args.pilot_line_delay < profile.period_samples:
         from drivers.errors import ConfigError
 
@@ -157,12 +144,29 @@ def run_command(args: argparse.Namespace) -> int:
             where="--pilot-line-delay",
             accepted=f"0 to {profile.period_samples - 1} samples (less than one breath)",
         )
+    return spec
+
+
+def run_command(args: argparse.Namespace) -> int:
+    from hil.design_plots import design_plot_data
+    from hil.metrics import convergence_breath
+    from hil.progress import progress_bar
+    from hil.recording import DESIGN_PLOTS_ATTACHMENT, design_plots_json, software_versions
+    from hil.records import json_safe
+    from hil.session import default_design_path, load_run_design, make_controller, run_controller
+
+    spec = build_run_spec(args)
+    scenario, profile, n_breaths = spec.scenario, spec.profile, spec.n_breaths
     controllers = ("integral", "rc") if args.controller == "both" else (args.controller,)
     design_path = Path(args.design) if args.design else default_design_path()
     design = load_run_design(design_path) if "rc" in controllers else None
+    for kind in controllers:  # a design of another Ts is refused before anything is recorded
+        make_controller(kind, scenario, profile, design)
+    faults = args.fault_options + ([args.faults] if args.faults else [])
 
     sinks = open_sinks(args, "run", lockstep=True)
     results = {}
+    error: BaseException | None = None
     try:
         metadata = {
             "command": "hil run",
@@ -178,10 +182,10 @@ def run_command(args: argparse.Namespace) -> int:
             },
             "controllers": list(controllers),
             "breaths": n_breaths,
-            "seed": args.seed,
+            "seed": spec.seed,
             "plant": args.plant or "virtual_bench.plant:make_plant",
             "rig": args.rig,
-            "faults": args.fault_options + ([args.faults] if args.faults else []),
+            "faults": faults,
             "pilot_line_delay_samples": args.pilot_line_delay,
             "design_file": str(design_path) if design else None,
             "versions": software_versions(),
@@ -196,36 +200,64 @@ def run_command(args: argparse.Namespace) -> int:
             total=n_breaths * len(controllers), description="breaths", quiet=args.json
         ) as bar:
             for kind in controllers:
-                results[kind] = _run_one(args.rig, run, kind, design, sinks, bar)
+                try:
+                    results[kind] = run_controller(
+                        spec,
+                        kind,
+                        design,
+                        sinks=sinks,
+                        on_breath=lambda m: bar.advance(1),
+                        keep_samples=False,
+                    )
+                except (BenchError, KeyboardInterrupt) as exc:
+                    partial = getattr(exc, "run_result", None)
+                    if partial is not None:
+                        results[kind] = partial
+                    error = exc
+                    break
     finally:
         close_sinks(sinks)  # what was recorded stays recorded, whatever happened
 
     summary = {
         "scenario": scenario.name,
         "breaths": n_breaths,
-        "seed": args.seed,
+        "seed": spec.seed,
         "rise_time_s": profile.rise_time_s,
         "design": str(design_path) if design else None,
         "rig": args.rig,
-        "faults": args.fault_options + ([args.faults] if args.faults else []),
+        "faults": faults,
+        "completed": error is None,
+        "error": None if error is None else _describe(error),
         "events": {k: [dataclasses.asdict(e) for e in r.events] for k, r in results.items()},
         "speed_vs_real_time": {k: r.speed_vs_real_time for k, r in results.items()},
         "per_breath": {k: r.breaths for k, r in results.items()},
         "recording": str(sinks[0].path) if sinks and hasattr(sinks[0], "path") else None,
     }
-    if "rc" in results:
-        e2 = results["rc"].metric("e2_sensor")
-        summary["rc_converged_breath"] = convergence_breath(e2)
+    rc_breaths = results["rc"].metric("e2_sensor") if "rc" in results else None
+    if rc_breaths is not None and rc_breaths.size and error is None:
+        summary["rc_converged_breath"] = convergence_breath(rc_breaths)
         if "integral" in results:
-            summary["ratio_final"] = float(results["integral"].metric("e2_sensor")[-1] / e2[-1])
+            summary["ratio_final"] = float(
+                results["integral"].metric("e2_sensor")[-1] / rc_breaths[-1]
+            )
     if args.json:
         print(json.dumps(json_safe(summary), allow_nan=False))
-        return 0
-    console = Console()
-    if not console.is_terminal:
-        console = Console(width=120)  # a log or a pipe: no need to squeeze the table
-    _print_table(console, results, summary, profile)
+    else:
+        from rich.console import Console
+
+        console = Console()
+        if not console.is_terminal:
+            console = Console(width=160)  # a log or a pipe: no need to squeeze the table
+        _print_table(console, results, summary, profile)
+    if error is not None:
+        raise error  # exit 3 (fault) or 130 (interrupted), after the table and the JSON
     return 0
+
+
+def _describe(exc: BaseException) -> str:
+    if isinstance(exc, KeyboardInterrupt):
+        return "interrupted"
+    return f"{type(exc).__name__}: {exc}"
 
 
 def _print_table(console, results, summary, profile) -> None:
