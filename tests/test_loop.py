@@ -1,9 +1,9 @@
 """The direct loop and its bookkeeping, on a first-order plant with a known closed-loop response."""
 
+from dataclasses import dataclass
+
 import numpy as np
 import pytest
-
-from dataclasses import dataclass
 
 from hil.loop import BLOCK_SAMPLES, BreathSchedule, RunLog, make_tick, run_direct
 from hil.records import CHANNEL_INDEX, SAMPLE_CHANNELS
