@@ -135,9 +135,7 @@ class RunSpec:
                 f"{self.n_breaths} breaths", where="--breaths", accepted="1 to 100000"
             )
         if self.faults is not None and self.faults.fault:
-            object.__setattr__(
-                self, "virtual_options", (*self.virtual_options, "--fault/--faults")
-            )
+            object.__setattr__(self, "virtual_options", (*self.virtual_options, "--fault/--faults"))
 
     @property
     def profile(self) -> BreathProfile:

@@ -364,9 +364,7 @@ def _run(scenario_name, n_breaths, schedule=None, *, monitored=True):
     """A direct run composed as ``hil run --rig direct`` composes it, the monitor holding any
     safe state to the end of the run."""
     spec = DirectRun(get_scenario(scenario_name), n_breaths, faults=schedule)
-    result = run_controller(
-        spec, "rc", load_run_design(None), monitored=monitored, on_fault="hold"
-    )
+    result = run_controller(spec, "rc", load_run_design(None), monitored=monitored, on_fault="hold")
     mon = result.monitor
     return result, mon, None if mon is None else mon.controller
 
