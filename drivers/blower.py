@@ -25,6 +25,9 @@ _LATCHED = int(LATCHED_FAULTS)
 _PRESSURE = int(Mode.PRESSURE)  # a plain int: IntFlag arithmetic is slow in the 2 ms path
 
 
+_REJECTED = int(Fault.COMMAND_CHECKSUM | Fault.COMMAND_COUNTER)
+
+
 @dataclass
 class BlowerLinkStats:
     """Counters of the CAN link, since the driver was created.
@@ -49,6 +52,9 @@ class BlowerLinkStats:
         CAN error frames reported by the adapter.
     fault_changes
         Times the reported fault bits changed.
+    rejections_reported
+        Status frames saying the blower dropped a command frame (checksum or alive counter):
+        the device's side of a rejected command, seen from the host.
     """
 
     commands_sent: int = 0
@@ -60,6 +66,7 @@ class BlowerLinkStats:
     unknown_frames: int = 0
     error_frames: int = 0
     fault_changes: int = 0
+    rejections_reported: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)
@@ -232,14 +239,14 @@ class CanBlower:
             stats.fault_changes += 1
         self._status = status
         self.fault_history |= status.fault_bits
+        if status.fault_bits & _REJECTED:
+            stats.rejections_reported += 1
         now = self.clock()
         # On the wall clock, age from the frame's receive timestamp (epoch seconds on socketcan
         # and virtual) when it is plausible: a frame that waited in the queue is as old as it
         # is, not as fresh as the moment it was drained.
         waited = (
-            time.time() - msg.timestamp
-            if msg.timestamp and self.clock is time.monotonic
-            else 0.0
+            time.time() - msg.timestamp if msg.timestamp and self.clock is time.monotonic else 0.0
         )
         self._status_time = now - waited if 0.0 < waited < 10.0 else now
         stats.status_frames += 1

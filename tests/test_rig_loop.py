@@ -322,3 +322,49 @@ def test_a_bus_that_vanishes_mid_run_leaves_the_safe_state_to_the_device_watchdo
             raw_loop(rig, controller)
     safe = next(e for e in info.value.run_result.events if e.kind == "safe_state")
     assert safe.severity == "fault" and "watchdog" in safe.message  # says who takes over
+
+
+class GarbageOnTheBus:
+    """The integral controller, and at tick ``at`` three command frames the blower must reject
+    (a bad checksum, a short frame, a repeated alive counter) put on the bus beside it."""
+
+    def __init__(self, rig, at: int):
+        from hil.session import make_controller
+
+        self.inner = make_controller("integral", SCENARIO, PROFILE, None)
+        self.rig, self.at, self.k = rig, at, 0
+
+    saturated = property(lambda self: self.inner.saturated)
+    rc_output = property(lambda self: self.inner.rc_output)
+    learning = property(lambda self: self.inner.learning)
+
+    def step(self, target, measured):
+        if self.k == self.at:
+            codec = self.rig.blower.codec
+            good = bytearray(codec.encode_command(5.0, int(Mode.PRESSURE), 0))
+            bad_crc = bytes(good[:-1]) + bytes([good[-1] ^ 0xFF])
+            repeat = codec.encode_command(5.0, int(Mode.PRESSURE), self.rig.blower._counter - 1)
+            for data in (bad_crc, bytes(good[:3]), repeat):
+                self.rig.blower.bus.send(can.Message(arbitration_id=codec.command_id, data=data))
+        self.k += 1
+        return self.inner.step(target, measured)
+
+    def set_period(self, n):
+        pass
+
+
+def test_a_command_the_blower_rejects_is_no_tick_and_is_counted_on_both_sides():
+    def run(at):
+        with open_rig(RigConfig(), plant=make_plant(SCENARIO)) as rig:
+            return raw_loop(rig, GarbageOnTheBus(rig, at), n_breaths=2)
+
+    clean, noisy = run(-1), run(300)
+    # the plant stepped once per accepted command: the run is the clean one, sample for sample
+    np.testing.assert_array_equal(noisy.channel("measured"), clean.channel("measured"))
+    stats = noisy.events[-1].detail
+    rig = stats["virtual_rig"]
+    assert rig["commands"] - rig["commands_valid"] == 3  # the rig saw and refused them
+    # one plant step per tick, plus the final safe-state command (an accepted command, too)
+    assert rig["ticks"] == stats["ticks"] + 1 == 2 * PROFILE.period_samples + 1
+    assert stats["blower"]["rejections_reported"] >= 1  # and the host heard about it
+    assert clean.events[-1].detail["blower"]["rejections_reported"] == 0

@@ -69,7 +69,8 @@ class RigStats:
     overruns
         Real-time ticks that started more than one sample late.
     commands
-        Command frames received; ``commands_valid`` of them passed checksum and counter.
+        Command frames received; ``commands_valid`` of them passed checksum and counter (in
+        lockstep, each of those, and only those, stepped the plant).
     other_frames
         Frames received that were neither commands nor SimControl.
     status_sent, samples_sent
@@ -240,7 +241,9 @@ class VirtualRig:
         self._send_sample(self._record_truth(self.sensor.sequence))
 
     def _handle(self, msg: can.Message, now: float) -> bool:
-        """Handle one received frame; True if it was a command frame (valid or not)."""
+        """Handle one received frame; True if it was a command the blower accepted (only those
+        step a lockstep plant: a frame it rejects is counted, and reported in the next status's
+        fault bits, but is no tick)."""
         codec = self.codec
         if msg.is_error_frame:
             self.stats.other_frames += 1
@@ -249,7 +252,8 @@ class VirtualRig:
             self.stats.commands += 1
             if self.node.on_command(bytes(msg.data), now):
                 self.stats.commands_valid += 1
-            return True
+                return True
+            return False
         if msg.arbitration_id == codec.sim_control_id:
             try:
                 action, seed = codec.decode_sim_control(bytes(msg.data))
