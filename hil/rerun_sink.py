@@ -31,11 +31,11 @@ from __future__ import annotations
 import contextlib
 import io
 import math
+import os
 import shutil
 import socket
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from drivers.errors import BenchError, ConfigError
-from hil.recording import Mailbox, lower_thread_priority
+from hil.recording.sink import QueuedSink, _describe
 from hil.records import CHANNEL_INDEX, RunEvent, SampleBlock
 
 DEFAULT_PORT = 9876
@@ -266,6 +266,66 @@ class RerunLogger:
         self.rec.reset_time()
 
 
+URL_SCHEMES = ("rerun+http", "rerun+https", "rerun")
+
+
+def check_port(port: int, where: str = "--port") -> int:
+    """``port`` if it is a TCP port number (1 to 65535).
+
+    Raises
+    ------
+    ConfigError
+        Otherwise, naming ``where``.
+    """
+    if isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65535:
+        raise ConfigError(f"port {port!r} is not a TCP port", where=where, accepted="1 to 65535")
+    return port
+
+
+def check_viewer_url(url: str, *, timeout_s: float = 2.0) -> str:
+    """``url`` if it names a Rerun viewer or server that accepts a connection now.
+
+    Accepted: ``rerun+http://HOST:PORT/proxy``, ``rerun+https://...`` or ``rerun://...`` (the
+    SDK's schemes); the port defaults to 80 (http) or 443. The check is a TCP connect within
+    ``timeout_s``: the SDK itself would only warn, later, from its own thread.
+
+    Raises
+    ------
+    ConfigError
+        If the scheme, host or port is not valid, or nothing accepts a connection there.
+    """
+    from urllib.parse import urlsplit
+
+    accepted = "rerun+http://HOST:PORT/proxy (or rerun+https://, rerun://)"
+    try:
+        parts = urlsplit(url)
+        port = parts.port
+    except ValueError as exc:  # a port that is not a number or out of range
+        raise ConfigError(f"not a viewer URL ({exc})", where=url, accepted=accepted) from None
+    if parts.scheme not in URL_SCHEMES:
+        raise ConfigError(
+            f"unknown scheme {parts.scheme + '://' if parts.scheme else '(none)'}",
+            where=url,
+            accepted=accepted,
+        )
+    if not parts.hostname:
+        raise ConfigError("no host in the viewer URL", where=url, accepted=accepted)
+    if port is None:
+        port = 80 if parts.scheme == "rerun+http" else 443
+    check_port(port, where=url)
+    try:
+        with socket.create_connection((parts.hostname, port), timeout=timeout_s):
+            pass
+    except OSError as exc:
+        reason = exc.strerror or type(exc).__name__.replace("Error", "").lower() or "no answer"
+        raise ConfigError(
+            f"no Rerun viewer or server answers at {parts.hostname}:{port} ({reason})",
+            where=url,
+            accepted="the URL of a running viewer (rerun --bind 127.0.0.1), or --rrd FILE",
+        ) from None
+    return url
+
+
 def _port_open(port: int, host: str = LOOPBACK) -> bool:
     with contextlib.closing(socket.socket(socket.AF_INET, socket.SOCK_STREAM)) as s:
         s.settimeout(0.2)
@@ -294,6 +354,7 @@ def spawn_viewer(
     ``--bind``. Returns the viewer process, or None if one was already listening.
     ``executable`` replaces the ``rerun`` found beside the interpreter or on PATH.
     """
+    check_port(port)
     if _port_open(port):
         return None
     viewer = subprocess.Popen(
@@ -342,10 +403,15 @@ def open_recording(
         raise ConfigError(
             "no Rerun destination", accepted="spawn a viewer, a viewer URL, or an .rrd file"
         )
+    check_port(port)
+    if connect_url and not spawn:
+        check_viewer_url(connect_url)
     rec = rr.RecordingStream(application_id, recording_id=recording_id)
     sinks = []
     if spawn:
         spawn_viewer(port)
+        if connect_url:
+            check_viewer_url(connect_url)
         connect_url = connect_url or f"rerun+http://{LOOPBACK}:{port}/proxy"
     if connect_url:
         sinks.append(rr.GrpcSink(connect_url))
@@ -360,14 +426,14 @@ def open_recording(
     return rec
 
 
-_START, _SAMPLES, _BREATH, _EVENT, _STOP = range(5)
-
-
-class RerunSink:
+class RerunSink(QueuedSink):
     """A :class:`hil.records.RecordSink` that shows the run in Rerun, from its own thread.
 
-    ``write_*`` only enqueue (a full queue drops and counts, like the MCAP recorder); the thread
-    converts blocks to Rerun columns and the SDK's own thread sends them.
+    The queue, drops, thread and close semantics are :class:`hil.recording.sink.QueuedSink`'s,
+    as for the MCAP recorder; the thread converts blocks to Rerun columns and the SDK's own
+    thread sends them. An ``.rrd`` file is written like an MCAP recording: an existing file is
+    refused unless ``overwrite``, it is written as ``out.partial.rrd`` and renamed to ``out.rrd``
+    when the sink closes (a killed run leaves the partial file).
 
     Parameters
     ----------
@@ -377,6 +443,8 @@ class RerunSink:
         A viewer or server to connect to, e.g. ``rerun+http://127.0.0.1:9876/proxy``.
     rrd_path
         Save the recording to this ``.rrd`` file.
+    overwrite
+        Replace an existing ``rrd_path``.
     design_plots
         Plot data of the design (see :func:`hil.recording.design_plots_json` for the layout);
         also taken from a ``design_plots.json`` attachment given to ``start``.
@@ -384,6 +452,12 @@ class RerunSink:
         The recording's name in the viewer (the command: ``run``, ``identify``, ...).
     nice
         Nice increment of the sink's thread and the Rerun SDK threads it starts (0: unchanged).
+
+    Raises
+    ------
+    ConfigError
+        If ``rrd_path`` exists (without ``overwrite``) or is not a regular file, the URL or port
+        is not valid, or nothing listens there.
     """
 
     def __init__(
@@ -392,6 +466,7 @@ class RerunSink:
         spawn: bool = False,
         connect_url: str | None = None,
         rrd_path: str | Path | None = None,
+        overwrite: bool = False,
         port: int = DEFAULT_PORT,
         design_plots: Mapping[str, Any] | None = None,
         queue_items: int = 128,
@@ -400,106 +475,90 @@ class RerunSink:
         name: str | None = None,
         nice: int = 10,
     ):
+        from hil.recording import files
+
         self._design_plots = design_plots
-        self._queue = Mailbox(queue_items)
-        self._block_when_full = block_when_full
         self._last_t: dict[str, float] = {}
-        self._closed = False
-        self.dropped_items = 0
-        self.error: BaseException | None = None
         self.rec = None
-        # The recording stream is made on the sink's own thread, after lowering that thread's
-        # priority: the SDK's worker threads (batching, encoding, network) inherit it, so on a
-        # busy machine the scheduler prefers the control thread to them.
-        destination = dict(
-            spawn=spawn, connect_url=connect_url, rrd_path=rrd_path, port=port,
+        self.rrd_path = None if rrd_path is None else Path(rrd_path)
+        self._overwrite = overwrite
+        self._partial: Path | None = None
+        #: Where the .rrd file is once closed: ``rrd_path``, or its partial file if incomplete.
+        self.final_path: Path | None = None
+        if self.rrd_path is not None:
+            files.check_new_file(self.rrd_path, overwrite=overwrite)
+            self._partial, fd = files.create_partial(self.rrd_path)
+            os.close(fd)  # reserved; the SDK's file sink opens it
+            self.final_path = self._partial
+        # The recording stream is made on the sink's own thread (_open), after lowering that
+        # thread's priority: the SDK's worker threads (batching, encoding, network) inherit it,
+        # so on a busy machine the scheduler prefers the control thread to them.
+        self._destination = dict(
+            spawn=spawn, connect_url=connect_url, rrd_path=self._partial, port=port,
             recording_id=recording_id, name=name,
         )  # fmt: skip
-        ready = threading.Event()
-        failure: list[BaseException] = []
-        self._thread = threading.Thread(
-            target=self._run, args=(destination, nice, ready, failure), name="rerun-sink",
-            daemon=True,
-        )  # fmt: skip
-        self._thread.start()
-        ready.wait()
-        if failure:
-            self._thread.join()
-            raise failure[0]
-
-    def _put(self, item) -> None:
-        if self._closed:
-            raise BenchError("the Rerun sink is closed")
-        if not self._queue.put(item, wait=self._block_when_full):
-            self.dropped_items += 1
-
-    def start(self, metadata: dict[str, Any], attachments: dict[str, bytes]) -> None:
-        self._queue.put((_START, (dict(metadata), dict(attachments))), wait=True)
-
-    def write_samples(self, block: SampleBlock) -> None:
-        self._put((_SAMPLES, block))
-
-    def write_breath(self, controller: str, metrics: dict[str, float]) -> None:
-        self._put((_BREATH, (controller, dict(metrics))))
-
-    def write_event(self, event: RunEvent) -> None:
-        self._put((_EVENT, event))
-
-    def close(self) -> None:
-        """Drain the queue, flush to the viewer or file, and disconnect."""
-        if self._closed:
-            return
-        self._closed = True
-        self._queue.put((_STOP, None), wait=True)
-        self._thread.join()
-        with contextlib.suppress(Exception):
-            self.rec.flush()
-        self.rec.disconnect()
-        if self.error is not None:
-            raise BenchError(f"Rerun logging failed: {self.error}") from self.error
-
-    def _run(self, destination, nice, ready, failure) -> None:
-        lower_thread_priority(nice)
         try:
-            self.rec = open_recording(**destination)
-            self._logger = RerunLogger(self.rec, yield_gil=True)
-        except BaseException as exc:
-            failure.append(exc)
+            super().__init__(
+                queue_items=queue_items,
+                block_when_full=block_when_full,
+                nice=nice,
+                name="rerun-sink",
+            )
+        except BaseException:
+            if self._partial is not None:
+                with contextlib.suppress(OSError):
+                    os.unlink(self._partial)
+            raise
+
+    def _open(self) -> None:
+        self.rec = open_recording(**self._destination)
+        self._logger = RerunLogger(self.rec, yield_gil=True)
+
+    def _on_samples(self, block: SampleBlock) -> None:
+        self._logger.log_block(block)
+        t = block.data[CHANNEL_INDEX["t"]]
+        if t.size:
+            self._last_t[block.controller] = float(t[-1])
+
+    def _on_breath(self, controller: str, metrics: dict[str, float]) -> None:
+        self._logger.log_breath(controller, metrics, self._last_t.get(controller, 0.0))
+
+    def _on_event(self, event: RunEvent) -> None:
+        self._logger.log_event(event)
+
+    def _on_start(self, metadata: dict[str, Any], attachments: dict[str, bytes]) -> None:
+        plots = self._design_plots
+        if plots is None and "design_plots.json" in attachments:
+            import json
+
+            from hil.recording import parse_design_plots
+
+            plots = parse_design_plots(json.loads(attachments["design_plots.json"]))
+        self._logger.log_start(metadata, plots)
+
+    def _release(self, ok: bool) -> None:
+        """Flush to the viewer or file and disconnect; a complete .rrd takes its final name."""
+        from hil.recording import files
+
+        if self.rec is None:
             return
-        finally:
-            ready.set()
-        while True:
-            item = self._queue.get(1.0)
-            if item is None:
-                continue
-            kind, payload = item
-            if kind == _STOP:
-                return
-            if self.error is not None:
-                continue  # keep draining so producers never block on a dead thread
-            try:
-                self._handle(kind, payload)
-            except Exception as exc:  # surfaced by close(); the run goes on
+        rec, self.rec = self.rec, None
+        try:
+            rec.flush()
+            rec.disconnect()
+        except Exception as exc:
+            if ok:
+                ok = False
                 self.error = exc
+        if ok and self._partial is not None:
+            self.final_path = files.commit(self._partial, self.rrd_path, overwrite=self._overwrite)
 
-    def _handle(self, kind: int, payload) -> None:
-        if kind == _SAMPLES:
-            self._logger.log_block(payload)
-            t = payload.data[CHANNEL_INDEX["t"]]
-            if t.size:
-                self._last_t[payload.controller] = float(t[-1])
-        elif kind == _BREATH:
-            controller, metrics = payload
-            self._logger.log_breath(controller, metrics, self._last_t.get(controller, 0.0))
-        elif kind == _EVENT:
-            self._logger.log_event(payload)
-        elif kind == _START:
-            metadata, attachments = payload
-            plots = self._design_plots
-            if plots is None and "design_plots.json" in attachments:
-                import json
+    def _discard(self) -> None:
+        self._release(False)
+        if self._partial is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(self._partial)
 
-                from hil.recording import parse_design_plots
-
-                plots = parse_design_plots(json.loads(attachments["design_plots.json"]))
-            self._logger.log_start(metadata, plots)
+    def _failure(self, exc: BaseException) -> BenchError:
+        where = f"; what was logged before is kept at {self._partial}" if self._partial else ""
+        return BenchError(f"Rerun logging failed: {_describe(exc)}{where}")

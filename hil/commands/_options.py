@@ -84,11 +84,17 @@ def add_record_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--record",
         metavar="FILE.mcap",
-        help="MCAP file to record to (default: runs/<command>-<timestamp>.mcap)",
+        help="MCAP file to record to (default: runs/<command>-<UTC time>-<pid>.mcap); written "
+        "as FILE.partial.mcap until the run ends, which a killed run leaves behind",
     )
     group.add_argument("--no-record", action="store_true", help="do not record an MCAP file")
     group.add_argument("--rerun", action="store_true", help="show the run live in a Rerun viewer")
     group.add_argument("--rrd", metavar="FILE.rrd", help="save the Rerun recording to a file")
+    group.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing --record or --rrd file (else it is refused)",
+    )
 
 
 def resolve_scenario(name: str, overrides: list[str]) -> Scenario:
@@ -103,25 +109,55 @@ def resolve_plant_factory(spec: str | None) -> PlantFactory:
 def open_sinks(args: argparse.Namespace, prefix: str, *, lockstep: bool) -> list[RecordSink]:
     """The sinks asked for on the command line; prints where the MCAP file goes.
 
+    Every destination is checked before any is created: an existing ``--record`` or ``--rrd``
+    file is refused unless ``--overwrite``, as is one path for both. If a sink cannot be made,
+    those already made are discarded (nothing was recorded yet).
+
     ``lockstep``: a run with no deadline, so the recorder may wait for room instead of dropping.
     """
-    sinks: list[RecordSink] = []
-    if not args.no_record:
-        from hil.recording import McapRecorder, default_recording_path
+    from hil.recording import check_new_file, default_recording_path, same_file
 
-        path = Path(args.record) if args.record else default_recording_path(prefix=prefix)
-        if not path.parent.exists():
-            path.parent.mkdir(parents=True, exist_ok=True)
-        sinks.append(McapRecorder(path, block_when_full=lockstep))
-        print(f"recording to {path}", file=sys.stderr)  # stdout may carry --json
-    if args.rerun or args.rrd:
-        try:
-            from hil.rerun_sink import RerunSink
-        except ImportError as exc:
-            raise ConfigError(f"Rerun is not available: {exc}", where="--rerun") from None
-        sinks.append(
-            RerunSink(spawn=args.rerun, rrd_path=args.rrd, name=prefix, block_when_full=lockstep)
-        )
+    overwrite = getattr(args, "overwrite", False)
+    record = None
+    if not args.no_record:
+        if args.record:
+            Path(args.record).parent.mkdir(parents=True, exist_ok=True)
+            record = check_new_file(args.record, overwrite=overwrite, option="--record")
+        else:
+            directory = Path("runs")
+            directory.mkdir(parents=True, exist_ok=True)
+            record = default_recording_path(directory, prefix=prefix)
+    if args.rrd:
+        check_new_file(args.rrd, overwrite=overwrite, option="--rrd")
+        if record is not None and same_file(record, args.rrd):
+            raise ConfigError(
+                "--record and --rrd name the same file",
+                where=str(args.rrd),
+                accepted="two different files (FILE.mcap and FILE.rrd)",
+            )
+    sinks: list[RecordSink] = []
+    try:
+        if record is not None:
+            from hil.recording import McapRecorder
+
+            sinks.append(McapRecorder(record, overwrite=overwrite, block_when_full=lockstep))
+        if args.rerun or args.rrd:
+            try:
+                from hil.rerun_sink import RerunSink
+            except ImportError as exc:
+                raise ConfigError(f"Rerun is not available: {exc}", where="--rerun") from None
+            sinks.append(
+                RerunSink(
+                    spawn=args.rerun, rrd_path=args.rrd, overwrite=overwrite, name=prefix,
+                    block_when_full=lockstep,
+                )
+            )  # fmt: skip
+    except BaseException:
+        for sink in sinks:
+            sink.discard()
+        raise
+    if record is not None:
+        print(f"recording to {record}", file=sys.stderr)  # stdout may carry --json
     return sinks
 
 

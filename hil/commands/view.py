@@ -18,6 +18,7 @@ def register(subparsers) -> None:
     parser.add_argument("--connect", metavar="URL", help="send to a running viewer or server")
     parser.add_argument("--spawn", action="store_true", help="also spawn a viewer with --rrd")
     parser.add_argument("--port", type=int, default=9876, help="viewer port (default 9876)")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --rrd file")
     parser.set_defaults(handler=_handle)
 
 
@@ -26,10 +27,16 @@ def _handle(args) -> int:
 
     spawn = args.spawn or (args.rrd is None and args.connect is None)
     summary = replay(
-        args.recording, rrd_path=args.rrd, spawn=spawn, connect_url=args.connect, port=args.port
-    )
+        args.recording, rrd_path=args.rrd, spawn=spawn, connect_url=args.connect, port=args.port,
+        overwrite=args.overwrite,
+    )  # fmt: skip
     samples = ", ".join(f"{c}: {n} samples" for c, n in summary["samples"].items())
     where = args.rrd if args.rrd else (args.connect or f"viewer on 127.0.0.1:{args.port}")
-    note = " (truncated recording)" if summary["truncated"] else ""
+    notes = []
+    if summary["path"] != args.recording:
+        notes.append(f"read from {summary['path']}: the run did not finish")
+    if summary["truncated"]:
+        notes.append("truncated recording")
+    note = f" ({'; '.join(notes)})" if notes else ""
     print(f"replayed {args.recording}{note} -> {where}: {samples}; {summary['events']} events")
     return 0

@@ -1,0 +1,354 @@
+"""What a recording holds: topics, their JSON Schemas, message encoding, metadata records, and the
+layout of the design's plot data. Pure: no files, no threads (see :mod:`hil.recording`)."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil.records import CHANNEL_INDEX, json_safe
+
+# Bumped when the layout above changes in a way a reader must know about.
+RECORDING_FORMAT_VERSION = 1
+MCAP_PROFILE = ""  # no ROS profile: plain JSON messages
+METADATA_ATTACHMENT = "metadata.json"
+DESIGN_PLOTS_ATTACHMENT = "design_plots.json"
+
+PRESSURE_FIELDS = (
+    "t",
+    "breath",
+    "target",
+    "measured",
+    "error",
+    "command",
+    "rc_output",
+    "saturated",
+    "learning",
+)
+BLOWER_FIELDS = ("t", "command", "saturated")
+TIMING_FIELDS = ("t", "latency_s")
+TRUTH_FIELDS = ("t", "p_aw", "p_lung", "q_patient", "volume", "q_leak", "p_out")
+SAMPLE_TOPICS = {
+    "pressure": PRESSURE_FIELDS,
+    "blower": BLOWER_FIELDS,
+    "timing": TIMING_FIELDS,
+    "truth": TRUTH_FIELDS,
+}
+
+_DESCRIPTIONS = {
+    "t": "run time of the sample, s (k * Ts, from 0 for each controller)",
+    "breath": "breath index, 0-based",
+    "target": "target airway pressure, mbar",
+    "measured": "measured (pilot-line) airway pressure, mbar",
+    "error": "target - measured, mbar",
+    "command": "blower command sent, after saturation, mbar",
+    "rc_output": "repetitive-controller memory output added to the error, mbar",
+    "saturated": "1 while the blower command is saturated, else 0",
+    "learning": "1 while the RC memory learns, 0 while frozen or absent",
+    "latency_s": "tick latency past its deadline, s (0 in lockstep and direct runs)",
+    "p_aw": "true airway pressure at the patient, mbar",
+    "p_lung": "lung pressure, mbar",
+    "q_patient": "patient flow, L/s (positive into the lung)",
+    "volume": "lung volume above rest, L",
+    "q_leak": "leak flow, L/s",
+    "p_out": "blower outlet pressure, mbar",
+}
+
+
+def _sample_schema(title: str, fields: tuple[str, ...], required: tuple[str, ...]) -> dict:
+    # Every value but t may be null: undefined at that sample (a sensor dropout) or not known to
+    # the writer (the rig side of `hil bench serve` knows no target, breath or controller state).
+    props = {
+        name: {
+            "type": "number"
+            if name == "t"
+            else ["integer" if name == "breath" else "number", "null"],
+            "description": _DESCRIPTIONS[name] + ("" if name == "t" else "; null where undefined"),
+        }
+        for name in fields
+    }
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": title,
+        "type": "object",
+        "properties": props,
+        "required": list(required),
+    }
+
+
+SCHEMAS: dict[str, dict] = {
+    "hil.Pressure": _sample_schema("hil.Pressure", PRESSURE_FIELDS, PRESSURE_FIELDS),
+    "hil.Blower": _sample_schema("hil.Blower", BLOWER_FIELDS, BLOWER_FIELDS),
+    "hil.Timing": _sample_schema("hil.Timing", TIMING_FIELDS, TIMING_FIELDS),
+    # A truth field that is not finite is left out of its message.
+    "hil.Truth": _sample_schema("hil.Truth", TRUTH_FIELDS, ("t",)),
+    "hil.Breath": {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": "hil.Breath",
+        "type": "object",
+        "description": "Metrics of one breath (hil.metrics.breath_metrics); null where undefined",
+        "properties": {
+            "t": {"type": "number", "description": "run time when the breath was recorded, s"},
+            "controller": {"type": "string"},
+        },
+        "additionalProperties": {"type": ["number", "null"]},
+    },
+    "hil.Event": {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": "hil.Event",
+        "type": "object",
+        "properties": {
+            "t": {"type": ["number", "null"], "description": "run time, s; null if unknown"},
+            "kind": {"type": "string"},
+            "severity": {"type": "string", "enum": ["info", "warning", "fault"]},
+            "message": {"type": "string"},
+            "controller": {"type": "string"},
+            "detail": {"type": "object"},
+        },
+        "required": ["t", "kind", "severity", "message"],
+    },
+    # Foxglove's well-known log schema, so its Log panel shows the events.
+    "foxglove.Log": {
+        "title": "foxglove.Log",
+        "type": "object",
+        "properties": {
+            "timestamp": {
+                "type": "object",
+                "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+            },
+            "level": {"type": "integer", "description": "1 debug, 2 info, 3 warning, 4 error"},
+            "message": {"type": "string"},
+            "name": {"type": "string"},
+            "file": {"type": "string"},
+            "line": {"type": "integer"},
+        },
+    },
+}
+_TOPIC_SCHEMA = {
+    "pressure": "hil.Pressure",
+    "blower": "hil.Blower",
+    "timing": "hil.Timing",
+    "truth": "hil.Truth",
+    "breath": "hil.Breath",
+}
+_LOG_LEVEL = {"info": 2, "warning": 3, "fault": 4}
+_CONTROLLER_NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
+
+
+def sample_templates(significant_digits: int | None) -> dict[str, str]:
+    """%-format templates producing one JSON object per sample, per sample topic.
+
+    ``significant_digits=None`` writes every float as its shortest exact repr (lossless, ~2.4x
+    slower to format, ~1.5x larger); an integer ``g`` writes ``%.<g>g`` (t always to 1 us).
+    """
+    value = "%r" if significant_digits is None else f"%.{int(significant_digits)}g"
+    templates = {}
+    for kind, fields in SAMPLE_TOPICS.items():
+        parts = []
+        for name in fields:
+            if name == "breath":
+                parts.append(f'"{name}":%d')
+            elif name == "t" and significant_digits is not None:
+                parts.append(f'"{name}":%.6f')
+            else:
+                parts.append(f'"{name}":{value}')
+        templates[kind] = "{" + ",".join(parts) + "}"
+    return templates
+
+
+_ROWS = {topic: [CHANNEL_INDEX[name] for name in fields] for topic, fields in SAMPLE_TOPICS.items()}
+
+
+def topic(controller: str, kind: str) -> str:
+    """The topic of ``kind`` (``pressure``, ``blower``, ``timing``, ``truth``, ``breath``)."""
+    return f"/{controller}/{kind}"
+
+
+def _metadata_records(metadata: Mapping[str, Any]) -> dict[str, dict[str, str]]:
+    """MCAP metadata is str -> str maps: one record per nested table, scalars in ``run``."""
+    records: dict[str, dict[str, str]] = {"run": {}}
+    for key, value in metadata.items():
+        if isinstance(value, Mapping):
+            records[str(key)] = {
+                str(k): v if isinstance(v, str) else json.dumps(json_safe(v))
+                for k, v in value.items()
+            }
+        else:
+            records["run"][str(key)] = (
+                value if isinstance(value, str) else json.dumps(json_safe(value))
+            )
+    return records
+
+
+def _media_type(name: str) -> str:
+    suffix = Path(name).suffix.lower()
+    return {
+        ".json": "application/json",
+        ".toml": "application/toml",
+        ".txt": "text/plain",
+        ".csv": "text/csv",
+        ".dbc": "text/plain",
+        ".png": "image/png",
+    }.get(suffix, "application/octet-stream")
+
+
+def encode_sample_messages(
+    kind: str, data: np.ndarray, first_sequence: int, start_ns: int, template: str
+) -> tuple[list[int], list[int], list[bytes]]:
+    """Encode one topic's messages for a block: ``(log_times_ns, sequences, json_payloads)``.
+
+    Rows with a non-finite value go through :func:`json.dumps` with the value left out (truth) or
+    ``null``; all other rows through ``template`` (from :func:`sample_templates`), which is
+    about 1.5x faster than ``json.dumps``.
+    """
+    rows = _ROWS[kind]
+    sub = data[rows]
+    n = sub.shape[1]
+    log_times = (np.rint(sub[0] * 1e9).astype(np.int64) + start_ns).tolist()  # int: exact ns
+    finite = np.isfinite(sub)
+    all_finite = finite.all(axis=0)
+    cols = sub.tolist()
+    if all_finite.all():
+        payloads = [(template % row).encode() for row in zip(*cols, strict=True)]
+        return log_times, list(range(first_sequence, first_sequence + n)), payloads
+    fields = SAMPLE_TOPICS[kind]
+    truth = kind == "truth"
+    times, sequences, payloads = [], [], []
+    for i in range(n):
+        if all_finite[i]:
+            payload = template % tuple(c[i] for c in cols)
+        else:
+            if truth and not finite[1:, i].any():
+                continue  # no ground truth for this sample (hardware)
+            if not finite[0, i]:
+                continue  # no time, no message
+            msg = {}
+            for j, name in enumerate(fields):
+                v = cols[j][i]
+                if finite[j, i]:
+                    msg[name] = int(v) if name == "breath" else v
+                elif not truth:
+                    msg[name] = None
+            payload = json.dumps(msg)
+        times.append(log_times[i])
+        sequences.append(first_sequence + i)
+        payloads.append(payload.encode())
+    return times, sequences, payloads
+
+
+def _controller_name(name: str) -> str:
+    """Controller names become topic levels: keep them to [A-Za-z0-9_.-]."""
+    if _CONTROLLER_NAME.match(name):
+        return name
+    cleaned = re.sub(r"[^A-Za-z0-9_.-]", "_", name)
+    return cleaned or "controller"
+
+
+# ================================================================================================
+# Design plot data (FRFs, fit, stability) -- what hil view and hil report draw from a design
+# ================================================================================================
+
+
+def _complex_to_json(values: Any) -> dict[str, list]:
+    arr = np.asarray(values, dtype=complex)
+    return {"re": json_safe(arr.real), "im": json_safe(arr.imag)}
+
+
+def _complex_from_json(obj: Any) -> np.ndarray:
+    if isinstance(obj, Mapping):
+        return np.asarray(obj["re"], dtype=float) + 1j * np.asarray(obj["im"], dtype=float)
+    return np.asarray(obj, dtype=complex)
+
+
+def design_plots_json(plots: Mapping[str, Any]) -> bytes:
+    """Serialise the design's plot data for the :data:`DESIGN_PLOTS_ATTACHMENT` attachment.
+
+    Parameters
+    ----------
+    plots
+        A plain dict (so this does not depend on the design class)::
+
+            {
+              "frfs": [{"name": str, "freq_hz": (m,), "response": complex (m,)}, ...],
+              "fit": {"freq_hz": (m,), "response": complex (m,)},         # optional
+              "stability": [                                              # optional
+                  {"name": str, "freq_hz": (m,),
+                   "without_q": |1 - T_i L| (m,), "with_q": |Q (1 - T_i L)| (m,)}, ...],
+              "q_cutoff_hz": float, "margin": float, "name": str          # optional
+            }
+
+        FRF responses are of T (target to measured pressure), Ts = 2 ms.
+    """
+    out: dict[str, Any] = {"version": 1}
+    out["frfs"] = [
+        {
+            "name": str(f.get("name", f"FRF {i + 1}")),
+            "freq_hz": json_safe(np.asarray(f["freq_hz"], dtype=float)),
+            "response": _complex_to_json(f["response"]),
+        }
+        for i, f in enumerate(plots.get("frfs", []))
+    ]
+    if plots.get("fit") is not None:
+        fit = plots["fit"]
+        out["fit"] = {
+            "name": str(fit.get("name", "fit")),
+            "freq_hz": json_safe(np.asarray(fit["freq_hz"], dtype=float)),
+            "response": _complex_to_json(fit["response"]),
+        }
+    out["stability"] = [
+        {
+            "name": str(s.get("name", f"FRF {i + 1}")),
+            "freq_hz": json_safe(np.asarray(s["freq_hz"], dtype=float)),
+            "without_q": json_safe(np.abs(np.asarray(s["without_q"]))),
+            "with_q": json_safe(np.abs(np.asarray(s["with_q"]))),
+        }
+        for i, s in enumerate(plots.get("stability", []))
+    ]
+    for key in ("q_cutoff_hz", "margin", "name"):
+        if key in plots:
+            out[key] = json_safe(plots[key])
+    return json.dumps(out).encode()
+
+
+def parse_design_plots(obj: Mapping[str, Any]) -> dict[str, Any]:
+    """The inverse of :func:`design_plots_json`: numpy arrays (complex responses) again."""
+
+    def floats(v):
+        return np.asarray([math.nan if x is None else x for x in v], dtype=float)
+
+    out: dict[str, Any] = {
+        "frfs": [
+            {
+                "name": f["name"],
+                "freq_hz": floats(f["freq_hz"]),
+                "response": _complex_from_json(f["response"]),
+            }
+            for f in obj.get("frfs", [])
+        ],
+        "stability": [
+            {
+                "name": s["name"],
+                "freq_hz": floats(s["freq_hz"]),
+                "without_q": floats(s["without_q"]),
+                "with_q": floats(s["with_q"]),
+            }
+            for s in obj.get("stability", [])
+        ],
+    }
+    if obj.get("fit") is not None:
+        fit = obj["fit"]
+        out["fit"] = {
+            "name": fit.get("name", "fit"),
+            "freq_hz": floats(fit["freq_hz"]),
+            "response": _complex_from_json(fit["response"]),
+        }
+    for key in ("q_cutoff_hz", "margin", "name"):
+        if key in obj:
+            out[key] = obj[key]
+    return out
