@@ -132,7 +132,7 @@ def open_sinks(args: argparse.Namespace, prefix: str, *, lockstep: bool) -> list
         if record is not None and same_file(record, args.rrd):
             raise ConfigError(
                 "--record and --rrd name the same file",
-                where=str(args.rrd),
+                where=f"--rrd {args.rrd}",
                 accepted="two different files (FILE.mcap and FILE.rrd)",
             )
     sinks: list[RecordSink] = []
