@@ -560,5 +560,14 @@ class RerunSink(QueuedSink):
                 os.unlink(self._partial)
 
     def _failure(self, exc: BaseException) -> BenchError:
-        where = f"; what was logged before is kept at {self._partial}" if self._partial else ""
-        return BenchError(f"Rerun logging failed: {_describe(exc)}{where}")
+        if self._partial is None:
+            return BenchError(f"Rerun logging failed: {_describe(exc)}")
+        reason = _describe(exc)
+        with contextlib.suppress(OSError):
+            fs = os.statvfs(self._partial.parent)
+            if fs.f_bavail * fs.f_frsize < 1 << 16:  # the SDK's file writer says it in its log
+                reason = f"No space left on device ({reason})"
+        return BenchError(
+            f"Rerun logging failed: {reason}; what was logged before is kept at {self._partial}",
+            where=str(self.rrd_path),
+        )

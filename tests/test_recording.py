@@ -3,6 +3,8 @@ writer killed with SIGKILL, damaged files, drops when the queue is full."""
 
 from __future__ import annotations
 
+import errno
+import io
 import json
 import math
 import os
@@ -465,11 +467,154 @@ def test_batch_writer_message_indexes_point_at_their_messages(tmp_path):
     assert checked >= 2 * 4 * 2 * PERIOD
 
 
+def stream_read(path) -> tuple[int, str]:
+    """Read ``path`` with the mcap library's own non-seeking reader, as far as it goes: the
+    number of messages it yields, and how it ended ("footer", or the error at a torn end)."""
+    from mcap.records import Footer, Message
+    from mcap.stream_reader import StreamReader
+
+    messages = 0
+    try:
+        with open(path, "rb") as fh:
+            for record in StreamReader(fh, validate_crcs=True).records:
+                if isinstance(record, Message):
+                    messages += 1
+                elif isinstance(record, Footer):
+                    return messages, "footer"
+    except Exception as exc:  # a file cut by a kill or a full disk: what came before counts
+        return messages, type(exc).__name__
+    return messages, "no footer"
+
+
 @pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
-def test_a_failing_disk_is_reported_at_close_and_never_blocks_the_writer():
-    recorder = McapRecorder("/dev/full", fsync=False)  # every write: ENOSPC
-    recorder.start({}, {})
-    for lo in range(0, 250 * 20, 250):
+def test_a_device_is_refused_at_once_naming_it():
+    with pytest.raises(ConfigError, match="not a regular file") as info:
+        McapRecorder("/dev/full")
+    assert "/dev/full" in str(info.value)
+
+
+def test_an_existing_recording_is_refused_and_stays_intact(tmp_path):
+    path = tmp_path / "run.mcap"
+    write_synthetic_run(path, breaths=1, controllers=("rc",))
+    before = path.read_bytes()
+    with pytest.raises(ConfigError, match="exists") as info:
+        McapRecorder(path)
+    assert str(path) in str(info.value) and "--overwrite" in str(info.value)
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.mcap"]  # no partial left
+    write_synthetic_run(path, breaths=2, controllers=("rc",), overwrite=True)
+    assert read_run(path).samples["rc"]["t"].size == 2 * PERIOD
+
+
+def test_the_file_has_its_partial_name_until_it_is_complete(tmp_path):
+    path = tmp_path / "run.mcap"
+    recorder = McapRecorder(path, block_when_full=True)
+    recorder.start({"scenario": "adult"}, {})
+    recorder.write_samples(synthetic_block("rc", 0, 250))
+    assert not path.exists() and recorder.partial_path == tmp_path / "run.partial.mcap"
+    assert recorder.partial_path.exists()
+    recorder.close()
+    assert path.exists() and not recorder.partial_path.exists()
+    assert recorder.final_path == path
+    assert stream_read(path) == (4 * 250, "footer")
+
+
+def test_two_recorders_on_one_path_lose_nothing(tmp_path):
+    """Two runs given the same --record at once: the first to finish takes the name, the other
+    keeps its partial name and says so; both files read back whole."""
+    path = tmp_path / "same.mcap"
+    first = McapRecorder(path, block_when_full=True)
+    second = McapRecorder(path, block_when_full=True)
+    assert first.partial_path != second.partial_path
+    for recorder, n in ((first, 250), (second, 500)):
+        recorder.start({}, {})
+        recorder.write_samples(synthetic_block("rc", 0, n))
+    first.close()
+    with pytest.raises(BenchError, match="appeared during the run") as info:
+        second.close()
+    assert str(second.partial_path) in str(info.value)
+    assert read_run(path).samples["rc"]["t"].size == 250
+    kept = read_run(second.partial_path)
+    assert kept.samples["rc"]["t"].size == 500 and not kept.truncated and kept.partial
+    assert stream_read(second.partial_path) == (4 * 500, "footer")
+
+
+class _FullDisk(io.RawIOBase):
+    """A file on a disk with ``room`` bytes left: writes what fits, then ENOSPC, like a real
+    one (the data that fitted is on the disk)."""
+
+    def __init__(self, fd: int, room: int):
+        self._raw = io.FileIO(fd, "wb")
+        self.room = room
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, data) -> int:
+        if self.room <= 0:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        n = self._raw.write(bytes(data[: self.room]))
+        self.room -= n
+        return n
+
+    def fileno(self) -> int:
+        return self._raw.fileno()
+
+    def seekable(self) -> bool:
+        return True
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        return self._raw.seek(offset, whence)
+
+    def tell(self) -> int:
+        return self._raw.tell()
+
+    def close(self) -> None:
+        self._raw.close()
+        super().close()
+
+
+@pytest.fixture
+def full_disk(monkeypatch):
+    """``full_disk(room)``: recorders made afterwards write to a disk with ``room`` bytes left."""
+    import hil.recording.recorder as recorder_module
+
+    def install(room: int) -> None:
+        monkeypatch.setattr(
+            recorder_module, "_open_stream", lambda fd: io.BufferedWriter(_FullDisk(fd, room))
+        )
+
+    return install
+
+
+def test_a_disk_full_mid_run_keeps_what_was_written_and_says_where(tmp_path, full_disk):
+    full_disk(300_000)
+    path = tmp_path / "full.mcap"
+    recorder = McapRecorder(path, fsync=False, flush_interval_s=0.05)
+    recorder.start({"scenario": "pediatric"}, {})
+    t0 = time.monotonic()
+    for lo in range(0, 250 * 120, 250):  # ~1.5 MB: the disk fills on the way
         recorder.write_samples(synthetic_block("rc", lo, 250))
-    with pytest.raises(BenchError, match="recording failed"):
+        time.sleep(0.005)
+    assert time.monotonic() - t0 < 5  # the writer never blocked on the dead disk
+    with pytest.raises(BenchError, match="No space left on device") as info:
         recorder.close()
+    assert str(recorder.partial_path) in str(info.value)
+    assert recorder.final_path == recorder.partial_path and not path.exists()
+    messages, end = stream_read(recorder.partial_path)
+    assert messages > 4 * 250 and end != "footer"
+    rec = read_run(path)  # the final name finds the partial file
+    assert rec.partial and rec.truncated and rec.metadata["scenario"] == "pediatric"
+    n = rec.samples["rc"]["t"].size
+    assert n >= 250
+    np.testing.assert_allclose(
+        rec.samples["rc"]["measured"], synthetic_block("rc", 0, n).channel("measured"), rtol=1e-6
+    )
+
+
+def test_a_disk_already_full_is_an_error_at_start(tmp_path, full_disk):
+    full_disk(100)
+    with pytest.raises(BenchError, match="No space left on device"):
+        recorder = McapRecorder(tmp_path / "x.mcap", fsync=False)
+        recorder.start({"scenario": "pediatric"}, {"design.json": b"{}" * 1000})
+    recorder.close()  # already said: close does not raise it again

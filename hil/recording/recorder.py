@@ -40,6 +40,11 @@ from hil.records import CHANNEL_INDEX, SAMPLE_CHANNELS, RunEvent, SampleBlock, j
 _SLICE = 32  # samples encoded between two GIL yields (~0.2 ms of work with the batch writer)
 
 
+def _open_stream(fd: int):
+    """The buffered binary stream the recorder writes to (a seam: tests give a full disk)."""
+    return os.fdopen(fd, "wb")
+
+
 def software_versions() -> dict[str, str]:
     """Versions of Python, the bench and the libraries a recording depends on."""
     versions = {"python": platform.python_version(), "platform": platform.platform()}
@@ -149,7 +154,7 @@ class McapRecorder(QueuedSink):
         self._overwrite = overwrite
         files.check_new_file(self.path, overwrite=overwrite)
         self.partial_path, fd = files.create_partial(self.path)
-        self._file = os.fdopen(fd, "wb")
+        self._file = _open_stream(fd)
         #: Where the recording is once closed: ``path``, or the partial file if it is incomplete.
         self.final_path = self.partial_path
         if writer == "batch":
