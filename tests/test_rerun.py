@@ -3,6 +3,9 @@ API (rerun.chunk.RrdReader)."""
 
 from __future__ import annotations
 
+import contextlib
+import os
+import signal
 import socket
 import subprocess
 import sys
@@ -167,7 +170,10 @@ def test_a_rerun_destination_is_required():
 # A stand-in for the `rerun` executable: listens where it is told and says where, so the test
 # sees exactly the address a spawned viewer would bind.
 _STAND_IN_VIEWER = """#!{python}
-import socket, sys, time
+import socket, subprocess, sys, time
+# Like the real `rerun` wrapper, start a child (the "viewer binary") and say its pid.
+child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+open({report!r} + ".child", "w").write(str(child.pid))
 args = sys.argv[1:]
 bind, port = args[args.index("--bind") + 1], int(args[args.index("--port") + 1])
 if {fail}:
@@ -195,16 +201,55 @@ def _stand_in(tmp_path, *, fail: bool):
     return script, report
 
 
+def _stop_group(proc: subprocess.Popen) -> None:
+    """Kill a process started with start_new_session=True and everything it started: `rerun` on
+    PATH is a wrapper that starts the viewer binary, which a kill() of the wrapper leaves."""
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=10)
+
+
+def _group_alive(pgid: int, wait_s: float = 5.0) -> bool:
+    """True if a live (not zombie) process of group ``pgid`` remains after ``wait_s``."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        members = []
+        for entry in os.listdir("/proc"):
+            if entry.isdigit():
+                with contextlib.suppress(OSError, IndexError):
+                    with open(f"/proc/{entry}/stat") as fh:
+                        fields = fh.read().rsplit(")", 1)[1].split()
+                    if int(fields[2]) == pgid and fields[0] != "Z":
+                        members.append(entry)
+        if not members or time.monotonic() > deadline:
+            return bool(members)
+        time.sleep(0.05)
+
+
 def test_spawned_viewer_binds_loopback_only(tmp_path):
     script, report = _stand_in(tmp_path, fail=False)
     port = _free_port()
     viewer = spawn_viewer(port, executable=str(script), timeout_s=10)
     try:
+        assert os.getpgid(viewer.pid) == viewer.pid  # its own group: the test can end it whole
         assert report.read_text() == f"127.0.0.1 {port}"
         assert spawn_viewer(port, executable=str(script)) is None  # one listens: reuse it
     finally:
-        viewer.kill()
-        viewer.wait(timeout=5)
+        _stop_group(viewer)
+    assert not _group_alive(viewer.pid)
+    child = int(Path(str(report) + ".child").read_text())
+    deadline = time.monotonic() + 5
+    while _pid_alive(child) and time.monotonic() < deadline:  # reaped by init once killed
+        time.sleep(0.05)
+    assert not _pid_alive(child)  # the wrapper's child went with the group
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
 
 
 def test_viewer_that_cannot_start_is_a_clear_error(tmp_path):
@@ -213,41 +258,103 @@ def test_viewer_that_cannot_start_is_a_clear_error(tmp_path):
         spawn_viewer(_free_port(), executable=str(script), timeout_s=10)
 
 
+@pytest.mark.parametrize(
+    ("args", "said"),
+    [
+        (["--connect", "http://127.0.0.1:9876/proxy"], "unknown scheme http://"),
+        (["--connect", "rerun+http://127.0.0.1:{closed}/proxy"], "no Rerun viewer"),
+        (["--connect", "rerun+http://127.0.0.1:99999/proxy"], "Port out of range"),
+        (["--connect", "rerun+http:///proxy"], "no host"),
+        (["--port", "99999"], "not a TCP port"),
+        (["--port", "0", "--rrd", "{tmp}/x.rrd"], "not a TCP port"),
+    ],
+)
+def test_hil_view_refuses_a_bad_viewer_address_in_one_line(tmp_path, capsys, args, said):
+    mcap_path = tmp_path / "run.mcap"
+    write_synthetic_run(mcap_path, breaths=1, controllers=("rc",))
+    args = [a.format(closed=_free_port(), tmp=tmp_path) for a in args]
+    assert main(["view", str(mcap_path), *args]) == 2
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and said in lines[0], err
+    assert not (tmp_path / "x.rrd").exists()
+
+
+def test_an_existing_rrd_is_refused_unless_overwrite(tmp_path, capsys):
+    mcap_path = tmp_path / "run.mcap"
+    write_synthetic_run(mcap_path, breaths=1, controllers=("rc",))
+    rrd = tmp_path / "run.rrd"
+    assert main(["view", str(mcap_path), "--rrd", str(rrd)]) == 0
+    before = rrd.read_bytes()
+    capsys.readouterr()
+    assert main(["view", str(mcap_path), "--rrd", str(rrd)]) == 2
+    err = capsys.readouterr().err
+    assert str(rrd) in err and "--overwrite" in err
+    assert rrd.read_bytes() == before
+    assert main(["view", str(mcap_path), "--rrd", str(rrd), "--overwrite"]) == 0
+    with pytest.raises(ConfigError, match="exists"):
+        RerunSink(rrd_path=rrd)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.mcap", "run.rrd"]
+
+
+def test_live_sink_rrd_has_its_partial_name_until_closed(tmp_path):
+    path = tmp_path / "live.rrd"
+    sink = RerunSink(rrd_path=path, block_when_full=True)
+    sink.start({}, {})
+    sink.write_samples(synthetic_block("rc", 0, 250))
+    assert not path.exists() and (tmp_path / "live.partial.rrd").exists()
+    sink.close()
+    assert path.exists() and not (tmp_path / "live.partial.rrd").exists()
+    assert load_rrd(path)["/pressure/rc"]["scalars"].shape == (250, 3)
+
+
 def test_live_sink_streams_to_a_running_viewer(tmp_path):
     """--connect against a real (headless) Rerun viewer on loopback; needs a Vulkan driver
-    (Debian: mesa-vulkan-drivers), else skipped."""
+    (Debian: mesa-vulkan-drivers), else skipped. The viewer is started in a session of its own
+    and killed by process group, so no viewer outlives the test."""
     from rerun.experimental import ViewerClient
 
     port = _free_port()
     rerun_exe = Path(sys.executable).with_name("rerun")
-    viewer = subprocess.Popen(
-        [str(rerun_exe), "--headless", "--renderer", "vulkan", "--bind", "127.0.0.1",
-         "--port", str(port), "--window-size", "640x480"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
+    if not rerun_exe.exists():
+        pytest.skip("no rerun executable beside the interpreter")
+    log = tmp_path / "viewer.log"
+    with open(log, "wb") as out:
+        viewer = subprocess.Popen(
+            [str(rerun_exe), "--headless", "--renderer", "vulkan", "--bind", "127.0.0.1",
+             "--port", str(port), "--window-size", "640x480"],
+            stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )  # fmt: skip
     try:
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 30
         while True:
             with socket.socket() as s:
                 if s.connect_ex(("127.0.0.1", port)) == 0:
                     break
             if viewer.poll() is not None or time.monotonic() > deadline:
-                pytest.skip("no headless Rerun viewer here (no Vulkan driver?)")
+                tail = log.read_text(errors="replace")[-300:]
+                pytest.skip(f"the headless Rerun viewer did not start here: {tail!r}")
             time.sleep(0.2)
         url = f"rerun+http://127.0.0.1:{port}/proxy"
+        try:
+            client = ViewerClient.connect(url)
+        except Exception as exc:  # a viewer that listens but cannot serve (no renderer)
+            pytest.skip(f"the headless Rerun viewer does not answer: {exc}")
         sink = RerunSink(connect_url=url, block_when_full=True)
         sink.start({"scenario": "adult"}, {})
         sink.write_samples(synthetic_block("rc", 0, 500))
         sink.close()
-        client = ViewerClient.connect(url)
         deadline = time.monotonic() + 10
         while True:
             schema = client.get_recording_schema()
             paths = {e.entity_path for e in schema.entities}
             if "/pressure/rc" in paths or time.monotonic() > deadline:
                 break
+            if viewer.poll() is not None:
+                pytest.skip("the headless Rerun viewer exited while receiving")
             time.sleep(0.5)
         assert {"/pressure/rc", "/error/rc", "/command/rc", "/flow/rc"} <= paths
     finally:
-        viewer.kill()
-        viewer.wait(timeout=10)
+        _stop_group(viewer)
+    assert not _group_alive(viewer.pid)  # neither the wrapper nor the viewer binary is left

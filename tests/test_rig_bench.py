@@ -32,6 +32,8 @@ def test_serve_prints_ready_links_the_pty_and_cleans_up(tmp_path):
             str(link),
             "--clock",
             "realtime",
+            "--record",  # under tmp_path, never the checkout's runs/
+            str(tmp_path / "bench.mcap"),
         ],
         cwd=ROOT,
         stdout=subprocess.PIPE,
@@ -58,6 +60,7 @@ def test_serve_prints_ready_links_the_pty_and_cleans_up(tmp_path):
     assert proc.returncode == 0, err
     assert "stopped" in err
     assert not link.exists() and not link.is_symlink()
+    assert (tmp_path / "bench.mcap").exists()  # SIGTERM ended it cleanly: renamed when complete
 
 
 def test_serve_refuses_a_bad_bus_with_exit_code_2():
