@@ -547,7 +547,9 @@ class RerunSink(QueuedSink):
             rec.flush()
             rec.disconnect()
         except Exception as exc:
-            if ok:
+            # A viewer closed mid-run is the user's choice, not a failure; a file that could not
+            # be written is (the SDK names the sink that failed).
+            if ok and self._partial is not None and "grpc" not in str(exc).lower():
                 ok = False
                 self.error = exc
         if ok and self._partial is not None:

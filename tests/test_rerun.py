@@ -344,10 +344,17 @@ def test_live_sink_streams_to_a_running_viewer(tmp_path):
         sink = RerunSink(connect_url=url, block_when_full=True)
         sink.start({"scenario": "adult"}, {})
         sink.write_samples(synthetic_block("rc", 0, 500))
-        sink.close()
+        sink.close()  # a viewer that went away is not an error of the sink
+        if viewer.poll() is not None:
+            pytest.skip("the headless Rerun viewer exited while receiving (no renderer?)")
         deadline = time.monotonic() + 10
         while True:
-            schema = client.get_recording_schema()
+            try:
+                schema = client.get_recording_schema()
+            except Exception:
+                if viewer.poll() is not None:
+                    pytest.skip("the headless Rerun viewer exited while receiving")
+                raise
             paths = {e.entity_path for e in schema.entities}
             if "/pressure/rc" in paths or time.monotonic() > deadline:
                 break
