@@ -54,6 +54,56 @@ class TickMonitor(Protocol):
     def set_period(self, period_samples: int) -> None: ...
 
 
+class BreathTable(Sequence):
+    """Per-breath metrics, one dict per breath to the reader, stored by column.
+
+    A run of 100,000 breaths holds 11 metrics x 8 bytes a breath (about 9 MB) instead of a
+    dict per breath (about 1 KB each). Indexing gives a fresh ``dict`` of python numbers;
+    :meth:`column` a metric over all breaths.
+    """
+
+    def __init__(self) -> None:
+        self._keys: tuple[str, ...] = ()
+        self._ints: tuple[bool, ...] = ()
+        self._data = np.empty((0, 0))
+        self._n = 0
+
+    def append(self, metrics: dict[str, float]) -> None:
+        if not self._keys:
+            self._keys = tuple(metrics)
+            self._ints = tuple(isinstance(v, int) for v in metrics.values())
+            self._data = np.empty((64, len(self._keys)))
+        elif self._n == self._data.shape[0]:
+            self._data = np.concatenate([self._data, np.empty_like(self._data)])
+        self._data[self._n] = [metrics[key] for key in self._keys]
+        self._n += 1
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, index):
+        if isinstance(index, slice):
+            return [self[i] for i in range(*index.indices(self._n))]
+        if index < 0:
+            index += self._n
+        if not 0 <= index < self._n:
+            raise IndexError(f"breath {index} of {self._n}")
+        row = self._data[index].tolist()
+        return {
+            key: int(v) if is_int else v
+            for key, v, is_int in zip(self._keys, row, self._ints, strict=True)
+        }
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, Sequence) and list(self) == list(other)
+
+    def column(self, name: str) -> np.ndarray:
+        """One metric over the breaths, shape ``(n_breaths,)`` (a copy)."""
+        if not self._n:
+            return np.empty(0)
+        return self._data[: self._n, self._keys.index(name)].copy()
+
+
 @dataclass
 class RunResult:
     """Everything one controller's run produced.
@@ -91,7 +141,7 @@ class RunResult:
     period_samples: int
     data: np.ndarray
     n_samples: int = 0
-    breaths: list[dict[str, float]] = field(default_factory=list)
+    breaths: Sequence[dict[str, float]] = field(default_factory=list)
     events: list[RunEvent] = field(default_factory=list)
     wall_time_s: float = 0.0
     breath_starts: list[int] = field(default_factory=list)
@@ -103,6 +153,8 @@ class RunResult:
 
     def metric(self, name: str) -> np.ndarray:
         """One metric over the breaths, shape ``(n_breaths,)``."""
+        if isinstance(self.breaths, BreathTable):
+            return self.breaths.column(name)
         return np.array([b[name] for b in self.breaths])
 
     @property
@@ -155,7 +207,7 @@ class RunLog:
         self.set_profile(profile)
         self.period0 = self.period
         self.n = 0
-        self.breaths: list[dict[str, float]] = []
+        self.breaths = BreathTable()
         self.breath_starts: list[int] = [0]
         self.events: list[RunEvent] = []
         self._blocks: list[np.ndarray] = []  # full blocks still needed, oldest first

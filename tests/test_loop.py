@@ -117,7 +117,8 @@ def test_samples_not_kept_stream_to_the_sinks_with_bounded_memory_and_the_same_m
     streamed, sink, _ = _run(n_breaths=12, keep_samples=False)
     assert streamed.data.shape[1] == 0 and streamed.n_samples == kept.n_samples == 7200
     np.testing.assert_array_equal(np.hstack([b.data for b in sink.blocks]), kept.data)
-    assert streamed.breaths == kept.breaths  # the metrics saw the same samples
+    for name in kept.breaths[0]:  # the metrics saw the same samples (NaN where no truth)
+        np.testing.assert_array_equal(streamed.metric(name), kept.metric(name))
     # what the log holds at the end: the current breath's blocks, never the run
     log = RunLog("x", Profile(), keep_samples=False)
     for k in range(100 * 600):
@@ -158,3 +159,21 @@ def test_a_schedule_that_changes_after_the_run_or_out_of_order_is_refused():
         BreathSchedule(((0, Profile()), (4, Profile())), 4)
     with pytest.raises(ConfigError, match="strictly increasing"):
         BreathSchedule(((0, Profile()), (2, Profile()), (2, Profile())), 4)
+
+
+def test_the_breath_table_reads_back_what_was_appended():
+    from hil.loop import BreathTable
+
+    rng = np.random.default_rng(3)
+    rows = [
+        {"breath": b, "e2_sensor": float(x), "peak": float(-x)}
+        for b, x in enumerate(rng.normal(size=300))
+    ]
+    table = BreathTable()
+    for row in rows:
+        table.append(row)
+    assert len(table) == 300 and list(table) == rows and table[-1] == rows[-1]
+    assert table[10:13] == rows[10:13] and isinstance(table[5]["breath"], int)
+    np.testing.assert_array_equal(table.column("e2_sensor"), [r["e2_sensor"] for r in rows])
+    with pytest.raises(IndexError):
+        table[300]

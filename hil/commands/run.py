@@ -19,6 +19,7 @@ from hil.commands._options import (
 
 DEFAULT_SCENARIO = "pediatric"
 DEFAULT_BREATHS = 20
+TABLE_MAX_ROWS = 40  # longer runs print their first and last 10 breaths
 
 
 def register(subparsers) -> None:
@@ -167,6 +168,7 @@ def run_command(args: argparse.Namespace) -> int:
     sinks = open_sinks(args, "run", lockstep=True)
     results = {}
     error: BaseException | None = None
+    record_error: BenchError | None = None
     try:
         metadata = {
             "command": "hil run",
@@ -216,7 +218,10 @@ def run_command(args: argparse.Namespace) -> int:
                     error = exc
                     break
     finally:
-        close_sinks(sinks)  # what was recorded stays recorded, whatever happened
+        try:
+            close_sinks(sinks)  # what was recorded stays recorded, whatever happened
+        except BenchError as exc:  # said after the results, which are not lost with it
+            record_error = exc
 
     summary = {
         "scenario": scenario.name,
@@ -230,8 +235,8 @@ def run_command(args: argparse.Namespace) -> int:
         "error": None if error is None else _describe(error),
         "events": {k: [dataclasses.asdict(e) for e in r.events] for k, r in results.items()},
         "speed_vs_real_time": {k: r.speed_vs_real_time for k, r in results.items()},
-        "per_breath": {k: r.breaths for k, r in results.items()},
-        "recording": str(sinks[0].path) if sinks and hasattr(sinks[0], "path") else None,
+        "per_breath": {k: list(r.breaths) for k, r in results.items()},
+        "recording": _recording_path(sinks),
     }
     rc_breaths = results["rc"].metric("e2_sensor") if "rc" in results else None
     if rc_breaths is not None and rc_breaths.size and error is None:
@@ -251,7 +256,18 @@ def run_command(args: argparse.Namespace) -> int:
         _print_table(console, results, summary, profile)
     if error is not None:
         raise error  # exit 3 (fault) or 130 (interrupted), after the table and the JSON
+    if record_error is not None:
+        raise record_error
     return 0
+
+
+def _recording_path(sinks) -> str | None:
+    """Where the MCAP recording is (its final name once complete, else the partial file)."""
+    for sink in sinks:
+        path = getattr(sink, "final_path", None)
+        if path is not None:
+            return str(path)
+    return None
 
 
 def _describe(exc: BaseException) -> str:
@@ -278,15 +294,23 @@ def _print_table(console, results, summary, profile) -> None:
             table.add_column(f"I/RC @{where}", justify="right")
     for kind in kinds:
         table.add_column(f"{short[kind]} Vt", justify="right")
-    n = min(len(r.breaths) for r in results.values())
-    for b in range(n):
+    n = max((len(r.breaths) for r in results.values()), default=0)
+    # A long run shows its first and last breaths (every breath is in --json and the record).
+    shown = list(range(n)) if n <= TABLE_MAX_ROWS else [*range(10), -1, *range(n - 10, n)]
+    for b in shown:
+        if b < 0:
+            table.add_row("...", *([""] * (len(table.columns) - 1)))
+            continue
+        have = {kind: b < len(results[kind].breaths) for kind in kinds}
+        metrics = {kind: results[kind].breaths[b] for kind in kinds if have[kind]}
         row = [str(b + 1)]
         for where in ("sensor", "patient"):
-            values = [results[kind].breaths[b][f"e2_{where}"] for kind in kinds]
-            row += [f"{v:.2f}" for v in values]
+            values = [metrics[k][f"e2_{where}"] if have[k] else None for k in kinds]
+            row += ["-" if v is None else f"{v:.2f}" for v in values]
             if len(kinds) == 2:
-                row.append(f"{values[0] / values[1]:.1f}")
-        row += [f"{results[kind].breaths[b]['tidal_volume']:.0f}" for kind in kinds]
+                both = None not in values and values[1] != 0
+                row.append(f"{values[0] / values[1]:.1f}" if both else "-")
+        row += [f"{metrics[k]['tidal_volume']:.0f}" if have[k] else "-" for k in kinds]
         table.add_row(*row)
     console.print(table)
     if "ratio_final" in summary:
