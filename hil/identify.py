@@ -4,16 +4,21 @@ For each scenario and operating pressure (its PEEP and its IPAP level) the plant
 benchmark integral controller C(z) = 0.01257/(z - 1) with the reference
 
     r[k] = level                         for the settling phase,
-    r[k] = level + multisine[k mod P]    afterwards, for n_periods periods,
+    r[k] = level                         for the settling phase, then a periodic multisine w added
+                                         to the controller's command (the plant input) for
+                                         n_periods periods,
 
-and T(e^{jw}) = Y/R is estimated at the excited bins by :func:`rc.frf.estimate_frf` (transient
-periods discarded, periods averaged, a variance per frequency). Ts = 2 ms.
+and T(e^{jw}) is estimated at the excited bins by :func:`rc.frf.estimate_frf_plant_input`
+(P = Y/U, T = PC/(1 + PC); transient periods discarded, periods averaged, a variance per
+frequency). ``excitation="reference"`` adds the multisine to the reference instead (the paper's
+experiment, :func:`rc.frf.estimate_frf`). Ts = 2 ms.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,46 +29,117 @@ from drivers.errors import ConfigError
 from hil.loop import RunLog, run_direct
 from hil.records import RecordSink
 from rc.controllers import IntegralController
-from rc.frf import FRF, estimate_frf, multisine
+from rc.frf import FRF, estimate_frf, estimate_frf_plant_input, multisine
 from virtual_bench.plant import PlantFactory, build_plant, make_plant
 from virtual_bench.scenarios import Scenario
 
 PAPER_PATIENTS = ("adult", "pediatric", "baby")
 # Largest fraction of the excitation's samples whose command may saturate.
 MAX_SATURATED_FRACTION = 0.001
+EXCITATIONS = ("plant-input", "reference")
 
 
 @dataclass(frozen=True)
 class IdentificationSettings:
-    """The excitation experiment.
+    """The excitation experiment (defaults: the measured choice, see below).
 
     Attributes
     ----------
     period_samples
-        P, samples per multisine period (2 s at Ts = 2 ms: 0.5 Hz resolution).
+        P, samples per multisine period (512 at Ts = 2 ms: 1.024 s, 0.98 Hz resolution).
     n_periods
         Periods applied after settling, including the transient ones.
     n_transient
-        Leading periods discarded.
+        Leading periods discarded (the loop's and the lung's transient after the excitation
+        starts).
     rms_mbar
-        RMS of the multisine, mbar: small against the operating point so the loop stays linear
-        (and the blower away from 0).
+        RMS of the multisine, mbar.
     f_max_hz
         Highest excited frequency, Hz (close to Nyquist, 250 Hz, so the stability check sees the
         whole axis).
     settle_s
-        Constant-reference phase before the excitation, s.
+        Constant-reference phase before the excitation, s (the integral loop settles to the
+        operating point in about 0.5 s).
     seed
-        Seed of the multisine phases and of the plant noise.
+        Root seed. Each experiment (one scenario at one level) derives its own multisine phases
+        and plant noise from it: ``numpy.random.SeedSequence([seed, zlib.crc32(label)])``
+        spawns two children, the first seeds the phases, the second gives the plant's noise
+        seed (``generate_state(1)[0]``). The label is ``<scenario>-peep`` or
+        ``<scenario>-ipap``, so an experiment's noise does not depend on which other
+        scenarios are identified in the same call, and no two experiments share it.
+    excitation
+        Where the multisine enters: ``"plant-input"`` (default: added to the integral
+        controller's command; ``T`` follows from ``P = Y / U`` and the known controller) or
+        ``"reference"`` (added to the reference, ``T = Y / R``: the paper's experiment).
+    crest_iterations
+        Crest-factor reduction of the multisine (:func:`rc.frf.multisine`): with 20, peaks of
+        about 1.7 times the RMS, so the command stays within the blower's [0, p_max] at PEEP.
+
+    Notes
+    -----
+    The defaults were chosen by the FRF error against the exact linearisation of the shipped
+    plant (:mod:`virtual_bench.linearise`): 2 mbar at the plant input, 8 kept periods of 512
+    samples, 1 transient period and 1 s settling is 10.2 s per experiment, 61 s for the six
+    of the paper patients (``hil benchmark design`` prints the errors).
     """
 
-    period_samples: int = 1000
-    n_periods: int = 102
-    n_transient: int = 2
-    rms_mbar: float = 1.0
+    period_samples: int = 512
+    n_periods: int = 9
+    n_transient: int = 1
+    rms_mbar: float = 2.0
     f_max_hz: float = 240.0
-    settle_s: float = 3.0
+    settle_s: float = 0.5
     seed: int = 0
+    excitation: str = "plant-input"
+    crest_iterations: int = 20
+
+    def __post_init__(self) -> None:
+        if self.excitation not in EXCITATIONS:
+            raise ConfigError(
+                f"excitation {self.excitation!r}",
+                where="excitation",
+                accepted=" or ".join(repr(e) for e in EXCITATIONS),
+            )
+
+    @property
+    def seconds(self) -> float:
+        """Bench seconds of one experiment (settling and every period), s at Ts = 2 ms."""
+        return self.settle_s + self.n_periods * self.period_samples * 0.002
+
+
+def experiment_seeds(seed: int, label: str) -> tuple[np.random.SeedSequence, int]:
+    """``(phase_seed, noise_seed)`` of the experiment ``label`` under the root ``seed`` (see
+    :class:`IdentificationSettings`)."""
+    phases, noise = np.random.SeedSequence([int(seed), zlib.crc32(label.encode())]).spawn(2)
+    return phases, int(noise.generate_state(1)[0])
+
+
+class _ExcitedController:
+    """The integral controller with a periodic signal added to its command (the plant input).
+
+    The sum is clamped to the controller's limits, as the blower would; ``saturated`` is set
+    when the controller or the sum was clamped."""
+
+    rc_output = 0.0
+    learning = False
+
+    def __init__(self, inner: IntegralController, excitation: np.ndarray, start: int):
+        self._inner = inner
+        self._w = excitation.tolist()
+        self._start = start
+        self._k = 0
+        self.saturated = False
+
+    def step(self, target: float, measured: float) -> float:
+        u = self._inner.step(target, measured)
+        k = self._k
+        self._k = k + 1
+        if k >= self._start:
+            u += self._w[(k - self._start) % len(self._w)]
+        lo, hi = self._inner.u_min, self._inner.u_max
+        clamped = min(max(u, lo), hi)
+        self.saturated = self._inner.saturated or clamped != u
+        return clamped
 
 
 def identify_level(
@@ -80,15 +156,30 @@ def identify_level(
     to ``sinks`` as the run of controller ``identify-<label>``."""
     plant = build_plant(scenario, plant_factory)
     ts = plant.ts
+    label = label or f"{scenario.name}@{level_mbar:g}mbar"
+    phase_seed, noise_seed = experiment_seeds(settings.seed, label)
     excitation = multisine(
-        settings.period_samples, ts, settings.f_max_hz, settings.rms_mbar, settings.seed
+        settings.period_samples,
+        ts,
+        settings.f_max_hz,
+        settings.rms_mbar,
+        phase_seed,
+        crest_iterations=settings.crest_iterations,
     )
     n_settle = round(settings.settle_s / ts)
-    r = np.concatenate(
-        [np.full(n_settle, level_mbar), level_mbar + np.tile(excitation.signal, settings.n_periods)]
-    )
-    controller = IntegralController(u_max=scenario.blower.p_max_mbar)
-    label = label or f"{scenario.name}@{level_mbar:g}mbar"
+    n_total = n_settle + settings.n_periods * settings.period_samples
+    inner = IntegralController(u_max=scenario.blower.p_max_mbar)
+    if settings.excitation == "reference":
+        r = np.concatenate(
+            [
+                np.full(n_settle, level_mbar),
+                level_mbar + np.tile(excitation.signal, settings.n_periods),
+            ]
+        )
+        controller = inner
+    else:
+        r = np.full(n_total, float(level_mbar))
+        controller = _ExcitedController(inner, excitation.signal, n_settle)
     # The experiment is one long "period" (no breaths); the log only records and hands over.
     log = RunLog(
         f"identify-{label}",
@@ -101,7 +192,7 @@ def identify_level(
         sinks=sinks,
         breath_metrics=False,
     )
-    result = run_direct(plant, controller, log, r.size, seed=settings.seed)
+    result = run_direct(plant, controller, log, r.size, seed=noise_seed)
     y = result.channel("measured")
     saturated = int(np.count_nonzero(result.channel("saturated")[n_settle:]))
     # A saturated loop is not the linear T the FRF stands for: refuse rather than mislead.
@@ -114,15 +205,24 @@ def identify_level(
             accepted=f"an operating point the blower reaches within [0, "
             f"{scenario.blower.p_max_mbar:g}] mbar, and a smaller --rms",
         )
-    return estimate_frf(
-        r[n_settle:],
+    common = dict(ts=ts, label=label, operating_point=level_mbar)
+    if settings.excitation == "reference":
+        return estimate_frf(
+            r[n_settle:],
+            y[n_settle:],
+            settings.period_samples,
+            settings.n_transient,
+            excitation.excited_bins,
+            **common,
+        )
+    return estimate_frf_plant_input(
+        result.channel("command")[n_settle:],
         y[n_settle:],
         settings.period_samples,
         settings.n_transient,
         excitation.excited_bins,
-        ts=ts,
-        label=label,
-        operating_point=level_mbar,
+        inner.gain,
+        **common,
     )
 
 
@@ -134,7 +234,8 @@ def identify(
     sinks: Sequence[RecordSink] = (),
 ) -> list[FRF]:
     """FRFs of T for every scenario at its PEEP and at its IPAP level (2 per scenario); every
-    experiment's samples go to ``sinks``."""
+    experiment's samples go to ``sinks``. Each experiment has its own phases and noise
+    (:func:`experiment_seeds`)."""
     frfs = []
     for scenario in scenarios:
         v = scenario.ventilation

@@ -18,6 +18,11 @@ from rc._checks import ArrayValueEquality, complex_vector, integer, positive, re
 from rc.errors import RCParameterError
 
 
+LOW_SNR_RELATIVE_STD = 0.2
+"""Relative standard error above which an FRF frequency counts as low-SNR (SNR below 25, i.e.
+14 dB): left out of the fit and flagged by the stability check."""
+
+
 @dataclass(frozen=True, eq=False)
 class FRF(ArrayValueEquality):
     """A measured (non-parametric) frequency response.
@@ -69,6 +74,20 @@ class FRF(ArrayValueEquality):
         """``exp(j 2 pi f ts)`` at each frequency."""
         return np.exp(2j * np.pi * self.freq_hz * self.ts)
 
+    @property
+    def relative_std(self) -> np.ndarray:
+        """Standard error relative to the response, ``sqrt(variance) / |response|``, shape
+        ``(K,)`` (inf where the response is 0; 0 where the variance is unknown)."""
+        mag = np.abs(self.response)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(mag > 0, np.sqrt(self.variance) / mag, np.inf)
+
+    def reliable(self, max_relative_std: float = LOW_SNR_RELATIVE_STD) -> np.ndarray:
+        """Boolean mask, shape ``(K,)``: the frequencies whose relative standard error is at
+        most ``max_relative_std`` (default :data:`LOW_SNR_RELATIVE_STD`), i.e. an SNR
+        ``|T|^2 / variance`` of at least ``1 / max_relative_std^2``."""
+        return self.relative_std <= max_relative_std
+
 
 class Multisine(NamedTuple):
     """A periodic multisine: unpack as ``signal, excited_bins = multisine(...)``.
@@ -90,9 +109,10 @@ def multisine(
     ts: float = 0.002,
     f_max_hz: float = 240.0,
     rms: float = 1.0,
-    seed: int | None = 0,
+    seed: int | np.random.SeedSequence | None = 0,
     f_min_hz: float = 0.0,
     phases: str = "random",
+    crest_iterations: int = 0,
 ) -> Multisine:
     """One period of a flat-amplitude multisine.
 
@@ -114,6 +134,12 @@ def multisine(
         Lowest excited frequency, Hz (bins strictly above it; 0: from bin 1).
     phases
         ``"random"`` (uniform, seeded) or ``"schroeder"`` (low crest factor, deterministic).
+    crest_iterations
+        Iterations of crest-factor reduction (clip the signal at 1.5 times its RMS, keep the
+        phases of its spectrum, restore the flat amplitudes: Van der Ouderaa et al. 1988). The
+        spectrum stays flat on the excited bins and zero elsewhere; the phases stay a function
+        of the seed. 0 (default) keeps the random phases (crest factor about 3.5 for 500 bins);
+        20 brings it to about 1.7.
     """
     p = integer("period_samples", period_samples, minimum=4)
     ts = positive("ts", ts)
@@ -136,6 +162,12 @@ def multisine(
     spectrum = np.zeros(p // 2 + 1, dtype=complex)
     spectrum[bins] = np.exp(1j * phi)
     signal = np.fft.irfft(spectrum, n=p)
+    for _ in range(integer("crest_iterations", crest_iterations, minimum=0)):
+        level = 1.5 * np.sqrt(np.mean(signal**2))
+        clipped = np.fft.rfft(np.clip(signal, -level, level))
+        spectrum = np.zeros(p // 2 + 1, dtype=complex)
+        spectrum[bins] = np.exp(1j * np.angle(clipped[bins]))
+        signal = np.fft.irfft(spectrum, n=p)
     signal *= rms / np.sqrt(np.mean(signal**2))
     return Multisine(signal, bins)
 
@@ -196,6 +228,84 @@ def estimate_frf(
         raise RCParameterError("excited_bins", "bins", "bins where r has energy")
     response = yk.mean(axis=0) / rk.mean(axis=0)
     per_period = yk / rk
+    variance = np.sum(np.abs(per_period - per_period.mean(axis=0)) ** 2, axis=0) / (n_p - 1) / n_p
+    return FRF(bins / (p * ts), response, variance, ts, label, operating_point)
+
+
+def estimate_frf_plant_input(
+    u: np.ndarray,
+    y: np.ndarray,
+    period_samples: int,
+    n_periods_transient: int,
+    excited_bins: np.ndarray,
+    integral_gain: float,
+    ts: float = 0.002,
+    label: str = "",
+    operating_point: float | None = None,
+) -> FRF:
+    """``T`` of the integral loop from a periodic excitation added to the plant input.
+
+    With the multisine ``w`` added to the integral controller's command (the blower gets
+    ``u = C (r - y) + w``), the plant is ``P = Y / U`` at the excited bins and, with the known
+    controller ``C(z) = g z^-1 / (1 - z^-1)``, ``T = P C / (1 + P C)``. Its relative error is
+    ``|N| / (|P| |W|)`` (``N`` the sensor noise), against ``|N| / (|T| |R|)`` for the same
+    excitation at the reference: ``|P| / |T|`` better, which is 1 at low frequency and about
+    ``1 / |C|`` above the loop's 1 Hz bandwidth (a factor 20 at 23 Hz, 50 at 50 Hz).
+
+    Parameters
+    ----------
+    u
+        Command applied to the plant (controller output plus excitation), mbar, shape ``(n,)``,
+        sample time ``ts``; the signals start at a period boundary.
+    y
+        Measured output, mbar, shape ``(n,)``, ``y[k]`` the sample the controller saw before
+        computing ``u[k]`` (the loop's own record).
+    period_samples
+        P, samples per excitation period.
+    n_periods_transient
+        Leading periods discarded; at least 2 periods must remain.
+    excited_bins
+        DFT bins excited (from :func:`multisine`).
+    integral_gain
+        ``g`` of the integral controller, per sample.
+
+    Returns
+    -------
+    FRF
+        ``response = T(mean_p Y_p / mean_p U_p)``; ``variance = var_p(T_p) / n_p`` with ``T_p``
+        the per-period estimates (the variance of the mean).
+    """
+    u = np.asarray(u, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if u.ndim != 1 or u.shape != y.shape:
+        raise RCParameterError("y", f"shape {y.shape}", f"a 1-D signal of the shape of u {u.shape}")
+    p = integer("period_samples", period_samples, minimum=4)
+    n_tr = integer("n_periods_transient", n_periods_transient, minimum=0)
+    n_p = u.size // p - n_tr
+    if n_p < 2:
+        raise RCParameterError(
+            "n_periods_transient",
+            n_tr,
+            f"at most {u.size // p - 2} (the signals hold {u.size // p} periods of {p} samples, "
+            "and 2 must remain)",
+        )
+    bins = np.asarray(excited_bins, dtype=int)
+    if bins.ndim != 1 or bins.size == 0 or bins.min() < 1 or bins.max() > p // 2:
+        raise RCParameterError("excited_bins", "bins", f"1-D DFT bins in [1, {p // 2}]")
+    gain = positive("integral_gain", integral_gain)
+    seg = slice(n_tr * p, (n_tr + n_p) * p)
+    uk = np.fft.rfft(u[seg].reshape(n_p, p), axis=1)[:, bins]
+    yk = np.fft.rfft(y[seg].reshape(n_p, p), axis=1)[:, bins]
+    if np.any(np.abs(uk.mean(axis=0)) == 0):
+        raise RCParameterError("excited_bins", "bins", "bins where u has energy")
+    zi = np.exp(-2j * np.pi * bins / p)
+    c = gain * zi / (1.0 - zi)
+
+    def t_of(plant):
+        return plant * c / (1.0 + plant * c)
+
+    response = t_of(yk.mean(axis=0) / uk.mean(axis=0))
+    per_period = t_of(yk / uk)
     variance = np.sum(np.abs(per_period - per_period.mean(axis=0)) ** 2, axis=0) / (n_p - 1) / n_p
     return FRF(bins / (p * ts), response, variance, ts, label, operating_point)
 
