@@ -76,7 +76,10 @@ class RCDesign(ArrayValueEquality):
     fit_errors
         Relative fit error per band (``"0-5 Hz"`` ...).
     zpetc_min_damping
-        ZPETC: well-damped zeros (damping ratio >= this) were cancelled.
+        ZPETC, ``zpetc_rule="split"``: well-damped zeros (damping ratio >= this) were cancelled.
+    zpetc_rule
+        ``"blend"`` (continuous in the data, :func:`rc.zpetc.zpetc`) or ``"split"`` (the
+        classical hard split; designs saved before the rule existed).
     versions
         numpy, scipy, rc versions.
     format_version
@@ -99,6 +102,7 @@ class RCDesign(ArrayValueEquality):
     fit_errors: dict[str, float]
     zpetc_min_damping: float
     versions: dict[str, str] = field(default_factory=software_versions)
+    zpetc_rule: str = "split"
     format_version: int = FORMAT_VERSION
 
     @property
@@ -153,6 +157,7 @@ def design_rc(
     fit_band_hz: float = 60.0,
     zpetc_min_damping: float = 0.3,
     integral_gain: float = INTEGRAL_GAIN,
+    zpetc_rule: str = "blend",
 ) -> RCDesign:
     """Run the two-step design on measured FRFs.
 
@@ -182,7 +187,9 @@ def design_rc(
     fit_band_hz
         Upper edge of the fit band, Hz (default 60).
     zpetc_min_damping
-        ZPETC: cancel zeros with at least this damping ratio (default 0.3).
+        ZPETC ``rule="split"``: cancel zeros with at least this damping ratio (default 0.3).
+    zpetc_rule
+        ``"blend"`` (default, continuous in the data) or ``"split"`` (:func:`rc.zpetc.zpetc`).
     integral_gain
         Gain of the integral controller the FRFs were measured with.
 
@@ -204,7 +211,7 @@ def design_rc(
     model, fit_errors = fit_frf(
         mean, order, delay, relative_degree, fit_band_hz, bands_hz=DEFAULT_BANDS_HZ
     )
-    learning = zpetc(model, zpetc_min_damping)
+    learning = zpetc(model, zpetc_min_damping, zpetc_rule)
     if cutoff_hz == "auto":
         cutoff_hz = auto_cutoff(frfs, learning, q_order, margin, mean.ts, window=q_window)
     elif isinstance(cutoff_hz, str):
@@ -227,6 +234,7 @@ def design_rc(
         margin_target=float(margin),
         fit_errors=fit_errors,
         zpetc_min_damping=float(zpetc_min_damping),
+        zpetc_rule=zpetc_rule,
     )
 
 
@@ -298,6 +306,7 @@ def _design_doc(d: RCDesign) -> dict[str, Any]:
         "margin_target": d.margin_target,
         "fit_errors": dict(d.fit_errors),
         "zpetc_min_damping": d.zpetc_min_damping,
+        "zpetc_rule": d.zpetc_rule,
         "versions": dict(d.versions),
     }
 
@@ -394,6 +403,15 @@ class _Reader:
             return factory(*args, **kwargs)
         except RCParameterError as e:
             raise self.err(f"{where}.{e.field}", e.value, e.accepted, e.reason) from None
+
+
+def _zpetc_rule(rd: _Reader, d: dict, where: str) -> str:
+    from rc.zpetc import ZPETC_RULES
+
+    rule = d.get("zpetc_rule", "split")  # files saved before the blended rule used the split
+    if rule not in ZPETC_RULES:
+        raise rd.err(f"{where}.zpetc_rule", rule, " or ".join(repr(r) for r in ZPETC_RULES))
+    return rule
 
 
 def load_design(path: str | Path) -> RCDesign:
@@ -527,6 +545,7 @@ def load_design(path: str | Path) -> RCDesign:
         margin_target=rd.number(d, "margin_target", w),
         fit_errors=dict(fit_errors),
         zpetc_min_damping=rd.number(d, "zpetc_min_damping", w),
+        zpetc_rule=_zpetc_rule(rd, d, w),
         versions=dict(versions),
         format_version=version,
     )

@@ -10,6 +10,23 @@ with ``mu = deg Bu``, ``Bu_rev`` the reversed coefficients of ``Bu`` (so ``z^mu 
 Bu(z)``) and ``P = d + p + mu`` the preview. Then ``T L = |Bu(e^jw)|^2 / Bu(1)^2``: real and
 non-negative (zero phase) at every frequency, and 1 at DC. ``L_c`` is causal and stable (its poles
 are the cancelled zeros).
+
+That split is a cliff: a zero that moves across the radius or damping threshold with the noise
+flips ``L`` between two very different filters (a slow zero near +1 left uncancelled makes
+``|Bu|^2 / Bu(1)^2`` reach 1e5 at high frequency). :func:`zpetc` therefore uses by default a
+*blended* rule (``rule="blend"``) that is a continuous function of the zeros: every zero
+``c_i`` (or conjugate pair, ``B_i`` monic in ``z^-1``) gets the factor::
+
+    F_i = s_i / B_i(z^-1)  +  (1 - s_i) z^mu_i B_i,rev(z^-1) / B_i(1)^2
+
+(cancellation and ZPETC phase compensation, weighted), so that
+``T L = prod_i [s_i + (1 - s_i) |B_i|^2 / B_i(1)^2]``: still real, non-negative and 1 at DC.
+The weight ``s_i`` (:func:`cancellation_weight`) is a continuous function of where the zero
+is: 1 (cancel) for a stable zero at low frequency or a fast one, 0 (phase compensate) outside
+the unit circle or at high frequency, with smooth transitions. A slow zero near +1 (where
+``|B_i|^2 / B_i(1)^2`` would reach 1e5) is cancelled, a zero near -1 or outside the circle is
+phase compensated, and a zero that moves changes ``L`` continuously (``s_i`` and both factors
+are continuous in ``c_i``; only ``c = +1``, a zero of the DC gain, is excluded).
 """
 
 from __future__ import annotations
@@ -90,7 +107,95 @@ def split_zeros(
     return zeros[cancel], zeros[~cancel]
 
 
-def zpetc(model: ParametricModel, min_damping: float = 0.3) -> LearningFilter:
+ZPETC_RULES = ("blend", "split")
+
+
+def _smoothstep(x: float, x0: float, x1: float) -> float:
+    """0 at x <= x0, 1 at x >= x1, C1 in between (3 t^2 - 2 t^3)."""
+    t = min(max((x - x0) / (x1 - x0), 0.0), 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+# The blended rule's transitions (see cancellation_weight): angles in rad/sample.
+BLEND_RADIUS = (0.998, 1.0)  # cancellation fades out as a zero nears the unit circle
+BLEND_ANGLE = (2 * np.pi * 60 * 0.002, 2 * np.pi * 120 * 0.002)  # 60 .. 120 Hz at Ts = 2 ms
+BLEND_FAST = (0.5, 0.7)  # zeros inside 0.5 are cancelled whatever their angle
+
+
+def cancellation_weight(zero: complex) -> float:
+    """``s`` of the blended rule (module docstring) for one zero: 1 cancels it, 0 phase
+    compensates it (ZPETC). Continuous in the zero::
+
+        s = max(s_fast, s_angle * s_radius)
+
+    ``s_radius`` falls from 1 at ``|c| = 0.998`` to 0 at the unit circle (a cancelled zero
+    becomes a pole of ``L_c``); ``s_angle`` falls from 1 at an angle of 60 Hz to 0 at 120 Hz
+    (Ts = 2 ms; a lightly damped high-frequency zero such as a sampling zero near -1 would give
+    ``L_c`` a resonance where Q no longer passes: phase compensation costs nothing there);
+    ``s_fast`` is 1 inside radius 0.5 and 0 beyond 0.7 (a fast pole dies out in a few
+    samples). A slow zero near +1, the lung's, is always cancelled: phase compensating it
+    would make ``|B_i|^2 / B_i(1)^2`` huge.
+    """
+    c = complex(zero)
+    r = abs(c)
+    s_radius = 1.0 - _smoothstep(r, *BLEND_RADIUS)
+    s_angle = 1.0 - _smoothstep(abs(np.angle(c)), *BLEND_ANGLE)
+    s_fast = 1.0 - _smoothstep(r, *BLEND_FAST)
+    return float(max(s_fast, s_angle * s_radius))
+
+
+def _zero_groups(zeros: np.ndarray) -> list[tuple[np.ndarray, complex]]:
+    """Monic factors in ``z^-1`` (real coefficients): one per real zero, one per conjugate
+    pair; with the zero that represents it (upper half plane for a pair)."""
+    zeros = np.asarray(zeros, dtype=complex)
+    groups = []
+    used = np.zeros(zeros.size, dtype=bool)
+    tol = 1e-9
+    for i, c in enumerate(zeros):
+        if used[i]:
+            continue
+        used[i] = True
+        if abs(c.imag) <= tol * max(1.0, abs(c)):
+            groups.append((np.array([1.0, -c.real]), complex(c.real, 0.0)))
+            continue
+        rest = np.flatnonzero(~used)
+        j = rest[int(np.argmin(np.abs(zeros[rest] - np.conj(c))))]
+        used[j] = True
+        groups.append((np.array([1.0, -2.0 * c.real, abs(c) ** 2]), c if c.imag > 0 else np.conj(c)))
+    return groups
+
+
+def _blended(model: ParametricModel) -> LearningFilter:
+    num = np.asarray(model.a, dtype=float) / model.b[0]
+    den = np.array([1.0])
+    preview = model.total_delay
+    for bi, c in _zero_groups(model.zeros):
+        mu = bi.size - 1
+        b1 = float(np.sum(bi))
+        if abs(b1) < 1e-9:
+            raise RCParameterError(
+                "model.b", model.b.tolist(), "a numerator without a zero at z = 1 (DC gain != 0)"
+            )
+        s = cancellation_weight(c)
+        if s == 1.0:  # cancelled: the same filter as s z^-mu with mu more samples of preview
+            den = np.convolve(den, bi)
+            continue
+        zp = (1.0 - s) * np.convolve(bi[::-1], bi) / b1**2  # length 2 mu + 1
+        if s > 0.0:
+            fnum = zp.copy()
+            fnum[mu] += s  # s z^-mu
+            num = np.convolve(num, fnum)
+            den = np.convolve(den, bi)
+        else:
+            num = np.convolve(num, bi[::-1] / b1**2)
+        preview += mu
+    scale = den[0]
+    return LearningFilter(num / scale, den / scale, preview, model.ts)
+
+
+def zpetc(
+    model: ParametricModel, min_damping: float = 0.3, rule: str = "blend"
+) -> LearningFilter:
     """ZPETC inverse of ``model`` (see the module docstring).
 
     Parameters
@@ -98,13 +203,23 @@ def zpetc(model: ParametricModel, min_damping: float = 0.3) -> LearningFilter:
     model
         ``T_fit = z^-d B / A``.
     min_damping
-        Zeros are cancelled if well damped (see :func:`split_zeros`; default 0.3), in [0, 1].
+        ``rule="split"`` only: zeros are cancelled if well damped (see :func:`split_zeros`;
+        default 0.3), in [0, 1].
+    rule
+        ``"blend"`` (default): every zero cancelled and phase compensated in proportion
+        :func:`cancellation_weight`, continuous in the data. ``"split"``: the classical hard
+        split of :func:`split_zeros` (a cliff at its thresholds).
 
     Returns
     -------
     LearningFilter
-        ``L_c`` (stable, causal) and the preview ``P = d + p + mu``.
+        ``L_c`` (stable, causal) and the preview ``P = d + p + mu`` (``mu`` the number of
+        zeros phase compensated, even partly).
     """
+    if rule not in ZPETC_RULES:
+        raise RCParameterError("zpetc_rule", rule, " or ".join(repr(r) for r in ZPETC_RULES))
+    if rule == "blend":
+        return _blended(model)
     if not 0.0 <= float(min_damping) <= 1.0:
         raise RCParameterError("min_damping", min_damping, "a damping ratio in [0, 1]")
     cancel, keep = split_zeros(model.zeros, float(min_damping))
