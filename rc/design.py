@@ -27,7 +27,7 @@ from rc._checks import ArrayValueEquality
 from rc.controllers import INTEGRAL_GAIN
 from rc.errors import DesignFileError, RCParameterError
 from rc.fit import DEFAULT_BANDS_HZ, ParametricModel, estimate_delay, fit_frf
-from rc.frf import FRF, mean_frf
+from rc.frf import FRF, LOW_SNR_RELATIVE_STD, mean_frf
 from rc.qfilter import QFilter, design_q
 from rc.stability import StabilityMargin, auto_cutoff, stability_margin
 from rc.zpetc import LearningFilter, zpetc
@@ -137,12 +137,34 @@ class RCDesign(ArrayValueEquality):
         return max(self.margins, key=lambda m: m.max_value)
 
     def stability_report(self) -> str:
-        """One line per FRF: max |Q(1 - T L)| and where."""
+        """One line per FRF: max |Q(1 - T L)| and where, its 2-sigma upper bound, and a flag
+        where the maximum sits at a low-SNR frequency (judged on noise)."""
         return "\n".join(
             f"{m.label or '?'}: max |Q(1-TL)| = {m.max_value:.3f} at {m.at_hz:.2f} Hz"
+            f" (2-sigma bound {m.max_upper:.3f})"
             f" ({'ok' if m.max_value < 1 else 'VIOLATED'})"
+            + (" [low SNR there: judged on noise]" if m.judged_on_noise else "")
             for m in self.margins
         )
+
+
+FIT_RELATIVE_FLOOR = 0.01
+"""Relative error below which the fit weights stop growing (:func:`fit_weights`)."""
+
+
+def fit_weights(frf: FRF, max_relative_std: float = LOW_SNR_RELATIVE_STD) -> np.ndarray:
+    """Per-frequency weights of the fit, shape ``(K,)``: ``1 / sqrt(variance + (0.01 |T|)^2)``,
+    and 0 at the low-SNR frequencies (relative standard error above ``max_relative_std``,
+    :meth:`rc.frf.FRF.reliable`), which are left out of the fit.
+
+    The inverse standard error is the maximum-likelihood weighting; the floor of 1 % of ``|T|``
+    keeps a few very precise low-frequency bins from taking the whole fit (the order-4 model
+    cannot follow the loop exactly, and what the design needs is a small *relative* error in
+    the Q band, where ``|1 - T L|`` is the relative fit error). An FRF without a variance (all
+    0) is weighted by ``1 / |T|`` alone.
+    """
+    weights = 1.0 / np.sqrt(frf.variance + (FIT_RELATIVE_FLOOR * np.abs(frf.response)) ** 2)
+    return np.where(frf.reliable(max_relative_std), weights, 0.0)
 
 
 def design_rc(
@@ -158,6 +180,7 @@ def design_rc(
     zpetc_min_damping: float = 0.3,
     integral_gain: float = INTEGRAL_GAIN,
     zpetc_rule: str = "blend",
+    weighted_fit: bool = True,
 ) -> RCDesign:
     """Run the two-step design on measured FRFs.
 
@@ -192,6 +215,9 @@ def design_rc(
         ``"blend"`` (default, continuous in the data) or ``"split"`` (:func:`rc.zpetc.zpetc`).
     integral_gain
         Gain of the integral controller the FRFs were measured with.
+    weighted_fit
+        Weight the fit by the FRF's variance (:func:`fit_weights`; default True). False: the
+        unweighted absolute error (the paper's).
 
     Returns
     -------
@@ -204,12 +230,18 @@ def design_rc(
     mean = mean_frf(frfs)
     if delay == "estimate":
         delay = estimate_delay(
-            mean, order=order, relative_degree=relative_degree, band_hz=fit_band_hz
+            mean, order=order, relative_degree=relative_degree, integral_gain=integral_gain
         )
     elif isinstance(delay, str):
         raise RCParameterError("delay", delay, "a number of samples >= 0 or 'estimate'")
     model, fit_errors = fit_frf(
-        mean, order, delay, relative_degree, fit_band_hz, bands_hz=DEFAULT_BANDS_HZ
+        mean,
+        order,
+        delay,
+        relative_degree,
+        fit_band_hz,
+        weights=fit_weights(mean) if weighted_fit else None,
+        bands_hz=DEFAULT_BANDS_HZ,
     )
     learning = zpetc(model, zpetc_min_damping, zpetc_rule)
     if cutoff_hz == "auto":
@@ -281,6 +313,8 @@ def _margin_doc(m: StabilityMargin) -> dict[str, Any]:
         "at_hz": m.at_hz,
         "freq_hz": _real(m.freq_hz),
         "values": _real(m.values),
+        **({} if m.low_snr is None else {"low_snr": [bool(v) for v in m.low_snr]}),
+        **({} if m.upper is None else {"upper": _real(m.upper)}),
     }
 
 
@@ -427,9 +461,13 @@ def load_design(path: str | Path) -> RCDesign:
     path = Path(path)
     rd = _Reader(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as e:
         raise rd.err("<file>", str(path), "a readable design file", str(e)) from None
+    except UnicodeDecodeError as e:
+        raise rd.err(
+            "<file>", f"byte {e.start}", "a UTF-8 JSON design file", "not text (binary?)"
+        ) from None
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as e:
@@ -458,9 +496,9 @@ def load_design(path: str | Path) -> RCDesign:
     if stored != actual:
         raise rd.err(
             "checksum",
-            stored,
-            f"{actual} (the checksum of the content)",
-            "the file was modified or damaged after it was saved; re-run the design",
+            "does not match the content",
+            "the checksum save_design wrote for this content",
+            "the file was modified or damaged after it was saved; re-run `hil design`",
         )
     d = rd.get(doc, "design", "")
     w = "design"
@@ -497,6 +535,11 @@ def load_design(path: str | Path) -> RCDesign:
     margins = []
     for i, md in enumerate(margins_doc):
         mw = f"{w}.margins[{i}]"
+        low_snr = md.get("low_snr") if isinstance(md, dict) else None
+        if low_snr is not None and (
+            not isinstance(low_snr, list) or not all(isinstance(v, bool) for v in low_snr)
+        ):
+            raise rd.err(f"{mw}.low_snr", "<value>", "a list of true/false")
         margins.append(
             StabilityMargin(
                 rd.string(md, "label", mw),
@@ -504,6 +547,8 @@ def load_design(path: str | Path) -> RCDesign:
                 rd.real_list(md, "values", mw),
                 rd.number(md, "max_value", mw),
                 rd.number(md, "at_hz", mw),
+                None if low_snr is None else np.array(low_snr, dtype=bool),
+                rd.real_list(md, "upper", mw) if "upper" in md else None,
             )
         )
     fit_errors = rd.get(d, "fit_errors", w)

@@ -299,20 +299,39 @@ def fit_error(
     )
 
 
+def plant_frf(frf: FRF, integral_gain: float) -> FRF:
+    """The plant ``P = T / (C (1 - T))`` behind the complementary sensitivity ``T`` of the
+    integral loop ``C(z) = g z^-1 / (1 - z^-1)``, with its variance to first order
+    (``var_P = var_T / |C (1 - T)^2|^2``)."""
+    g = positive("integral_gain", integral_gain)
+    zi = np.exp(-2j * np.pi * frf.freq_hz * frf.ts)
+    c = g * zi / (1.0 - zi)
+    one_minus_t = 1.0 - frf.response
+    response = frf.response / (c * one_minus_t)
+    variance = frf.variance / np.abs(c * one_minus_t**2) ** 2
+    return FRF(frf.freq_hz, response, variance, frf.ts, f"P of {frf.label}", frf.operating_point)
+
+
 def delay_scan(
     frf: FRF,
     candidates: Sequence[int] = tuple(range(0, 31)),
     order: int = 4,
     relative_degree: int = 1,
     band_hz: float | tuple[float, float] = 60.0,
+    weights: np.ndarray | None = None,
 ) -> dict[int, float]:
-    """Fit error over the band (see :func:`fit_error`) for each candidate delay, samples."""
-    return {
-        int(d): fit_error(
-            frf, fit_frf(frf, order, int(d), relative_degree, band_hz, polish=False).model, band_hz
+    """Fit error over the band (see :func:`fit_error`; weighted by ``weights`` if given, shape
+    like ``frf.freq_hz``) for each candidate delay, samples."""
+    out = {}
+    mask = _band_mask(frf.freq_hz, band_hz)
+    wts = np.ones(frf.freq_hz.size) if weights is None else np.asarray(weights, dtype=float)
+    for d in candidates:
+        model = fit_frf(frf, order, int(d), relative_degree, band_hz, weights, polish=False).model
+        res = wts[mask] * (frf.response[mask] - model.response(frf.freq_hz[mask]))
+        out[int(d)] = float(
+            np.sqrt(np.sum(np.abs(res) ** 2) / np.sum(np.abs(wts[mask] * frf.response[mask]) ** 2))
         )
-        for d in candidates
-    }
+    return out
 
 
 def estimate_delay(
@@ -322,6 +341,7 @@ def estimate_delay(
     relative_degree: int = 1,
     band_hz: float | tuple[float, float] = 200.0,
     tolerance: float = 0.02,
+    integral_gain: float | None = None,
 ) -> int:
     """Pure delay ``d``, samples, of the model ``z^-d B/A`` that fits the FRF best.
 
@@ -331,7 +351,25 @@ def estimate_delay(
     delay that fits as well is the physical one. The band is wider than the fit band (default up to
     200 Hz) because one sample of delay is only 0.75 rad at 60 Hz, which a fourth-order model
     absorbs; at higher frequencies it cannot. With noisy FRFs expect +-1 sample.
+
+    With ``integral_gain`` (the loop's ``g``), ``frf`` is the complementary sensitivity ``T``
+    of the integral loop and the delay is estimated on the plant ``P = T / (C (1 - T))``
+    (:func:`plant_frf`) instead: ``T`` holds the delay inside its feedback loop and is no
+    low-order rational times a delay, ``P`` is. The scan then fits ``z^-d B / A`` with
+    ``relative_degree = 0`` (``order`` poles and as many zeros), weighted by the inverse
+    standard error of ``P`` where the FRF has a variance, and returns the delay of ``T``'s
+    model with ``relative_degree``: the plant's ``d + 1 - relative_degree`` (the controller adds
+    one sample). Exact on the shipped plant and on 1 to 8 extra samples of delay (tests).
     """
+    if integral_gain is not None:
+        p = plant_frf(frf, integral_gain)
+        weights = None
+        if np.all(p.variance > 0):
+            weights = 1.0 / np.sqrt(p.variance)
+        errors = delay_scan(p, candidates, order, 0, band_hz, weights)
+        best = min(errors.values())
+        plant_delay = max(d for d, e in errors.items() if e <= (1.0 + tolerance) * best)
+        return max(plant_delay + 1 - int(relative_degree), 0)
     errors = delay_scan(frf, candidates, order, relative_degree, band_hz)
     best = min(errors.values())
     return max(d for d, e in errors.items() if e <= (1.0 + tolerance) * best)

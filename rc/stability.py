@@ -42,10 +42,26 @@ class StabilityMargin(ArrayValueEquality):
     values: np.ndarray
     max_value: float
     at_hz: float
+    low_snr: np.ndarray | None = None
+    upper: np.ndarray | None = None
 
     @property
     def holds(self) -> bool:
         return self.max_value < 1.0
+
+    @property
+    def judged_on_noise(self) -> bool:
+        """True if the maximum is at a low-SNR frequency of the FRF (a margin judged on noise
+        is no margin: measure longer or louder)."""
+        if self.low_snr is None or self.low_snr.size == 0:
+            return False
+        return bool(self.low_snr[int(np.argmax(self.values))])
+
+    @property
+    def max_upper(self) -> float:
+        """Maximum of the 2-sigma upper bound ``|Q| (|1 - T L| + 2 sigma_T |L|)`` (the
+        nominal maximum when the FRF has no variance)."""
+        return self.max_value if self.upper is None else float(np.max(self.upper))
 
 
 def condition_values(frf: FRF, learning: LearningFilter, q: QFilter) -> np.ndarray:
@@ -71,9 +87,18 @@ def stability_margin(
     for frf in frfs:
         values = condition_values(frf, learning, q)
         i = int(np.argmax(values))
+        upper = values + np.abs(q.response(frf.freq_hz)) * 2.0 * np.sqrt(frf.variance) * np.abs(
+            learning.response(frf.freq_hz)
+        )
         out.append(
             StabilityMargin(
-                frf.label, frf.freq_hz.copy(), values, float(values[i]), float(frf.freq_hz[i])
+                frf.label,
+                frf.freq_hz.copy(),
+                values,
+                float(values[i]),
+                float(frf.freq_hz[i]),
+                ~frf.reliable(),
+                upper,
             )
         )
     return out

@@ -161,7 +161,9 @@ def _zero_groups(zeros: np.ndarray) -> list[tuple[np.ndarray, complex]]:
         rest = np.flatnonzero(~used)
         j = rest[int(np.argmin(np.abs(zeros[rest] - np.conj(c))))]
         used[j] = True
-        groups.append((np.array([1.0, -2.0 * c.real, abs(c) ** 2]), c if c.imag > 0 else np.conj(c)))
+        groups.append(
+            (np.array([1.0, -2.0 * c.real, abs(c) ** 2]), c if c.imag > 0 else np.conj(c))
+        )
     return groups
 
 
@@ -193,9 +195,7 @@ def _blended(model: ParametricModel) -> LearningFilter:
     return LearningFilter(num / scale, den / scale, preview, model.ts)
 
 
-def zpetc(
-    model: ParametricModel, min_damping: float = 0.3, rule: str = "blend"
-) -> LearningFilter:
+def zpetc(model: ParametricModel, min_damping: float = 0.3, rule: str = "blend") -> LearningFilter:
     """ZPETC inverse of ``model`` (see the module docstring).
 
     Parameters

@@ -141,7 +141,11 @@ def test_design_options_estimate_and_auto(design):
 def test_design_reports_which_frf_breaks_the_condition():
     # noisy FRFs: above ~60 Hz |T| is below the noise, the fit's inverse is large there and the
     # measured noise times |L| breaks the condition at high frequency
-    bad = design_rc(frfs(noise=1e-3))
+    # (the paper's unweighted fit and hard ZPETC split; the weighted fit leaves them out)
+    bad = design_rc(frfs(noise=1e-3), weighted_fit=False, zpetc_rule="split")
     assert not bad.stable
     assert "VIOLATED" in bad.stability_report() and bad.worst.label in bad.stability_report()
     assert bad.worst.at_hz > 23.0
+    # where it fails, the FRF is at its noise floor: flagged as a margin judged on noise
+    assert bad.worst.judged_on_noise and "judged on noise" in bad.stability_report()
+    assert design_rc(frfs(noise=1e-3)).stable

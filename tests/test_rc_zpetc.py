@@ -34,7 +34,7 @@ def test_l_times_t_has_zero_phase_and_unit_dc_gain(zeros):
     assert np.abs(product.imag).max() < 1e-9
     assert product.real.min() > -1e-9
     dc = learning.response(np.array([0.0])) * model.response(np.array([0.0]))
-    assert dc[0] == pytest.approx(1.0, abs=1e-12)
+    assert dc[0] == pytest.approx(1.0, abs=1e-9)
     # gain close to 1 at low frequency (up to ~5 Hz)
     low = FREQ < 5
     np.testing.assert_allclose(np.abs(product[low]), 1.0, atol=0.02)

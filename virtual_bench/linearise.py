@@ -62,7 +62,7 @@ def plant_response(scenario: Scenario, level_mbar: float, freq_hz: np.ndarray) -
     zi = np.exp(-2j * np.pi * np.asarray(freq_hz, dtype=float) * ts)
     op = operating_point(scenario, level_mbar)
     blower, patient, sensor = scenario.blower, scenario.patient, scenario.sensor
-    h = zi ** scenario.total_delay_samples
+    h = zi**scenario.total_delay_samples
     h = h * _lag(1.0 - math.exp(-ts / blower.time_constant_s), zi)
     if blower.second_time_constant_s > 0.0:
         h = h * _lag(1.0 - math.exp(-ts / blower.second_time_constant_s), zi)

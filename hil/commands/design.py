@@ -39,8 +39,15 @@ def _add_identify_options(parser: argparse.ArgumentParser) -> None:
         help="scenarios to identify, each at its PEEP and IPAP (default: adult pediatric baby)",
     )
     add_plant_options(parser, default_scenario=None)
-    parser.add_argument("--periods", type=int, default=102, help="multisine periods (default 102)")
-    parser.add_argument("--rms", type=float, default=1.0, help="multisine RMS, mbar (default 1.0)")
+    parser.add_argument(
+        "--periods",
+        type=int,
+        default=9,
+        help="multisine periods of 512 samples, the first discarded (default 9)",
+    )
+    parser.add_argument(
+        "--rms", type=float, default=2.0, help="multisine RMS at the plant input, mbar (default 2)"
+    )
     add_record_options(parser)
 
 
@@ -102,8 +109,8 @@ def _settings(args):
     from drivers.errors import ConfigError
     from hil.identify import IdentificationSettings
 
-    if args.periods < 4:
-        raise ConfigError(f"{args.periods} periods", where="--periods", accepted="at least 4")
+    if args.periods < 3:
+        raise ConfigError(f"{args.periods} periods", where="--periods", accepted="at least 3")
     if not args.rms > 0:
         raise ConfigError(f"RMS {args.rms}", where="--rms", accepted="a number > 0 mbar")
     return IdentificationSettings(n_periods=args.periods, rms_mbar=args.rms, seed=args.seed)
@@ -143,9 +150,25 @@ def _identify(args):
     return frfs, settings, time.perf_counter() - started
 
 
+def _check_out(path: str, option: str = "--out") -> None:
+    """Refuse, before any work, an output path whose directory does not exist (or is a file)."""
+    from drivers.errors import ConfigError
+
+    parent = Path(path).expanduser().resolve().parent
+    if not parent.is_dir():
+        raise ConfigError(
+            f"directory {str(parent)!r} does not exist; nothing was run",
+            where=option,
+            accepted="a file in an existing directory",
+        )
+    if Path(path).is_dir():
+        raise ConfigError(f"{path!r} is a directory", where=option, accepted="a file path")
+
+
 def identify_command(args: argparse.Namespace) -> int:
     from hil.identify import save_frfs
 
+    _check_out(args.out)
     frfs, settings, seconds = _identify(args)
     path = save_frfs(frfs, args.out, settings)
     summary = {"frfs": [f.label for f in frfs], "out": str(path), "seconds": seconds}
@@ -169,12 +192,40 @@ def _number_or(value: str, word: str, option: str, kind=float):
         ) from None
 
 
+def _likely_cause(frfs, delay, design) -> str:
+    """Name the likely cause of a refused design and what to change: the delay (a fixed
+    ``--delay`` the FRFs contradict), the noise (the worst margin sits at a low-SNR frequency,
+    or only its 2-sigma bound fails), else the cut-off."""
+    from rc.controllers import INTEGRAL_GAIN
+    from rc.fit import estimate_delay
+    from rc.frf import mean_frf
+
+    if delay != "estimate":
+        estimated = estimate_delay(
+            mean_frf(frfs), integral_gain=getattr(design, "integral_gain", INTEGRAL_GAIN)
+        )
+        if estimated != delay:
+            return (
+                f"likely cause: the delay: the FRFs show {estimated} samples where the design "
+                f"assumed {delay}; try --delay estimate (or --delay {estimated})"
+            )
+    if design is not None and (design.worst.judged_on_noise or design.worst.max_value < 1.0):
+        return (
+            "likely cause: measurement noise: the condition fails where the FRF is at its noise "
+            "floor; measure with a larger --rms or more --periods"
+        )
+    return "likely cause: the Q cut-off: try a lower --cutoff or --cutoff auto"
+
+
 def design_command(args: argparse.Namespace) -> int:
     from drivers.errors import ConfigError
     from hil.identify import load_frfs
     from rc.design import design_rc, save_design
     from rc.errors import RCParameterError
 
+    _check_out(args.out)
+    delay = _number_or(args.delay, "estimate", "--delay", int)
+    cutoff = _number_or(args.cutoff, "auto", "--cutoff")
     started = time.perf_counter()
     if args.frfs:
         frfs, source = load_frfs(args.frfs), args.frfs
@@ -185,9 +236,9 @@ def design_command(args: argparse.Namespace) -> int:
         design = design_rc(
             frfs,
             order=args.order,
-            delay=_number_or(args.delay, "estimate", "--delay", int),
+            delay=delay,
             q_order=args.q_order,
-            cutoff_hz=_number_or(args.cutoff, "auto", "--cutoff"),
+            cutoff_hz=cutoff,
             margin=args.margin,
             q_window=args.q_window,
             **(
@@ -197,6 +248,10 @@ def design_command(args: argparse.Namespace) -> int:
             ),
         )
     except RCParameterError as exc:
+        if cutoff == "auto" and exc.field == "margin":
+            raise ConfigError(
+                f"{exc}; {_likely_cause(frfs, delay, design=None)}", where="hil design"
+            ) from None
         raise ConfigError(str(exc), where="hil design") from None
     seconds = time.perf_counter() - started
     worst = design.worst
@@ -215,10 +270,10 @@ def design_command(args: argparse.Namespace) -> int:
     if not design.stable and not args.force:
         raise ConfigError(
             f"the design breaks the stability condition: max |Q(1 - T L)| = "
-            f"{worst.max_value:.3f} for FRF {worst.label!r} at {worst.at_hz:.1f} Hz; "
-            f"nothing written",
+            f"{worst.max_value:.3g} for FRF {worst.label!r} at {worst.at_hz:.1f} Hz; "
+            f"nothing written; {_likely_cause(frfs, delay, design)}",
             where="hil design",
-            accepted="a lower --cutoff, --cutoff auto, or --force to write it anyway",
+            accepted="the change suggested, or --force to write it anyway",
         )
     path = save_design(design, Path(args.out))
     summary["out"] = str(path)
