@@ -299,6 +299,10 @@ def fit_error(
     )
 
 
+PLANT_DELAY_TOLERANCE = 0.5
+"""estimate_delay on the plant: the largest delay whose error is within 1.5 times the best."""
+
+
 def plant_frf(frf: FRF, integral_gain: float) -> FRF:
     """The plant ``P = T / (C (1 - T))`` behind the complementary sensitivity ``T`` of the
     integral loop ``C(z) = g z^-1 / (1 - z^-1)``, with its variance to first order
@@ -359,7 +363,10 @@ def estimate_delay(
     ``relative_degree = 0`` (``order`` poles and as many zeros), weighted by the inverse
     standard error of ``P`` where the FRF has a variance, and returns the delay of ``T``'s
     model with ``relative_degree``: the plant's ``d + 1 - relative_degree`` (the controller adds
-    one sample). Exact on the shipped plant and on 1 to 8 extra samples of delay (tests).
+    one sample). The tolerance is then :data:`PLANT_DELAY_TOLERANCE` (0.5), not ``tolerance``:
+    the error is flat up to the true delay and jumps 8 to 20 times one sample beyond it. Exact
+    on the shipped plant, on 1 to 8 extra samples of delay, the long hose, a slow blower and 4
+    times the sensor noise (tests, ``hil benchmark design``).
     """
     if integral_gain is not None:
         p = plant_frf(frf, integral_gain)
@@ -368,7 +375,9 @@ def estimate_delay(
             weights = 1.0 / np.sqrt(p.variance)
         errors = delay_scan(p, candidates, order, 0, band_hz, weights)
         best = min(errors.values())
-        plant_delay = max(d for d, e in errors.items() if e <= (1.0 + tolerance) * best)
+        # P is exactly low order times a delay: the error is flat (within ~20 %, the fit's
+        # convergence) up to the true delay and 8 to 20 times larger one sample beyond it.
+        plant_delay = max(d for d, e in errors.items() if e <= (1.0 + PLANT_DELAY_TOLERANCE) * best)
         return max(plant_delay + 1 - int(relative_degree), 0)
     errors = delay_scan(frf, candidates, order, relative_degree, band_hz)
     best = min(errors.values())

@@ -17,7 +17,6 @@ import numpy as np
 from rc._checks import ArrayValueEquality, complex_vector, integer, positive, real_vector
 from rc.errors import RCParameterError
 
-
 LOW_SNR_RELATIVE_STD = 0.2
 """Relative standard error above which an FRF frequency counts as low-SNR (SNR below 25, i.e.
 14 dB): left out of the fit and flagged by the stability check."""

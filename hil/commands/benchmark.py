@@ -10,6 +10,7 @@ BENCHMARK_MODULES = (
     "hil.benchmarks.speed",
     "hil.benchmarks.loop",
     "hil.benchmarks.faults",
+    "hil.benchmarks.design",
 )
 
 

@@ -1,0 +1,304 @@
+"""``hil benchmark design``: the design procedure over many seeds and plants.
+
+For each plant (the shipped one; sensor noise x4; 6 more samples on the pilot line; a blower
+twice as slow, i.e. a second 15 ms lag; the long hose; and ``--plant``), and each of K seeds
+(default 20): identify the paper patients at PEEP and IPAP (``hil identify``'s default
+experiment), design (``hil design``'s defaults, with ``--delay estimate`` on every plant but the
+shipped one) and report: the acceptance rate (max |Q(1 - T_i L)| < 1), the margin's quantiles,
+the spread across seeds of |L| and of |1 - T_i L| in the Q band (0 to the cut-off), the
+estimated delay, the FRF error against the exact linearisation (:mod:`virtual_bench.linearise`,
+where the plant is the shipped model) below 23 Hz and up to 50 Hz, and, for the first
+``--tracking-seeds`` seeds (default 5: a tracking run is 30 breaths x 3 patients x 2
+controllers), each design's tracking ratio (integral / RC error 2-norm at breath 30, 50 ms rise)
+on the paper patients.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+
+import numpy as np
+
+VARIANTS = ("shipped", "noise-x4", "delay+6", "slow-blower", "long-hose")
+PAPER = ("adult", "pediatric", "baby")
+TRACKING_BREATHS = 30
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "design",
+        help="identification + design over K seeds on the shipped plant and variants",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--seeds", type=int, default=20, help="seeds per plant (default 20)")
+    parser.add_argument(
+        "--tracking-seeds",
+        type=int,
+        default=5,
+        help="seeds whose designs are also run on the paper patients (default 5; 0: none)",
+    )
+    parser.add_argument(
+        "--variants",
+        nargs="+",
+        default=list(VARIANTS),
+        choices=VARIANTS,
+        metavar="NAME",
+        help=f"plants to run (default all: {' '.join(VARIANTS)})",
+    )
+    parser.add_argument("--plant", metavar="MODULE:FACTORY", help="also your own plant model")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.set_defaults(handler=design_benchmark_command)
+
+
+def variant_scenario(scenario, variant: str):
+    """The paper scenario ``scenario`` changed as ``variant`` names."""
+    if variant in ("shipped", "plant"):
+        return scenario
+    if variant == "noise-x4":
+        sensor = scenario.sensor
+        return dataclasses.replace(
+            scenario,
+            sensor=dataclasses.replace(sensor, noise_sigma_mbar=4 * sensor.noise_sigma_mbar),
+        )
+    if variant == "delay+6":
+        sensor = scenario.sensor
+        return dataclasses.replace(
+            scenario, sensor=dataclasses.replace(sensor, delay_samples=sensor.delay_samples + 6)
+        )
+    if variant == "slow-blower":
+        blower = scenario.blower
+        return dataclasses.replace(
+            scenario,
+            blower=dataclasses.replace(blower, second_time_constant_s=blower.time_constant_s),
+        )
+    if variant == "long-hose":
+        from virtual_bench.scenarios import HOSE_VARIANTS
+
+        return dataclasses.replace(scenario, hose=HOSE_VARIANTS["long-hose"])
+    raise ValueError(variant)
+
+
+def frf_errors(frfs, scenarios) -> tuple[float, float]:
+    """Worst relative FRF error against the exact linearisation, below 23 Hz and to 50 Hz."""
+    from rc.controllers import INTEGRAL_GAIN
+    from virtual_bench.linearise import closed_loop_response
+
+    e23, e50 = 0.0, 0.0
+    for frf, (scenario, level) in zip(frfs, scenarios, strict=True):
+        exact = closed_loop_response(scenario, level, frf.freq_hz, INTEGRAL_GAIN)
+        rel = np.abs(frf.response - exact) / np.abs(exact)
+        e23 = max(e23, float(rel[frf.freq_hz <= 23.0].max()))
+        e50 = max(e50, float(rel[frf.freq_hz <= 50.0].max()))
+    return e23, e50
+
+
+def tracking_ratio(design, scenario, factory) -> float:
+    """Integral / RC error 2-norm at the sensor, breath 30, 50 ms rise."""
+    from hil.session import DirectRun, run_controller
+
+    run = DirectRun(scenario, TRACKING_BREATHS, 0, 0.05, factory)
+    ie = run_controller(run, "integral", None).metric("e2_sensor")
+    re_ = run_controller(run, "rc", design).metric("e2_sensor")
+    return float(ie[-1] / re_[-1])
+
+
+def run_variant(variant: str, seeds: int, tracking_seeds: int, factory, on_step) -> dict:
+    from drivers.errors import ConfigError
+    from hil.commands.design import DEFAULT_Q_WINDOW
+    from hil.identify import IdentificationSettings, identify
+    from rc.design import design_rc
+    from rc.qfilter import QFilter
+    from rc.stability import condition_values
+    from virtual_bench.plant import SimulatedPlant, make_plant
+    from virtual_bench.scenarios import get_scenario
+
+    scenarios = [variant_scenario(get_scenario(n), variant) for n in PAPER]
+    points = [
+        (s, lvl) for s in scenarios for lvl in (s.ventilation.peep_mbar, s.ventilation.ipap_mbar)
+    ]
+    has_linearisation = factory is make_plant or isinstance(factory(scenarios[0]), SimulatedPlant)
+    expected_delay = scenarios[0].total_delay_samples if has_linearisation else None
+    rows = []
+    for seed in range(seeds):
+        row: dict = {"seed": seed}
+        try:
+            frfs = identify(scenarios, IdentificationSettings(seed=seed), factory)
+        except ConfigError as exc:
+            row["error"] = str(exc)
+            rows.append(row)
+            on_step()
+            continue
+        if has_linearisation:
+            row["frf_error_23hz"], row["frf_error_50hz"] = frf_errors(frfs, points)
+        delay = 12 if variant == "shipped" else "estimate"
+        design = design_rc(frfs, delay=delay, q_window=DEFAULT_Q_WINDOW)
+        cutoff = design.cutoff_hz
+        band = design.frfs[0].freq_hz <= cutoff
+        f_band = design.frfs[0].freq_hz[band]
+        identity = QFilter.identity(design.ts)
+        row.update(
+            accepted=design.stable,
+            margin=design.worst.max_value,
+            margin_upper=max(m.max_upper for m in design.margins),
+            margin_frf=design.worst.label,
+            margin_at_hz=design.worst.at_hz,
+            judged_on_noise=design.worst.judged_on_noise,
+            delay=design.delay,
+            abs_l=np.abs(design.learning_filter.response(f_band)).tolist(),
+            one_minus_tl=[
+                condition_values(f, design.learning_filter, identity)[band].tolist()
+                for f in design.frfs
+            ],
+        )
+        if seed < tracking_seeds and design.stable:
+            from drivers.errors import SafetyFault
+
+            try:
+                row["tracking_ratio"] = {
+                    s.name: tracking_ratio(design, s, factory) for s in scenarios
+                }
+            except SafetyFault as exc:  # reported, not fatal: the other seeds still run
+                row["tracking_fault"] = str(exc)
+        rows.append(row)
+        on_step()
+    return _summary(variant, rows, expected_delay)
+
+
+def _summary(variant: str, rows: list[dict], expected_delay) -> dict:
+    ok = [r for r in rows if "margin" in r]
+    margins = np.array([r["margin"] for r in ok]) if ok else np.array([np.nan])
+    out = {
+        "variant": variant,
+        "seeds": len(rows),
+        "identified": len(ok),
+        "accepted": sum(1 for r in ok if r["accepted"]),
+        "margin_quantiles": dict(
+            zip(
+                ("min", "q10", "median", "q90", "max"),
+                np.quantile(margins, [0, 0.1, 0.5, 0.9, 1]).tolist(),
+                strict=True,
+            )
+        ),
+        "judged_on_noise": sum(1 for r in ok if r["judged_on_noise"]),
+        "delays": sorted({r["delay"] for r in ok}),
+        "expected_delay": expected_delay,
+    }
+    if ok:
+        abs_l = np.array([r["abs_l"] for r in ok if len(r["abs_l"]) == len(ok[0]["abs_l"])])
+        # spread across seeds, relative to the median over seeds, worst frequency in the Q band
+        out["abs_l_spread"] = float(np.max((abs_l.max(0) - abs_l.min(0)) / np.median(abs_l, 0)))
+        res = np.array(
+            [
+                np.max(r["one_minus_tl"], axis=0)
+                for r in ok
+                if len(r["abs_l"]) == len(ok[0]["abs_l"])
+            ]
+        )
+        out["one_minus_tl_max"] = {"min": float(res.max(1).min()), "max": float(res.max(1).max())}
+    if ok and "frf_error_23hz" in ok[0]:
+        out["frf_error_23hz_max"] = max(r["frf_error_23hz"] for r in ok)
+        out["frf_error_50hz_max"] = max(r["frf_error_50hz"] for r in ok)
+    ratios = [r["tracking_ratio"] for r in ok if "tracking_ratio" in r]
+    if ratios:
+        per_patient = {p: [r[p] for r in ratios] for p in ratios[0]}
+        out["tracking_ratio"] = {
+            p: {"min": min(v), "max": max(v), "spread": (max(v) - min(v)) / np.median(v)}
+            for p, v in per_patient.items()
+        }
+        out["tracking_seeds"] = len(ratios)
+    out["errors"] = [r["error"] for r in rows if "error" in r][:3]
+    out["tracking_faults"] = [
+        f"seed {r['seed']}: {r['tracking_fault']}" for r in rows if "tracking_fault" in r
+    ]
+    out["rows"] = [{k: v for k, v in r.items() if k not in ("abs_l", "one_minus_tl")} for r in rows]
+    return out
+
+
+def design_benchmark_command(args: argparse.Namespace) -> int:
+    from drivers.errors import ConfigError
+    from hil.commands._options import resolve_plant_factory
+    from hil.progress import progress_bar
+    from hil.records import json_safe
+    from virtual_bench.plant import make_plant
+
+    if args.seeds < 1 or args.tracking_seeds < 0:
+        raise ConfigError(
+            f"--seeds {args.seeds} --tracking-seeds {args.tracking_seeds}",
+            where="--seeds",
+            accepted="--seeds >= 1 and --tracking-seeds >= 0",
+        )
+    variants = [(v, make_plant) for v in args.variants]
+    if args.plant:
+        variants.append(("plant", resolve_plant_factory(args.plant)))
+    started = time.perf_counter()
+    results = []
+    with progress_bar(
+        total=len(variants) * args.seeds, description="design", quiet=args.json
+    ) as bar:
+        for name, factory in variants:
+            results.append(
+                run_variant(
+                    name,
+                    args.seeds,
+                    min(args.tracking_seeds, args.seeds),
+                    factory,
+                    lambda: bar.advance(1),
+                )
+            )
+    out = {"seconds": time.perf_counter() - started, "variants": results}
+    if args.json:
+        print(json.dumps(json_safe(out), allow_nan=False))
+    else:
+        _print(out)
+    return 0
+
+
+def _print(out: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    if not console.is_terminal:
+        console = Console(width=160)
+    table = Table(title="Identification + design over seeds (paper patients)", title_justify="left")
+    for col in (
+        "plant",
+        "accepted",
+        "margin min/med/max",
+        "on noise",
+        "delay (exact)",
+        "|L| spread",
+        "max|1-TL| in Q band",
+        "FRF err <23 / <50 Hz",
+        "tracking ratio b30 min-max (seeds)",
+    ):
+        table.add_column(col, justify="right")
+    for v in out["variants"]:
+        q = v["margin_quantiles"]
+        tr = v.get("tracking_ratio")
+        table.add_row(
+            v["variant"],
+            f"{v['accepted']}/{v['seeds']}",
+            f"{q['min']:.3g}/{q['median']:.3g}/{q['max']:.3g}",
+            str(v["judged_on_noise"]),
+            f"{','.join(map(str, v['delays']))} ({v['expected_delay'] if v['expected_delay'] is not None else '-'})",
+            f"{100 * v.get('abs_l_spread', float('nan')):.1f} %",
+            "-"
+            if "one_minus_tl_max" not in v
+            else f"{v['one_minus_tl_max']['min']:.3f}..{v['one_minus_tl_max']['max']:.3f}",
+            "-"
+            if "frf_error_23hz_max" not in v
+            else f"{100 * v['frf_error_23hz_max']:.1f} / {100 * v['frf_error_50hz_max']:.1f} %",
+            "-"
+            if not tr
+            else " ".join(f"{p[:3]} {r['min']:.1f}-{r['max']:.1f}" for p, r in tr.items())
+            + f" ({v['tracking_seeds']})",
+        )
+        for e in v["errors"] + v["tracking_faults"]:
+            console.print(f"[{v['variant']}] {e}")
+    console.print(table)
+    console.print(f"{out['seconds']:.0f} s")
