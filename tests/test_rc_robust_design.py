@@ -14,7 +14,7 @@ from hil.identify import IdentificationSettings, experiment_seeds, identify
 from rc.controllers import INTEGRAL_GAIN
 from rc.design import design_rc, save_design
 from rc.fit import ParametricModel, estimate_delay
-from rc.frf import FRF, mean_frf
+from rc.frf import mean_frf
 from rc.zpetc import zpetc
 from virtual_bench.linearise import closed_loop_response, operating_point, plant_response
 from virtual_bench.plant import SimulatedPlant

@@ -103,6 +103,24 @@ def run_case(
     return case
 
 
+def _run_case_or_fault(scenario, design, factory, rise, n_breaths, seed, group, shift=0) -> dict:
+    """:func:`run_case`, or, if the safety monitor ends a run, a case that names the fault (the
+    benchmark goes on with the next case)."""
+    from drivers.errors import SafetyFault
+
+    try:
+        return run_case(scenario, design, factory, rise, n_breaths, seed, group, shift)
+    except SafetyFault as exc:
+        return {
+            "group": group,
+            "scenario": scenario.name,
+            "rise_time_s": rise,
+            "reference_shift_samples": shift,
+            "n_breaths": n_breaths,
+            "fault": str(exc),
+        }
+
+
 def tracking_command(args: argparse.Namespace) -> int:
     from hil.commands._options import resolve_plant_factory
     from hil.progress import progress_bar
@@ -125,7 +143,7 @@ def tracking_command(args: argparse.Namespace) -> int:
             rises = PAPER_RISE_TIMES_S if name in paper else (ISO_RISE_TIME_S,)
             n_breaths = PAPER_BREATHS if name in paper else ISO_BREATHS
             for rise in rises:
-                case = run_case(
+                case = _run_case_or_fault(
                     scenario,
                     design,
                     factory,
@@ -138,7 +156,7 @@ def tracking_command(args: argparse.Namespace) -> int:
                 cases.append(case)
                 bar.advance(1)
             if name in paper:  # the same, tracking at the patient (hil run --pilot-line-delay)
-                case = run_case(
+                case = _run_case_or_fault(
                     scenario,
                     design,
                     factory,
@@ -146,11 +164,16 @@ def tracking_command(args: argparse.Namespace) -> int:
                     PAPER_BREATHS,
                     args.seed,
                     "paper-at-patient",
-                    reference_shift=PILOT_LINE_DELAY_SAMPLES,
+                    PILOT_LINE_DELAY_SAMPLES,
                 )
                 case.update(margin=margin, margin_at_hz=at_hz, margin_frf=worst)
                 cases.append(case)
                 bar.advance(1)
+    faults = [
+        f"{c['scenario']} ({c['group']}, rise {1000 * c['rise_time_s']:g} ms): {c['fault']}"
+        for c in cases
+        if "fault" in c
+    ]
     checks = _target_checks(cases)
     out = {
         "design": args.design or "shipped default",
@@ -159,6 +182,7 @@ def tracking_command(args: argparse.Namespace) -> int:
         "at the sensor (pilot line) and at the patient (true Y-piece pressure)",
         "seconds": time.perf_counter() - started,
         "targets": checks,
+        "faults": faults,
         "cases": cases,
     }
     if args.json:
@@ -169,14 +193,21 @@ def tracking_command(args: argparse.Namespace) -> int:
 
 
 def _target_checks(cases: list[dict]) -> dict:
+    """Every target over its cases; a faulted case fails the targets it belongs to."""
     paper50 = [c for c in cases if c["group"] == "paper" and c["rise_time_s"] == 0.05]
     iso = [c for c in cases if c["group"] == "iso"]
-    checks = {
-        "paper_converged_by_breath_5": all(
+    if any("fault" in c for c in paper50 + iso):
+        checks = {"no_safety_fault": False}
+        paper50 = [c for c in paper50 if "fault" not in c]
+        iso = [c for c in iso if "fault" not in c]
+    else:
+        checks = {"no_safety_fault": True}
+    checks.update(
+        paper_converged_by_breath_5=all(
             c["converged_breath"] <= TARGET_CONVERGED_BREATH for c in paper50
         ),
-        "paper_ratio_30_at_least_10": all(c["ratio_30"] >= TARGET_RATIO_PAPER for c in paper50),
-    }
+        paper_ratio_30_at_least_10=all(c["ratio_30"] >= TARGET_RATIO_PAPER for c in paper50),
+    )
     if iso:
         checks.update(
             iso_margin_below_1=all(c["margin"] < 1.0 for c in iso),
@@ -197,7 +228,7 @@ def _print(out: dict) -> None:
     console = Console()
     if not console.is_terminal:
         console = Console(width=140)
-    paper = [c for c in out["cases"] if c["group"] == "paper"]
+    paper = [c for c in out["cases"] if c["group"] == "paper" and "fault" not in c]
     table = Table(
         title="Paper patients, 30 breaths: error 2-norm (mbar) at the sensor [at the patient]",
         title_justify="left",
@@ -233,7 +264,7 @@ def _print(out: dict) -> None:
             _fmt(c["margin"], 3),
         )
     console.print(table)
-    at_patient = [c for c in out["cases"] if c["group"] == "paper-at-patient"]
+    at_patient = [c for c in out["cases"] if c["group"] == "paper-at-patient" and "fault" not in c]
     if at_patient:
         table = Table(
             title="The same, 50 ms rise, tracking at the patient: reference delayed by the "
@@ -261,7 +292,7 @@ def _print(out: dict) -> None:
                 str(c["converged_breath"]),
             )
         console.print(table)
-    iso = [c for c in out["cases"] if c["group"] == "iso"]
+    iso = [c for c in out["cases"] if c["group"] == "iso" and "fault" not in c]
     if iso:
         table = Table(
             title=f"ISO 80601-2-12 cases, {ISO_BREATHS} breaths, rise 50 ms, the same design",
@@ -292,6 +323,8 @@ def _print(out: dict) -> None:
                 "yes" if c["bounded"] else "NO",
             )
         console.print(table)
+    for fault in out["faults"]:
+        console.print(f"SAFETY FAULT, case left out: {fault}")
     console.print(
         "targets: " + ", ".join(f"{k} {'PASS' if v else 'FAIL'}" for k, v in out["targets"].items())
     )
