@@ -20,7 +20,8 @@ def design_plot_data(design: RCDesign, name: str = "design") -> dict[str, Any]:
         "q_cutoff_hz": design.cutoff_hz,
         "margin": design.margin_target,
         "frfs": [
-            {"name": f.label, "freq_hz": f.freq_hz, "response": f.response} for f in design.frfs
+            {"name": f.label, "freq_hz": f.freq_hz, "response": f.response, "variance": f.variance}
+            for f in design.frfs
         ],
         "fit": {"freq_hz": freq, "response": design.model.response(freq)},
         "stability": [

@@ -1445,6 +1445,11 @@ def design_plots_json(plots: Mapping[str, Any]) -> bytes:
             "name": str(f.get("name", f"FRF {i + 1}")),
             "freq_hz": json_safe(np.asarray(f["freq_hz"], dtype=float)),
             "response": _complex_to_json(f["response"]),
+            **(
+                {"variance": json_safe(np.asarray(f["variance"], dtype=float))}
+                if f.get("variance") is not None
+                else {}
+            ),
         }
         for i, f in enumerate(plots.get("frfs", []))
     ]
@@ -1482,6 +1487,7 @@ def parse_design_plots(obj: Mapping[str, Any]) -> dict[str, Any]:
                 "name": f["name"],
                 "freq_hz": floats(f["freq_hz"]),
                 "response": _complex_from_json(f["response"]),
+                **({"variance": floats(f["variance"])} if "variance" in f else {}),
             }
             for f in obj.get("frfs", [])
         ],

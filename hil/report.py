@@ -58,14 +58,39 @@ def mean_frf(frfs: list[Mapping[str, Any]]) -> tuple[np.ndarray, np.ndarray] | N
     return f0, np.mean([np.asarray(f["response"]) for f in frfs], axis=0)
 
 
+PHASE_AXIS_HZ = 60.0  # the phase axis is scaled to the curves up to here (the design's band)
+
+
+def _phase_deg(freq: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Unwrapped phase, deg, the low-SNR tail included but unwrapped from the low end."""
+    return np.degrees(np.unwrap(np.angle(r)))
+
+
 def figure_frfs(plots: Mapping[str, Any]):
-    """Bode plot of the identified FRFs of T, their mean and the fitted model."""
+    """Bode plot of the identified FRFs of T with 2-sigma confidence bands (from each FRF's
+    variance), their mean and the fitted model. The phase axis is scaled to the band that
+    matters for the design (up to 60 Hz), where the FRFs are well above their noise."""
     plt = _pyplot()
     fig, (ax_mag, ax_ph) = plt.subplots(2, 1, sharex=True, figsize=(7.5, 6.0))
+    phase_span = []
     for f in plots.get("frfs", []):
         r = np.asarray(f["response"])
-        ax_mag.semilogx(f["freq_hz"], _db(r), lw=0.8, alpha=0.6, label=f["name"])
-        ax_ph.semilogx(f["freq_hz"], np.degrees(np.unwrap(np.angle(r))), lw=0.8, alpha=0.6)
+        freq = np.asarray(f["freq_hz"], dtype=float)
+        (line,) = ax_mag.semilogx(freq, _db(r), lw=0.8, alpha=0.6, label=f["name"])
+        phase = _phase_deg(freq, r)
+        ax_ph.semilogx(freq, phase, lw=0.8, alpha=0.6, color=line.get_color())
+        if f.get("variance") is not None:
+            sigma = np.sqrt(np.asarray(f["variance"], dtype=float))
+            mag = np.abs(r)
+            lo = _db(np.maximum(mag - 2 * sigma, mag * 1e-3))
+            ax_mag.fill_between(freq, lo, _db(mag + 2 * sigma), color=line.get_color(), alpha=0.15)
+            # phase band: asin of the relative error, where it is below 1
+            rel = np.clip(2 * sigma / np.maximum(mag, 1e-300), 0, 1)
+            dphi = np.degrees(np.arcsin(rel))
+            ax_ph.fill_between(freq, phase - dphi, phase + dphi, color=line.get_color(), alpha=0.15)
+        band = freq <= PHASE_AXIS_HZ
+        if band.any():
+            phase_span += [float(phase[band].min()), float(phase[band].max())]
     mean = mean_frf(plots.get("frfs", []))
     if mean is not None and len(plots.get("frfs", [])) > 1:
         ax_mag.semilogx(mean[0], _db(mean[1]), "k", lw=2.0, label="mean")
@@ -75,10 +100,14 @@ def figure_frfs(plots: Mapping[str, Any]):
         r = np.asarray(fit["response"])
         ax_mag.semilogx(fit["freq_hz"], _db(r), "r--", lw=1.8, label=fit.get("name", "fit"))
         ax_ph.semilogx(fit["freq_hz"], np.degrees(np.unwrap(np.angle(r))), "r--", lw=1.8)
+    if phase_span:
+        lo, hi = min(phase_span), max(phase_span)
+        pad = 0.1 * (hi - lo) + 10.0
+        ax_ph.set_ylim(lo - pad, hi + pad)
     ax_mag.set_ylabel("|T| (dB)")
-    ax_ph.set_ylabel("phase (deg)")
+    ax_ph.set_ylabel(f"phase (deg; axis scaled to 0-{PHASE_AXIS_HZ:g} Hz)")
     ax_ph.set_xlabel("frequency (Hz)")
-    ax_mag.set_title("Complementary sensitivity T: FRFs, mean and fit (Ts = 2 ms)")
+    ax_mag.set_title("Complementary sensitivity T: FRFs (2-sigma bands), mean and fit (Ts = 2 ms)")
     ax_mag.legend(fontsize=7, ncol=2)
     for ax in (ax_mag, ax_ph):
         ax.grid(True, which="both", alpha=0.3)

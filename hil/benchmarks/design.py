@@ -257,6 +257,10 @@ def design_benchmark_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _or_dash(value) -> str:
+    return "-" if value is None else str(value)
+
+
 def _print(out: dict) -> None:
     from rich.console import Console
     from rich.table import Table
@@ -285,7 +289,7 @@ def _print(out: dict) -> None:
             f"{v['accepted']}/{v['seeds']}",
             f"{q['min']:.3g}/{q['median']:.3g}/{q['max']:.3g}",
             str(v["judged_on_noise"]),
-            f"{','.join(map(str, v['delays']))} ({v['expected_delay'] if v['expected_delay'] is not None else '-'})",
+            f"{','.join(map(str, v['delays']))} ({_or_dash(v['expected_delay'])})",
             f"{100 * v.get('abs_l_spread', float('nan')):.1f} %",
             "-"
             if "one_minus_tl_max" not in v
