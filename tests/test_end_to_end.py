@@ -93,8 +93,10 @@ def test_design_refuses_a_design_that_breaks_the_stability_check(tmp_path, capsy
     path = save_frfs(frfs, tmp_path / "frfs.json", IdentificationSettings(n_periods=12))
     assert [f.label for f in load_frfs(path)] == [f.label for f in frfs]
     out = tmp_path / "d.json"
-    # Q = (nearly) 1 up to 240 Hz cannot hold |Q(1 - T L)| < 1
-    assert main(["design", "--frfs", str(path), "--cutoff", "240", "--out", str(out)]) == 2
+    # Q = (nearly) 1 up to 240 Hz with a model 8 samples too slow cannot hold |Q(1 - T L)| < 1
+    # (with the right delay the plant-input FRFs are accurate enough that even this passes)
+    argv = ["design", "--frfs", str(path), "--cutoff", "240", "--delay", "20", "--out", str(out)]
+    assert main(argv) == 2
     err = capsys.readouterr().err
     assert "pediatric-" in err and "Hz" in err and not out.exists()
     assert main(["design", "--frfs", str(path), "--out", str(out)]) == 0
@@ -169,12 +171,14 @@ def test_a_users_plant_runs_through_identify_design_and_run(tmp_path, monkeypatc
     frfs, record = tmp_path / "frfs.json", tmp_path / "identify.mcap"
     argv = ["identify", "--scenarios", "pediatric", "--periods", "12", "--out", str(frfs)]
     assert main([*argv, "--record", str(record), *plant]) == 0
-    # the experiments are recorded: both operating points, every sample (3 s settle + 12 periods)
+    # the experiments are recorded: both operating points, every sample (settling + 12 periods)
     from hil.recording import read_run
 
     recorded = read_run(record)
     assert recorded.controllers == ["identify-pediatric-peep", "identify-pediatric-ipap"]
-    assert all(len(recorded.samples[c]["t"]) == 1500 + 12 * 1000 for c in recorded.controllers)
+    ident = IdentificationSettings()
+    n = round(ident.settle_s / 0.002) + 12 * ident.period_samples
+    assert all(len(recorded.samples[c]["t"]) == n for c in recorded.controllers)
     assert recorded.metadata["plant"] == "my_lab_plant:factory"
     # 3 samples more delay: T lags the shipped plant's by about 3 samples' phase at 5 Hz
     longer = load_frfs(frfs)[0]
