@@ -148,8 +148,13 @@ class RunResult:
     monitor: Any = None
     error: BaseException | None = None
 
-    def channel(self, name: str) -> np.ndarray:
-        return self.data[CHANNEL_INDEX[name]]
+    def channel(self, name: str, *, breaths_only: bool = False) -> np.ndarray:
+        """One channel's samples (``breaths_only``: from the first breath on, without the
+        start-up at PEEP)."""
+        data = self.data[CHANNEL_INDEX[name]]
+        if breaths_only and self.breath_starts:
+            return data[self.breath_starts[0] :]
+        return data
 
     def metric(self, name: str) -> np.ndarray:
         """One metric over the breaths, shape ``(n_breaths,)``."""
@@ -215,6 +220,10 @@ class RunLog:
         self._block = np.empty((_N_CHANNELS, BLOCK_SAMPLES))
         self._j = 0  # samples in _block
         self._sent = 0  # samples of _block already handed to the sinks
+
+    def start_breaths_at(self, n: int) -> None:
+        """The first breath starts at sample ``n`` (after a start-up); call before recording."""
+        self.breath_starts = [n]
 
     def set_profile(self, profile) -> None:
         """The profile of the breaths from the next one on (call at a breath boundary)."""
@@ -412,6 +421,7 @@ def make_tick(
     schedule: BreathSchedule,
     *,
     reference_shift: int = 0,
+    startup_samples: int = 0,
 ) -> Callable[[int, float, float, tuple[float, ...]], float]:
     """The control step of a run: ``tick(k, y, latency_s, truth) -> u``.
 
@@ -429,8 +439,29 @@ def make_tick(
         itself). With the pilot line's delay here, the controller perfects the measured pressure
         on the delayed target, so the true airway pressure, which the sensor shows that many
         samples late, follows the target itself. Metrics always compare with the target.
+    startup_samples
+        Ticks before the first breath that bring the patient from ambient to PEEP: the target
+        is PEEP, the rows have breath -1 and belong to no breath's metrics, and learning is held
+        (``monitor.hold_learning``, or the controller's ``freeze``/``resume`` without a
+        monitor), so the memory does not learn the pressurisation and replay it as an overshoot
+        of IPAP in the first learned breath.
     """
     segments = list(schedule.segments[1:])
+    peep = float(schedule.profile.peep)
+    startup_left = startup_samples
+    hold = getattr(monitor, "hold_learning", None)
+
+    def hold_learning(reason: str | None) -> None:
+        if hold is not None:
+            hold(reason)
+        else:  # no monitor: the controller itself
+            action = getattr(controller, "freeze" if reason else "resume", None)
+            if action is not None:
+                action()
+
+    if startup_left:
+        hold_learning(f"start-up: bringing the patient to PEEP ({startup_samples} samples)")
+        log.start_breaths_at(startup_samples)
     ts = log.ts
     record, step, end_breath = log.record, monitor.step, log.end_breath
 
@@ -451,13 +482,17 @@ def make_tick(
     next_change = segments[0][0] if segments else -1
 
     def tick(k: int, y: float, latency_s: float, truth: tuple[float, ...]) -> float:
-        nonlocal phase, breath, target, reference, period, next_change
-        r = target[phase]
-        u = step(reference[phase], y)
+        nonlocal phase, breath, target, reference, period, next_change, startup_left
+        if startup_left:
+            r = ref = peep
+            b = -1
+        else:
+            r, ref, b = target[phase], reference[phase], breath
+        u = step(ref, y)
         record(
             (
                 k * ts,
-                breath,
+                b,
                 r,
                 y,
                 r - y,
@@ -469,6 +504,11 @@ def make_tick(
                 *truth,
             )
         )
+        if startup_left:
+            startup_left -= 1
+            if not startup_left:
+                hold_learning(None)
+            return u
         phase += 1
         if phase == period:
             end_breath()

@@ -379,6 +379,11 @@ class SafetyMonitor:
             controller_name=controller_name,
         )
 
+    def hold_learning(self, reason: str | None) -> None:
+        """Hold the controller's learning (``reason``, e.g. the start-up at PEEP) or release it
+        (None); it stops and resumes through the same path as an alarm's learning stop."""
+        self.learning_held = reason
+
     def set_period(self, period_samples: int) -> None:
         """The breath period changes (at a breath boundary): the controller follows it
         (``set_period``, where it has one) and the disconnection hand-over uses the new phase."""
@@ -398,6 +403,8 @@ class SafetyMonitor:
         self.active: dict[str, float] = {}  # alarm -> start time, s
         self.frozen_ticks = 0
         self._stopped = False
+        self.learning_held: str | None = None  # why the loop holds learning (start-up)
+        self._stop_reason = ""
         self._u_hist = [0.0] * _HISTORY
         self._u = 0.0
         self._y_good = math.nan
@@ -732,11 +739,18 @@ class SafetyMonitor:
                     else f"after the reconnection: not settled in {lim.settle_timeout_samples} "
                     "samples; learning anyway",
                 )
-        stop = bool(bad) or self._standby or self._low > 0 or self._noisy > 0 or self._settling
+        stop = (
+            bool(bad)
+            or self._standby
+            or self._low > 0
+            or self._noisy > 0
+            or self._settling
+            or self.learning_held is not None
+        )
         if stop != self._stopped:
             self._stopped = stop
             if stop:
-                reason = bad or (
+                reason = bad or self.learning_held or (
                     "disconnection"
                     if self._standby
                     else "settling after a reconnection"
@@ -745,9 +759,12 @@ class SafetyMonitor:
                     if self._noisy
                     else "pressure far below command"
                 )
+                self._stop_reason = reason
                 self._event("learning_stopped", "info", f"learning stopped: {reason}")
             else:
-                self._event("learning_resumed", "info", "learning resumed: samples plausible again")
+                self._event(
+                    "learning_resumed", "info", f"learning resumed after: {self._stop_reason}"
+                )
             action = self._freeze if stop else self._resume
             if action is not None:
                 action()

@@ -116,6 +116,10 @@ class RunSpec:
     virtual_options
         Which options given by the user only a virtual plant can honour (``"--set"``,
         ``"--plant"``, ...): a hardware or standalone rig refuses them by name.
+    startup_s
+        Time at PEEP before the first breath, with learning held, s (see
+        :func:`hil.loop.make_tick`); None: one breath period; 0: the first breath starts from
+        ambient, as in the paper. Fault times count from the first breath.
     """
 
     scenario: Scenario
@@ -128,8 +132,13 @@ class RunSpec:
     faults: Any = None
     limits: Any = None
     virtual_options: tuple[str, ...] = ()
+    startup_s: float | None = None
 
     def __post_init__(self) -> None:
+        if self.startup_s is not None and not 0.0 <= self.startup_s <= 60.0:
+            raise ConfigError(
+                f"{self.startup_s!r} s", where="--startup", accepted="0 to 60 s (0: no start-up)"
+            )
         if not 1 <= self.n_breaths <= 100_000:
             raise ConfigError(
                 f"{self.n_breaths} breaths", where="--breaths", accepted="1 to 100000"
@@ -141,6 +150,14 @@ class RunSpec:
     def profile(self) -> BreathProfile:
         """The first breath's profile."""
         return profile_for(self.scenario, self.rise_time_s)
+
+    @property
+    def startup_samples(self) -> int:
+        """Ticks of the start-up at PEEP before the first breath."""
+        profile = self.profile
+        if self.startup_s is None:
+            return profile.period_samples
+        return round(self.startup_s / profile.ts)
 
     def breath_schedule(self) -> BreathSchedule:
         """Breaths and their profiles: a rate change (fault kind ``rate``) starts a new profile at
@@ -175,7 +192,12 @@ class RunSpec:
             from virtual_bench.faults import FaultyPlant
 
             profile = self.profile
-            plant = FaultyPlant(plant, self.faults, profile.period_samples * profile.ts)
+            plant = FaultyPlant(
+                plant,
+                self.faults,
+                profile.period_samples * profile.ts,
+                start_s=self.startup_samples * profile.ts,
+            )
         return plant
 
     def rig_config(self):
@@ -247,7 +269,8 @@ def run_controller(
         u_max = config.blower.max_setpoint_mbar  # the rig's blower, not the simulated one
     controller = make_controller(kind, run.scenario, profile, design, u_max=u_max)
     log = RunLog(kind, profile, sinks=sinks, on_breath=on_breath, keep_samples=keep_samples)
-    n = schedule.n_samples
+    startup = run.startup_samples
+    n = startup + schedule.n_samples
     limits = run.limits
     if limits is None and config is not None:
         limits = config.safety
@@ -280,7 +303,12 @@ def run_controller(
             (lambda: plant.sensor_status) if hasattr(plant, "sensor_status") else None,
         )
         tick = make_tick(
-            monitor or controller, controller, log, schedule, reference_shift=run.reference_shift
+            monitor or controller,
+            controller,
+            log,
+            schedule,
+            reference_shift=run.reference_shift,
+            startup_samples=startup,
         )
         return run_direct(plant, tick, log, n, seed=run.seed, monitor=monitor)
 
@@ -294,7 +322,14 @@ def run_controller(
         )
     with open_rig(config, plant=plant) as rig:
         monitor = monitor_for(rig.blower.status, lambda: rig.sample_status)
-        tick = make_tick(monitor, controller, log, schedule, reference_shift=run.reference_shift)
+        tick = make_tick(
+            monitor,
+            controller,
+            log,
+            schedule,
+            reference_shift=run.reference_shift,
+            startup_samples=startup,
+        )
         return run_rig_loop(rig, tick, log, n, seed=run.seed, monitor=monitor)
 
 

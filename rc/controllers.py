@@ -49,6 +49,7 @@ DEFAULT_U_MAX = 60.0
 # 0 ms rise, the worst, reaches -230 mbar in 150 breaths), narrow enough to catch within tens of
 # breaths a target the rig can never reach.
 DEFAULT_WINDUP_BAND = 300.0
+DEFAULT_FIRST_PERIOD_GAIN = 0.5  # learning gain of the first learned period (soft start)
 """Default upper command limit, mbar (the blower cannot push air out: the lower limit is 0)."""
 
 
@@ -172,6 +173,9 @@ class RepetitiveController:
         ``u[-1]``, mbar (default 0).
     windup_band
         How far the integrator state may run beyond the command limits, mbar (default 300).
+    first_period_gain
+        Learning gain g for the first N learned samples after :meth:`reset` or a cleared
+        :meth:`set_period` (default 0.5; 1 learns the full error at once).
 
     Notes
     -----
@@ -200,6 +204,14 @@ class RepetitiveController:
     - :meth:`set_period` changes N (the clinician changed the rate) without a transient: the
       integrator is kept; the memory is cleared (default, safe: the loop falls back to integral
       control and relearns within a few breaths) or time-warped onto the new period.
+    - Soft start. The first period the memory learns from (after the start-up at PEEP, or
+      after a cleared period change) holds the integral loop's large transient error, and its
+      full inversion by L overshoots IPAP in the next breath (3.6 mbar on ``iso-15`` at 0 ms
+      rise with the shipped design). That period is learned with gain g = ``first_period_gain``:
+      s = w + g L_c e. Stability is kept for any 0 < g <= 1: 1 - g T L = (1 - g) + g (1 - T L),
+      so |Q (1 - g T L)| <= (1 - g) |Q| + g |Q (1 - T L)| < 1 wherever |Q| <= 1 (a zero-phase
+      windowed FIR low-pass) and the design's condition |Q (1 - T L)| < 1 holds; the error
+      left after the first period is a fraction (1 - g) larger, learned in the next one.
     - No allocation per step: preallocated buffers, python floats for the IIR, one ``np.dot``.
     """
 
@@ -212,7 +224,11 @@ class RepetitiveController:
         u_max: float = DEFAULT_U_MAX,
         initial_command: float = 0.0,
         windup_band: float = DEFAULT_WINDUP_BAND,
+        first_period_gain: float = DEFAULT_FIRST_PERIOD_GAIN,
     ):
+        self.first_period_gain = finite_number("first_period_gain", first_period_gain)
+        if not 0.0 < self.first_period_gain <= 1.0:
+            raise RCParameterError("first_period_gain", first_period_gain, "0 < gain <= 1")
         if gain is None:  # the gain the FRFs were measured with, so L inverts the right loop
             gain = getattr(design, "integral_gain", INTEGRAL_GAIN)
         self.gain = finite_number("gain", gain)
@@ -288,6 +304,7 @@ class RepetitiveController:
         self._clamp_hist = [False] * self._clamp_len
         self._k = 0
         self._learning_enabled = True
+        self._soft_left = self.period_samples  # learned samples still at first_period_gain
         self.saturated = False
         self.rc_output = 0.0
         self.learning = True
@@ -332,6 +349,7 @@ class RepetitiveController:
         self._allocate(n_new)
         if policy == "clear":
             self._w_hist = [0.0] * self._w_len
+            self._soft_left = n_new  # an empty memory starts softly again
             return
         newest = k - self.preview - 1  # newest s index written so far
         idx = np.arange(newest - self._m + 1, newest + 1)  # absolute indices of the new ring
@@ -369,7 +387,13 @@ class RepetitiveController:
         self.saturated = u != v
 
         # x[k] = (L_c e)[k], direct form II transposed; a frozen memory learns from zero error.
-        e_learn = e if self._learning_enabled else 0.0
+        if not self._learning_enabled:
+            e_learn = 0.0
+        elif self._soft_left:  # the first learned period: a fraction of the error (Notes)
+            self._soft_left -= 1
+            e_learn = self.first_period_gain * e
+        else:
+            e_learn = e
         b, a, z = self._b, self._a, self._state
         x = b[0] * e_learn + (z[0] if self._n_state else 0.0)
         for j in range(self._n_state - 1):

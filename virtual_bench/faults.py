@@ -290,6 +290,9 @@ class FaultyPlant:
         The faults; times in breaths are converted with ``period_s``.
     period_s
         Breath period, s (the scenario's ``60 / rate``).
+    start_s
+        Time from the plant's reset to the first breath, s (the loop's start-up at PEEP): fault
+        times, in breaths or seconds, count from the first breath.
 
     Attributes
     ----------
@@ -299,12 +302,18 @@ class FaultyPlant:
         Kinds active at the sample last returned.
     """
 
-    def __init__(self, plant: Plant, schedule: FaultSchedule, period_s: float) -> None:
+    def __init__(
+        self, plant: Plant, schedule: FaultSchedule, period_s: float, start_s: float = 0.0
+    ) -> None:
         self.inner = plant
         self.ts = plant.ts
         self.schedule = schedule
         self._faults = [f for f in schedule.fault if f.kind != "rate"]
-        self._windows = [f.window(period_s) for f in self._faults]
+        # fault times count from the first breath, which starts start_s after the reset
+        self._windows = [
+            (start + start_s, end + start_s)
+            for start, end in (f.window(period_s) for f in self._faults)
+        ]
         if any(f.kind in PHYSICAL_KINDS for f in self._faults):
             if not isinstance(plant, SimulatedPlant):
                 raise ConfigError(

@@ -256,8 +256,9 @@ def run_case(
         if recorder is not None:
             recorder.close()
     data, breaths, events, monitor = result.data, result.breaths, result.events, result.monitor
+    t0 = spec.startup_samples * profile.ts
     figures = _figures(
-        case, profile, monitor, events, data, breaths, result.breath_starts, period_s, reference
+        case, profile, monitor, events, data, breaths, result.breath_starts, period_s, reference, t0
     )
     if record_path is not None:
         figures["record_complete"], figures["record_note"] = _check_record(
@@ -268,11 +269,15 @@ def run_case(
     return figures
 
 
-def _figures(case, profile, monitor, events, data, breaths, breath_starts, period_s, reference):
+def _figures(
+    case, profile, monitor, events, data, breaths, breath_starts, period_s, reference, t0=0.0
+):
+    """Figures of one case; ``t0``: run time of the first breath, s (after the start-up), from
+    which the fault times count."""
     from hil.records import CHANNEL_INDEX as ci
 
     ts = profile.ts
-    windows = [f.window(period_s) for f in case.schedule.fault]
+    windows = [(t0 + a, t0 + b) for a, b in (f.window(period_s) for f in case.schedule.fault)]
     t_fault = min(w[0] for w in windows)
     t_end = max(w[1] for w in windows)
     k_fault = round(t_fault / ts)
