@@ -27,16 +27,59 @@ _PRIMITIVES = {
 }
 
 
+# A plant noise seed travels in the SimControl frame's 32-bit unsigned Seed signal
+# (drivers/blower.dbc), and numpy's default_rng takes any integer >= 0: one range for every rig.
+SEED_MAX = 2**32 - 1
+
+
+def check_seed(seed: object, where: str = "seed") -> int:
+    """``seed`` if it is a plant noise seed every rig accepts, 0 <= seed <= 2**32 - 1.
+
+    Raises
+    ------
+    ConfigError
+        For a non-integer (a bool is not one) or a value out of range, naming ``where``.
+    """
+    accepted = f"an integer 0 to {SEED_MAX}"
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ConfigError(f"{seed!r} is not an integer", where=where, accepted=accepted)
+    if not 0 <= seed <= SEED_MAX:
+        raise ConfigError(f"{seed} is out of range", where=where, accepted=accepted)
+    return seed
+
+
 def load_toml(path: str | Path) -> dict[str, Any]:
-    """Read a TOML file; a missing file or a syntax error is a ConfigError naming the file."""
+    """Read a TOML file strictly.
+
+    Raises
+    ------
+    ConfigError
+        Naming the file, when it is missing, is a directory, cannot be read, is not UTF-8 text
+        (TOML files are UTF-8) or is not valid TOML.
+    """
     path = Path(path)
+    accepted = "a readable UTF-8 TOML file"
     try:
         with path.open("rb") as fh:
             return tomllib.load(fh)
     except FileNotFoundError:
-        raise ConfigError("file not found", where=str(path)) from None
+        raise ConfigError("file not found", where=str(path), accepted=accepted) from None
+    except IsADirectoryError:
+        raise ConfigError(
+            "is a directory, not a file", where=str(path), accepted=accepted
+        ) from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"not UTF-8 text (byte {exc.start}: {exc.object[exc.start : exc.start + 1]!r})",
+            where=str(path),
+            accepted=accepted,
+        ) from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"not valid TOML: {exc}", where=str(path)) from None
+    except OSError as exc:  # permission denied, a FIFO that errors, an I/O error
+        raise ConfigError(
+            f"cannot read: {exc.strerror or exc}", where=str(path), accepted=accepted
+        ) from None
 
 
 def _type_name(tp: Any) -> str:

@@ -57,3 +57,32 @@ class SafetyFault(BenchError):
     """A safety limit or alarm tripped; the rig was (or must be) taken to its safe state."""
 
     exit_code = 3
+
+
+class Interrupted(KeyboardInterrupt):
+    """A termination signal (SIGTERM, SIGHUP) turned into a Ctrl-C, so every path that makes
+    Ctrl-C safe (safe state, an event, the recording's footer) makes these safe too.
+
+    The ``hil`` command installs the handlers that raise it (in the main thread) and exits with
+    ``128 + signum``, as a shell reports a process killed by that signal.
+
+    Parameters
+    ----------
+    signum
+        The signal number, e.g. ``signal.SIGTERM`` (15).
+    """
+
+    def __init__(self, signum: int):
+        import signal
+
+        self.signum = int(signum)
+        try:
+            self.signal_name = signal.Signals(self.signum).name
+        except ValueError:
+            self.signal_name = f"signal {self.signum}"
+        super().__init__(f"interrupted by {self.signal_name}")
+
+    @property
+    def exit_code(self) -> int:
+        """``128 + signum``: 143 for SIGTERM, 129 for SIGHUP."""
+        return 128 + self.signum

@@ -1,38 +1,132 @@
 """The ``hil`` command: one entry point for running, designing, recording and benchmarking.
 
-Each subcommand lives in its own module under :mod:`hil.commands` (benchmarks under
-:mod:`hil.benchmarks`) and exposes ``register(subparsers)``; heavy imports happen inside the
-handlers so ``hil --help`` stays fast.
+Each subcommand lives in its own module under ``hil.commands`` (benchmarks under
+``hil.benchmarks``) and exposes ``register(subparsers)``. Only the module of the command asked for
+is imported (numpy, scipy and the drivers stay unloaded for ``hil --help``); :data:`COMMANDS`
+lists every command with its one-line help for the top-level listing, and a test checks it
+against what each module registers.
+
+Termination signals: SIGTERM and SIGHUP raise :class:`drivers.errors.Interrupted` (a
+``KeyboardInterrupt``) in the main thread, so a run takes the same path as on Ctrl-C (safe state,
+an event, the recording's footer); the command then exits with ``128 + signum`` (143, 129), and
+130 on Ctrl-C. A second SIGTERM or SIGHUP ends the process at once.
+
+This module imports only the standard library at load time, so a Ctrl-C while it loads is rare;
+from :func:`main` on it is always one line, ``hil: interrupted``, and exit 130.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import re
+import signal
 import sys
 
-from drivers.errors import BenchError
-from rc.errors import RCParameterError
-
-# Modules that add subcommands, in the order ``hil --help`` lists them.
-COMMAND_MODULES = (
-    "hil.commands.run",
-    "hil.commands.design",
-    "hil.commands.scenarios",
-    "hil.commands.benchmark",
-    "hil.commands.view",
-    "hil.commands.report",
-    "hil.commands.bench",
+# (command, module that registers it, its one-line help), in the order ``hil --help`` lists them.
+COMMANDS: tuple[tuple[str, str, str], ...] = (
+    (
+        "run",
+        "hil.commands.run",
+        "run the RC beside the integral controller and report per-breath errors",
+    ),
+    ("identify", "hil.commands.design", "measure FRFs of T at PEEP and IPAP of each scenario"),
+    ("design", "hil.commands.design", "design the RC (fit, ZPETC, Q, stability check) from FRFs"),
+    (
+        "scenarios",
+        "hil.commands.scenarios",
+        "list the named patient scenarios, or show one in full",
+    ),
+    ("benchmark", "hil.commands.benchmark", "run a benchmark and print a table or JSON"),
+    ("view", "hil.commands.view", "replay a recorded run (MCAP) in Rerun, or save it as .rrd"),
+    (
+        "report",
+        "hil.commands.report",
+        "write the paper's figures (PNG) and a summary page from a recorded run",
+    ),
+    ("bench", "hil.commands.bench", "serve the virtual rig over CAN and serial"),
 )
+# Kept for callers that iterate the modules (each once, in listing order).
+COMMAND_MODULES = tuple(dict.fromkeys(module for _, module, _ in COMMANDS))
+
+TERMINATION_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+
+# reStructuredText in docstrings used as help: ``literal``, :role:`target`, :role:`~a.b.name`,
+# :role:`title <target>`, and the ``::`` that opens a literal block.
+_RST_LITERAL = re.compile(r"``(.+?)``", re.DOTALL)
+_RST_ROLE = re.compile(r":[a-z]+(?::[a-z]+)?:`(~?)([^`<]*?)(?:\s*<[^`>]*>)?`")
+_RST_LITERAL_BLOCK = re.compile(r"(\S)::$", re.MULTILINE)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+def strip_rst(text: str) -> str:
+    """``text`` without reStructuredText markup, as a terminal shows it.
+
+    ``x`` (double back-quotes) becomes x; ``:class:`a.b.C``` becomes a.b.C, with a leading ``~``
+    just C, and ``:ref:`title <target>``` the title; a paragraph's closing ``::`` becomes ``:``.
+    """
+
+    def role(m: re.Match) -> str:
+        target = m.group(2).strip()
+        return target.rsplit(".", 1)[-1] if m.group(1) else target
+
+    text = _RST_LITERAL.sub(r"\1", text)
+    text = _RST_ROLE.sub(role, text)
+    return _RST_LITERAL_BLOCK.sub(r"\1:", text)
+
+
+class HilArgumentParser(argparse.ArgumentParser):
+    """An ArgumentParser whose help shows no RST markup and whose errors are one line.
+
+    Subparsers are made of the same class (argparse uses ``type(self)``), so every ``hil``
+    command and benchmark gets both.
+    """
+
+    def format_help(self) -> str:
+        return strip_rst(super().format_help())
+
+    def format_usage(self) -> str:
+        return strip_rst(super().format_usage())
+
+    def error(self, message: str):
+        """One line on stderr naming the option and what is accepted; exit 2."""
+        message = " ".join(message.split())
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+def _chosen_command(argv: list[str]) -> str | None:
+    """The command named on the command line (the top-level parser has no option but -h)."""
+    for token in argv:
+        if not token.startswith("-"):
+            return token
+        if token == "--":
+            return None
+    return None
+
+
+def build_parser(argv: list[str] | None = None, *, full: bool = False) -> argparse.ArgumentParser:
+    """The ``hil`` parser, with the real parser of the command ``argv`` names (or of every
+    command with ``full``) and a placeholder carrying the one-line help for the others.
+
+    Parameters
+    ----------
+    argv
+        The arguments (without the program name) the parser is built for; only the command they
+        name is imported.
+    full
+        Import and register every command (for tests and documentation).
+    """
+    parser = HilArgumentParser(
         prog="hil",
         description="Ventilator repetitive-control bench: run, identify, design, benchmark.",
     )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
+    chosen = None if full else _chosen_command(list(argv or []))
+    wanted = [
+        module
+        for module in COMMAND_MODULES
+        if full or any(name == chosen and mod == module for name, mod, _ in COMMANDS)
+    ]
+    for name in wanted:
         try:
             module = importlib.import_module(name)
         except ModuleNotFoundError as exc:
@@ -40,26 +134,76 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         module.register(subparsers)
+    for name, _, help_text in COMMANDS:
+        if name not in subparsers.choices:
+            subparsers.add_parser(name, help=help_text, add_help=False)
     return parser
 
 
+def _raise_interrupted(signum: int, frame) -> None:
+    from drivers.errors import Interrupted
+
+    signal.signal(signum, signal.SIG_DFL)  # a second one ends the process at once
+    raise Interrupted(signum)
+
+
+def _install_signal_handlers() -> dict[int, object]:
+    """SIGTERM and SIGHUP raise Interrupted in the main thread; returns the old handlers."""
+    old = {}
+    for sig in TERMINATION_SIGNALS:
+        try:
+            old[sig] = signal.signal(sig, _raise_interrupted)
+        except ValueError:  # not the main thread (main() called from a worker): leave them
+            break
+    return old
+
+
+def _restore_signal_handlers(old: dict[int, object]) -> None:
+    for sig, handler in old.items():
+        signal.signal(sig, handler)
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "handler", None):
-        parser.print_help()
-        return 2
+    """Run the ``hil`` command; returns its exit code (2 for bad input, 3 for a fault during a
+    run, 130 on Ctrl-C, 128 + signum on SIGTERM or SIGHUP)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    old_handlers = _install_signal_handlers()
+    command = "hil"
     try:
+        parser = build_parser(argv)
+        args = parser.parse_args(argv)
+        if args.command:
+            command = f"hil {args.command}"
+        if not getattr(args, "handler", None):
+            parser.print_help()
+            return 2
         return int(args.handler(args) or 0)
-    except BenchError as exc:
-        print(f"hil {args.command}: error: {exc}", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        signal_name = getattr(exc, "signal_name", None)
+        note = f" ({signal_name})" if signal_name else ""
+        print(f"{command}: interrupted{note}", file=sys.stderr)
+        return int(getattr(exc, "exit_code", 130))
+    except Exception as exc:
+        code = _user_error_exit_code(exc)
+        if code is None:
+            raise
+        print(f"{command}: error: {exc}", file=sys.stderr)
+        return code
+    finally:
+        _restore_signal_handlers(old_handlers)
+
+
+def _user_error_exit_code(exc: Exception) -> int | None:
+    """The exit code of an error a person can act on, or None for a bug (which shows its
+    traceback). rc is looked up only if it was imported: an RC error cannot come from elsewhere."""
+    from drivers.errors import BenchError
+
+    if isinstance(exc, BenchError):
         return exc.exit_code
-    except RCParameterError as exc:  # a design, profile or controller parameter: user input
-        print(f"hil {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"hil {args.command}: interrupted", file=sys.stderr)
-        return 130
+    rc_errors = sys.modules.get("rc.errors")
+    if rc_errors is not None and isinstance(exc, rc_errors.RCParameterError):
+        return 2  # a design, profile or controller parameter: user input
+    return None
 
 
 if __name__ == "__main__":

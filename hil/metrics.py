@@ -17,7 +17,7 @@ import numpy as np
 SETTLING_BAND_FRACTION = 0.05
 
 METRIC_UNITS = {
-    "breath": "",
+    "breath": "",  # the breath's number, counted from 1
     "e2_sensor": "mbar",
     "e2_patient": "mbar",
     "rms_sensor": "mbar",
@@ -54,7 +54,7 @@ def _settling_time(measured: np.ndarray, ipap: float, band: float, ts: float) ->
 
 
 def breath_metrics(
-    breath: int,
+    index: int,
     target: np.ndarray,
     measured: np.ndarray,
     p_aw: np.ndarray,
@@ -69,8 +69,8 @@ def breath_metrics(
 
     Parameters
     ----------
-    breath
-        Breath index (0-based).
+    index
+        Breath index in the run (0-based); the result's ``"breath"`` is ``index + 1``.
     target, measured, p_aw, volume
         Samples of the breath, shape ``(N,)``: target and measured airway pressure (mbar), true
         airway pressure at the patient (mbar; NaN where unknown) and lung volume (L; NaN where
@@ -85,9 +85,11 @@ def breath_metrics(
     Returns
     -------
     dict
-        Keys and units in :data:`METRIC_UNITS`. Overshoot is the peak measured pressure above IPAP
-        during inspiration; undershoot the lowest below PEEP during expiration (both >= 0).
-        Rise and settling times are those of the measured pressure in inspiration.
+        Keys and units in :data:`METRIC_UNITS`; ``"breath"`` is the breath's number counted
+        from 1 (an int, as the run table shows it), every other value a float. Overshoot is
+        the peak measured pressure above IPAP during inspiration; undershoot the lowest below
+        PEEP during expiration (both >= 0). Rise and settling times are those of the measured
+        pressure in inspiration.
     """
     e_sensor = target - measured
     e_patient = target - p_aw
@@ -96,7 +98,7 @@ def breath_metrics(
     expi = measured[inspiratory_samples:]
     e2_patient = float(np.sqrt(np.sum(e_patient**2)))
     return {
-        "breath": float(breath),
+        "breath": int(index) + 1,
         "e2_sensor": float(np.sqrt(np.sum(e_sensor**2))),
         "e2_patient": e2_patient,
         "rms_sensor": float(np.sqrt(np.mean(e_sensor**2))),
@@ -112,11 +114,26 @@ def breath_metrics(
     }
 
 
-def convergence_breath(e2: np.ndarray, tolerance: float = 0.10, final_breaths: int = 3) -> int:
-    """First breath (1-based) from which the error 2-norm stays within ``tolerance`` of its final
-    value (the mean of the last ``final_breaths`` breaths), i.e. ``e2[b] <= (1 + tol) * final``.
+def convergence_breath(
+    e2: np.ndarray, tolerance: float = 0.10, final_breaths: int = 3
+) -> int | None:
+    """First breath (counted from 1) from which the error 2-norm stays within ``tolerance`` of
+    its final value (the mean of the last ``final_breaths`` breaths): ``e2[b] <= (1 + tol) *
+    final`` for this breath and every later one.
+
+    Returns
+    -------
+    int or None
+        A breath of the run, 1 to ``len(e2)``; None when the last breath itself is outside the
+        band (the error still grows: it has not settled) or there is no breath.
     """
     e2 = np.asarray(e2, dtype=float)
+    if e2.size == 0:
+        return None
     final = float(np.mean(e2[-final_breaths:]))
-    outside = np.flatnonzero(e2 > (1.0 + tolerance) * final)
-    return int(outside[-1] + 2) if outside.size else 1
+    outside = np.flatnonzero(~(e2 <= (1.0 + tolerance) * final))  # NaN counts as outside
+    if not outside.size:
+        return 1
+    if outside[-1] == e2.size - 1:
+        return None
+    return int(outside[-1]) + 2

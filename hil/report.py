@@ -330,6 +330,8 @@ def write_report(recording, out_dir: str | Path) -> Report:
 
 
 def _fmt(x: Any) -> str:
+    if x is None:
+        return "n/a"
     if isinstance(x, float):
         return f"{x:.4g}"
     return str(x)

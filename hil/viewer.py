@@ -57,7 +57,8 @@ def replay(
         breaths = recording.breaths.get(controller, [])
         for metrics in breaths:
             # A breath's metrics are shown at the time of its last sample.
-            idx = np.flatnonzero(columns["breath"] == metrics.get("breath", -1))
+            # metrics count breaths from 1, the sample column from 0
+            idx = np.flatnonzero(columns["breath"] == metrics.get("breath", 0) - 1)
             t = float(columns["t"][idx[-1]]) if idx.size else 0.0
             logger.log_breath(controller, metrics, t)
         summary["breaths"][controller] = len(breaths)

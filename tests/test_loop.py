@@ -92,7 +92,7 @@ def test_every_sample_reaches_the_sinks_in_blocks_and_every_breath_is_reported()
     assert sum(b.data.shape[1] for b in sink.blocks) == result.data.shape[1] == 2400
     assert all(b.data.shape == (len(SAMPLE_CHANNELS), BLOCK_SAMPLES) for b in sink.blocks[:-1])
     np.testing.assert_array_equal(np.hstack([b.data for b in sink.blocks]), result.data)
-    assert [m["breath"] for _, m in sink.breaths] == [0.0, 1.0, 2.0, 3.0]
+    assert [m["breath"] for _, m in sink.breaths] == [1, 2, 3, 4]  # counted from 1, as the table
     assert result.metric("e2_sensor")[-1] < result.metric("e2_sensor")[0]
     t = result.data[CHANNEL_INDEX["t"]]
     assert t[1] - t[0] == pytest.approx(0.002)

@@ -219,6 +219,128 @@ class FaultSchedule:
         )
 
 
+@dataclass(frozen=True)
+class RateSegment:
+    """Consecutive breaths at one rate: what a loop runs between two rate changes.
+
+    Attributes
+    ----------
+    first_breath
+        Index (0-based) of the segment's first breath in the run.
+    n_breaths
+        Breaths in the segment (>= 1).
+    scenario
+        The run's scenario with this segment's ``ventilation.rate_per_min``; its
+        ``samples_per_breath`` is the period the controller takes (``set_period``) at the
+        segment's first sample.
+    """
+
+    first_breath: int
+    n_breaths: int
+    scenario: Scenario
+
+
+def rate_segments(
+    schedule: FaultSchedule, scenario: Scenario, n_breaths: int
+) -> tuple[RateSegment, ...]:
+    """The run of ``n_breaths`` breaths cut at the schedule's rate changes, at breath boundaries.
+
+    A change in breaths (``rate@6,rate_per_min=30``) is applied at the start of that breath of
+    the run (0-based: breath 6 is the run's 7th), which must be a whole number; the faults
+    benchmark applies its single change the same way. A change in seconds (``rate@12s,...``)
+    must fall within half a sample of a breath boundary of the run as it is then (each segment's
+    period is its ``samples_per_breath * ts``). Every change is after breath 0 and before the
+    last breath, one per boundary, in time order.
+
+    Parameters
+    ----------
+    schedule
+        The faults; only its ``rate`` changes are used.
+    scenario
+        The run's scenario (its rate is the first segment's).
+    n_breaths
+        Breaths in the whole run (>= 1).
+
+    Returns
+    -------
+    tuple of RateSegment
+        One segment with the whole run when there is no rate change.
+
+    Raises
+    ------
+    ConfigError
+        Naming the change: not on a breath boundary (giving the nearest ones), at the run's
+        start or at or after its last breath, two changes on one boundary, or a rate the scenario
+        cannot take (e.g. Ti not shorter than the new period).
+    """
+    from virtual_bench.scenarios import with_overrides
+
+    period0 = scenario.samples_per_breath * scenario.ts
+    rates = [f for f in schedule.fault if f.kind == "rate"]
+    # time order; a change in breaths is ordered by its time at the first rate (ties: as given)
+    rates.sort(key=lambda f: f.start_s if f.start_s is not None else f.start_breath * period0)
+    segments: list[RateSegment] = []
+    first, t_first, current = 0, 0.0, scenario
+    for spec in rates:
+        rate = float(spec.rate_per_min)
+        period = current.samples_per_breath * current.ts
+        if spec.start_breath is not None:
+            where = f"--fault rate@{spec.start_breath:g},rate_per_min={rate:g}"
+            b = round(spec.start_breath)
+            if abs(spec.start_breath - b) > 1e-9:
+                raise ConfigError(
+                    f"breath {spec.start_breath:g} is not a breath boundary",
+                    where=where,
+                    accepted=f"a whole breath, e.g. {math.floor(spec.start_breath)} or "
+                    f"{math.floor(spec.start_breath) + 1}",
+                )
+        else:
+            where = f"--fault rate@{spec.start_s:g}s,rate_per_min={rate:g}"
+            offset = (spec.start_s - t_first) / period
+            b = first + round(offset)
+            if abs(offset - round(offset)) * period > 0.5 * current.ts:
+                before = t_first + math.floor(offset) * period
+                raise ConfigError(
+                    f"{spec.start_s:g} s is not at a breath boundary",
+                    where=where,
+                    accepted=f"a breath boundary, e.g. {before:g} s or {before + period:g} s",
+                )
+        if b <= first:
+            what = "the run's start" if b == 0 else "the boundary of the change before it"
+            raise ConfigError(
+                f"a rate change at breath {b}: {what}",
+                where=where,
+                accepted="one change per boundary, after breath 0 "
+                "(to run at another rate from the start: --set ventilation.rate_per_min=...)",
+            )
+        if b >= n_breaths:
+            raise ConfigError(
+                f"a rate change at breath {b} of a {n_breaths}-breath run never happens",
+                where=where,
+                accepted=f"a change at breath 1 to {n_breaths - 1}",
+            )
+        try:
+            changed = with_overrides(scenario, {"ventilation.rate_per_min": rate})
+        except ConfigError as exc:
+            raise ConfigError(
+                exc.message, where=f"{where}: {exc.where}", accepted=exc.accepted
+            ) from None
+        segments.append(RateSegment(first, b - first, current))
+        t_first += (b - first) * period
+        first, current = b, changed
+    segments.append(RateSegment(first, n_breaths - first, current))
+    return tuple(segments)
+
+
+def segment_start_samples(segments: Iterable[RateSegment]) -> list[int]:
+    """The sample index at which each segment starts (the run's sample clock)."""
+    starts, k = [], 0
+    for seg in segments:
+        starts.append(k)
+        k += seg.n_breaths * seg.scenario.samples_per_breath
+    return starts
+
+
 def schedule_from_mapping(data: Mapping[str, Any], where: str = "<faults>") -> FaultSchedule:
     """A :class:`FaultSchedule` from a mapping (a TOML document), strictly."""
     faults = data.get("fault", [])

@@ -58,6 +58,7 @@ and 0.7 us more for :meth:`SimulatedPlant.truth` on this machine (timeit, median
 from __future__ import annotations
 
 import importlib
+import inspect
 import math
 from collections.abc import Callable
 
@@ -419,14 +420,53 @@ PlantFactory = Callable[[Scenario], Plant]
 _SPEC_FORMAT = "package.module:factory, where factory(scenario) returns a Plant"
 
 
-def load_plant_factory(spec: str) -> PlantFactory:
+class UserPlantFactory:
+    """A user's plant factory loaded from ``package.module:factory``, named by its spec.
+
+    Calling it calls the factory; any exception the user's code raises becomes a
+    :class:`~drivers.errors.ConfigError` naming the spec (a bug in a plant model is the user's
+    input, not the bench's), so the ``hil`` command says it in one line.
+    """
+
+    def __init__(self, spec: str, factory: Callable[[Scenario], Plant]) -> None:
+        self.spec = spec
+        self.factory = factory
+        self.__qualname__ = spec
+
+    def __call__(self, scenario: Scenario) -> Plant:
+        try:
+            return self.factory(scenario)
+        except ConfigError as exc:
+            raise ConfigError(
+                f"plant factory {self.spec!r}: {exc.message}",
+                where=exc.where or "--plant",
+                accepted=exc.accepted,
+            ) from exc
+        except Exception as exc:
+            raise ConfigError(
+                f"plant factory {self.spec!r} failed: {type(exc).__name__}: {exc}",
+                where="--plant",
+                accepted=_SPEC_FORMAT,
+            ) from exc
+
+    def __repr__(self) -> str:
+        return f"UserPlantFactory({self.spec!r})"
+
+
+def load_plant_factory(spec: str) -> UserPlantFactory:
     """Import a user's plant factory named ``"package.module:factory"``.
+
+    Returns
+    -------
+    UserPlantFactory
+        Calls the factory; its exceptions become ConfigErrors naming ``spec``.
 
     Raises
     ------
     ConfigError
-        When the spec is malformed, the module does not import, the attribute is missing, or it
-        is not callable (naming the spec and what is accepted).
+        When the spec is malformed, the module does not import, the attribute is missing, it
+        is not callable, or its signature cannot take one argument (the scenario), naming the
+        spec and what is accepted.
     """
     if not isinstance(spec, str):
         raise ConfigError(
@@ -462,7 +502,21 @@ def load_plant_factory(spec: str) -> PlantFactory:
             where="--plant",
             accepted=_SPEC_FORMAT,
         )
-    return factory
+    try:
+        signature = inspect.signature(factory)
+    except (TypeError, ValueError):  # some builtins have no signature: the call will tell
+        signature = None
+    if signature is not None:
+        try:
+            signature.bind(None)
+        except TypeError:
+            raise ConfigError(
+                f"{spec!r} cannot be called with one argument (the scenario): "
+                f"its signature is {signature}",
+                where="--plant",
+                accepted=_SPEC_FORMAT,
+            ) from None
+    return UserPlantFactory(spec.strip(), factory)
 
 
 def build_plant(scenario: Scenario, factory: PlantFactory = make_plant) -> Plant:
@@ -471,10 +525,11 @@ def build_plant(scenario: Scenario, factory: PlantFactory = make_plant) -> Plant
     Raises
     ------
     ConfigError
-        When the result lacks ``ts``/``reset``/``step``/``truth`` or runs at another sample time.
+        When the result lacks ``ts``/``reset``/``step``/``truth`` or runs at another sample time,
+        or when a user's factory (:class:`UserPlantFactory`) raises.
     """
     plant = factory(scenario)
-    name = getattr(factory, "__qualname__", repr(factory))
+    name = getattr(factory, "spec", None) or getattr(factory, "__qualname__", repr(factory))
     if not isinstance(plant, Plant):
         missing = [m for m in ("ts", "reset", "step", "truth") if not hasattr(plant, m)]
         raise ConfigError(
@@ -482,7 +537,11 @@ def build_plant(scenario: Scenario, factory: PlantFactory = make_plant) -> Plant
             where="--plant",
             accepted="an object with ts, reset(seed), step(command), truth() (protocol.Plant)",
         )
-    if not math.isclose(float(plant.ts), scenario.ts, rel_tol=1e-9):
+    try:
+        ts = float(plant.ts)
+    except (TypeError, ValueError):
+        ts = math.nan
+    if not math.isclose(ts, scenario.ts, rel_tol=1e-9):
         raise ConfigError(
             f"plant factory {name} returned a plant at ts = {plant.ts!r} s",
             where="--plant",

@@ -64,6 +64,10 @@ A TOML file (any name given to :func:`get_scenario` that ends in ``.toml`` or is
 Unknown keys (at any level) are errors naming the key and the file. Single values are changed
 with :func:`with_overrides` (``{"patient.resistance": 20}``), e.g. from ``--set KEY=VALUE`` on the
 command line (:func:`parse_overrides`).
+
+Switching ``leak.kind`` (in a file or with ``--set leak.kind=linear``) without giving ``leak.k``
+converts the coefficient so the leak keeps its flow at 20 mbar (orifice 0.1 L/s/sqrt(mbar) ->
+linear 0.0221 L/s/mbar): the two kinds' ``k`` have different units.
 """
 
 from __future__ import annotations
@@ -330,6 +334,44 @@ class Leak:
         if self.kind == "linear":
             return self.k * p_mbar
         return self.k * p_mbar / math.sqrt(abs(p_mbar) + self.p_laminar_mbar)
+
+
+# Pressure at which a leak whose kind is switched keeps its flow (the +linear-leak variant's).
+LEAK_REFERENCE_MBAR = 20.0
+
+
+def _leak_changes(base: Leak, changes: Mapping[str, Any], where: str = "leak") -> dict[str, Any]:
+    """``changes`` to ``base``'s fields, plus the coefficient a switch of ``kind`` needs.
+
+    An orifice ``k`` (L/s/sqrt(mbar)) read as a linear one (L/s/mbar) gives another leak
+    altogether (the default 0.1 becomes 2 L/s at 20 mbar, which the safety monitor takes for
+    an occlusion); so when ``kind`` changes and ``k`` is not given, ``k`` is converted to give
+    the same flow at :data:`LEAK_REFERENCE_MBAR` (20 mbar), with ``base``'s ``p_laminar_mbar``.
+
+    Raises
+    ------
+    ConfigError
+        When the converted coefficient is out of the new kind's range (naming ``leak.k`` to set).
+    """
+    changes = dict(changes)
+    kind = changes.get("kind", base.kind)
+    if kind == base.kind or "k" in changes or kind not in LEAK_KINDS:
+        return changes
+    p, p_lam = LEAK_REFERENCE_MBAR, changes.get("p_laminar_mbar", base.p_laminar_mbar)
+    if not isinstance(p_lam, int | float) or isinstance(p_lam, bool) or not p_lam > 0:
+        return changes  # Leak's own validation names the bad p_laminar_mbar
+    flow = base.flow(p)
+    k = flow / p if kind == "linear" else flow * math.sqrt(p + p_lam) / p
+    unit = "L/s/mbar" if kind == "linear" else "L/s/sqrt(mbar)"
+    if not 0 <= k <= 2:
+        raise ConfigError(
+            f"a {kind} leak with the {base.kind} leak's flow at {p:g} mbar "
+            f"({flow:.3g} L/s) needs k = {k:.3g} {unit}, out of range",
+            where=f"{where}.k",
+            accepted=f"set {where}.k with {where}.kind, 0 <= k <= 2 {unit}",
+        )
+    changes["k"] = k
+    return changes
 
 
 @dataclass(frozen=True)
@@ -699,6 +741,8 @@ def scenario_from_mapping(
                     where=f"{where}:{attr}",
                     accepted=", ".join(f.name for f in dataclasses.fields(cls)),
                 )
+            if attr == "leak" and table:
+                table = _leak_changes(base.leak if base is not None else Leak(), table)
             merged.update(table or {})
             if table is None and base is None:
                 parts[attr] = cls()
@@ -791,6 +835,8 @@ def with_overrides(scenario: Scenario, overrides: Mapping[str, Any]) -> Scenario
                 f"unknown scenario key {key!r}", where="override", accepted=", ".join(accepted)
             )
         changes.setdefault(part, {})[fname] = _override_value(key, raw, hints[fname])
+    if "leak" in changes:
+        changes["leak"] = _leak_changes(scenario.leak, changes["leak"])
     parts = {
         part: dataclasses.replace(getattr(scenario, part), **values)
         for part, values in changes.items()

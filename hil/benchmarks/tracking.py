@@ -173,7 +173,8 @@ def _target_checks(cases: list[dict]) -> dict:
     iso = [c for c in cases if c["group"] == "iso"]
     checks = {
         "paper_converged_by_breath_5": all(
-            c["converged_breath"] <= TARGET_CONVERGED_BREATH for c in paper50
+            c["converged_breath"] is not None and c["converged_breath"] <= TARGET_CONVERGED_BREATH
+            for c in paper50
         ),
         "paper_ratio_30_at_least_10": all(c["ratio_30"] >= TARGET_RATIO_PAPER for c in paper50),
     }

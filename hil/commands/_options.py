@@ -1,16 +1,40 @@
 """Command-line options shared by the commands that run a plant (run, identify, benchmarks), and
-their resolution into the objects the runs take. Resolved once, here, at the edge."""
+their resolution into the objects the runs take. Resolved once, here, at the edge.
+
+Imports of numpy and the plant happen inside the functions that need them, so a command's
+``--help`` (which imports its module, hence this one) stays fast.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+from drivers.config import SEED_MAX, check_seed
 from drivers.errors import ConfigError
-from hil.records import RecordSink
-from virtual_bench.plant import PlantFactory, load_plant_factory, make_plant
-from virtual_bench.scenarios import Scenario, get_scenario, parse_overrides, with_overrides
+
+if TYPE_CHECKING:
+    from hil.records import RecordSink
+    from virtual_bench.faults import FaultSchedule
+    from virtual_bench.plant import PlantFactory
+    from virtual_bench.scenarios import Scenario
+
+
+def seed_value(text: str) -> int:
+    """argparse ``type`` of a plant noise seed: an integer 0 .. 2**32 - 1 (what every rig takes,
+    see :func:`drivers.config.check_seed`)."""
+    try:
+        seed = int(text, 10)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not an integer (accepted: an integer 0 to {SEED_MAX})"
+        ) from None
+    try:
+        return check_seed(seed, where="--seed")
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(f"{exc.message} (accepted: {exc.accepted})") from None
 
 
 def add_plant_options(parser: argparse.ArgumentParser, default_scenario: str | None) -> None:
@@ -34,7 +58,12 @@ def add_plant_options(parser: argparse.ArgumentParser, default_scenario: str | N
         metavar="MODULE:FACTORY",
         help="your own plant model: factory(scenario) returns a virtual_bench Plant",
     )
-    parser.add_argument("--seed", type=int, default=0, help="plant noise seed (default 0)")
+    parser.add_argument(
+        "--seed",
+        type=seed_value,
+        default=0,
+        help=f"plant noise seed, 0 to {SEED_MAX} (default 0)",
+    )
 
 
 def add_fault_options(parser: argparse.ArgumentParser) -> None:
@@ -51,32 +80,116 @@ def add_fault_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--faults", metavar="FILE.toml", help="inject the faults of a schedule file")
 
 
-def resolve_fault_factory(args: argparse.Namespace, factory: PlantFactory) -> PlantFactory:
-    """``factory`` wrapped in a :class:`virtual_bench.faults.FaultyPlant` when faults are asked."""
+def resolve_fault_schedule(args: argparse.Namespace) -> FaultSchedule | None:
+    """The faults asked for with ``--faults FILE`` and ``--fault`` (the file's first), or None.
+
+    A faults file's ``scenario`` and ``breaths`` keys name what the schedule was written for;
+    they must agree with the run's ``--scenario`` and ``--breaths`` (compared as scenarios, so
+    ``pediatric`` and a TOML file with the same values agree), or the run is refused naming the
+    key and the option to pass: never silently ignored.
+
+    Raises
+    ------
+    ConfigError
+        For a bad file or option, or a file whose scenario or breaths differ from the run's.
+    """
     if not args.fault_options and not args.faults:
-        return factory
-    from virtual_bench.faults import (
-        FaultSchedule,
-        FaultyPlant,
-        load_fault_file,
-        schedules_from_options,
-    )
+        return None
+    from virtual_bench.faults import FaultSchedule, load_fault_file, schedules_from_options
 
     specs = schedules_from_options(args.fault_options).fault
     if args.faults:
-        specs = load_fault_file(args.faults).fault + specs
-    if any(f.kind == "rate" for f in specs):
-        raise ConfigError(
-            "a rate change needs a loop that changes the period mid-run",
-            where="--fault rate",
-            accepted="the other fault kinds here; rate changes in `hil benchmark faults`",
+        from_file = load_fault_file(args.faults)
+        _check_fault_file_settings(args, from_file)
+        specs = from_file.fault + specs
+    return FaultSchedule(name="hil run", fault=specs)
+
+
+def _check_fault_file_settings(args: argparse.Namespace, schedule: FaultSchedule) -> None:
+    from virtual_bench.scenarios import get_scenario
+
+    path = args.faults
+    if schedule.scenario is not None:
+        run_scenario = getattr(args, "scenario", None)
+        same = run_scenario is not None and (
+            run_scenario == schedule.scenario
+            or get_scenario(run_scenario) == get_scenario(schedule.scenario)
         )
-    schedule = FaultSchedule(name="hil run", fault=specs)
+        if not same:
+            raise ConfigError(
+                f"the schedule is for scenario {schedule.scenario!r}, this run is on "
+                f"{run_scenario!r}",
+                where=f"{path}:scenario",
+                accepted=f"--scenario {schedule.scenario}, or no scenario key in the file",
+            )
+    if schedule.breaths is not None:
+        run_breaths = getattr(args, "breaths", None)
+        if run_breaths != schedule.breaths:
+            raise ConfigError(
+                f"the schedule is for {schedule.breaths} breaths, this run has {run_breaths}",
+                where=f"{path}:breaths",
+                accepted=f"--breaths {schedule.breaths}, or no breaths key in the file",
+            )
 
-    def faulty(scenario: Scenario):
-        return FaultyPlant(factory(scenario), schedule, scenario.ventilation.period_s)
 
-    return faulty
+def resolve_fault_factory(
+    args: argparse.Namespace,
+    factory: PlantFactory,
+    *,
+    scenario: Scenario | None = None,
+    rate_changes: bool = False,
+) -> PlantFactory:
+    """``factory`` wrapped in a :class:`virtual_bench.faults.FaultyPlant` when faults are asked,
+    checked by building one plant before anything runs or is recorded.
+
+    Parameters
+    ----------
+    args
+        The parsed options (``--fault``, ``--faults``, ``--scenario``, ``--set``, ``--breaths``).
+    factory
+        The healthy plant's factory (:func:`resolve_plant_factory`).
+    scenario
+        The scenario the run uses; default: resolved from ``args.scenario`` and ``args.overrides``.
+        The returned factory is called once with it, so a factory that raises or returns no
+        Plant, and a fault that cannot apply to that plant, are refused up front.
+    rate_changes
+        True when the caller's loop applies the schedule's ``rate`` changes (at breath
+        boundaries, from :func:`virtual_bench.faults.rate_segments`); otherwise a rate change is
+        refused rather than ignored.
+
+    Raises
+    ------
+    ConfigError
+        A bad fault, a plant that cannot be built, or a rate change the caller cannot apply.
+    """
+    from virtual_bench.plant import build_plant
+
+    schedule = resolve_fault_schedule(args)
+    if scenario is None and getattr(args, "scenario", None) is not None:
+        scenario = resolve_scenario(args.scenario, getattr(args, "overrides", []))
+    if schedule is not None and any(f.kind == "rate" for f in schedule.fault):
+        if not rate_changes:
+            raise ConfigError(
+                "a rate change needs a loop that changes the period mid-run",
+                where="--fault rate",
+                accepted="the other fault kinds here; rate changes in `hil benchmark faults`",
+            )
+        if scenario is not None and getattr(args, "breaths", None) is not None:
+            from virtual_bench.faults import rate_segments
+
+            rate_segments(schedule, scenario, args.breaths)  # validates every change
+    if schedule is not None:
+        from virtual_bench.faults import FaultyPlant
+
+        healthy = factory
+
+        def faulty(scenario: Scenario):
+            return FaultyPlant(healthy(scenario), schedule, scenario.ventilation.period_s)
+
+        factory = faulty
+    if scenario is not None:
+        build_plant(scenario, factory)  # refused here, before the run starts, if it cannot be
+    return factory
 
 
 def add_record_options(parser: argparse.ArgumentParser) -> None:
@@ -92,12 +205,26 @@ def add_record_options(parser: argparse.ArgumentParser) -> None:
 
 
 def resolve_scenario(name: str, overrides: list[str]) -> Scenario:
+    """The scenario ``name`` (a named one with variants, or a TOML file) with ``--set``
+    overrides applied; a ConfigError names the key or file and what is accepted."""
+    from virtual_bench.scenarios import get_scenario, parse_overrides, with_overrides
+
     scenario = get_scenario(name)
     return with_overrides(scenario, parse_overrides(overrides)) if overrides else scenario
 
 
-def resolve_plant_factory(spec: str | None) -> PlantFactory:
-    return make_plant if spec is None else load_plant_factory(spec)
+def resolve_plant_factory(spec: str | None, scenario: Scenario | None = None) -> PlantFactory:
+    """The plant factory of ``--plant MODULE:FACTORY`` (default the built-in plant).
+
+    With ``scenario``, one plant is built from it at once, so a factory that raises or returns
+    no Plant at the scenario's sample time is a ConfigError before any work starts.
+    """
+    from virtual_bench.plant import build_plant, load_plant_factory, make_plant
+
+    factory = make_plant if spec is None else load_plant_factory(spec)
+    if scenario is not None:
+        build_plant(scenario, factory)
+    return factory
 
 
 def open_sinks(args: argparse.Namespace, prefix: str, *, lockstep: bool) -> list[RecordSink]:

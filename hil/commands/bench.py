@@ -13,7 +13,7 @@ import argparse
 import dataclasses
 import sys
 
-from hil.commands._options import add_record_options, close_sinks, open_sinks
+from hil.commands._options import add_record_options, close_sinks, open_sinks, seed_value
 
 DEFAULT_SERIAL = "/tmp/vent-rc-sensor"
 
@@ -47,7 +47,9 @@ def register(subparsers) -> None:
         default="lockstep",
         help="lockstep: one sample per command; realtime: 500 Hz wall clock",
     )
-    serve.add_argument("--seed", type=int, default=0, help="plant noise seed (default 0)")
+    serve.add_argument(
+        "--seed", type=seed_value, default=0, help="plant noise seed, 0 to 2**32-1 (default 0)"
+    )
     serve.add_argument(
         "--rig",
         metavar="FILE",
@@ -58,6 +60,43 @@ def register(subparsers) -> None:
     add_record_options(serve)
     serve.set_defaults(handler=serve_command)
     parser.set_defaults(handler=lambda args: parser.print_help() or 2)
+
+
+def check_serial_link_path(path: str) -> str:
+    """``path`` if the sensor's pty can be linked there: its directory exists and is writable,
+    and nothing but a symlink (which is replaced) is at the path.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``--serial`` and the path, with what is accepted.
+    """
+    import os
+    from pathlib import Path
+
+    from drivers.errors import ConfigError
+
+    accepted = f"a free path in a writable directory, e.g. {DEFAULT_SERIAL}"
+    link = Path(path)
+    parent = link.parent
+    if not parent.is_dir():
+        what = "does not exist" if not parent.exists() else "is not a directory"
+        raise ConfigError(
+            f"directory {str(parent)!r} {what}", where=f"--serial {path}", accepted=accepted
+        )
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ConfigError(
+            f"directory {str(parent)!r} is not writable",
+            where=f"--serial {path}",
+            accepted=accepted,
+        )
+    if link.exists() and not link.is_symlink():
+        raise ConfigError(
+            "exists and is not a symlink: refusing to replace it",
+            where=f"--serial {path}",
+            accepted=accepted,
+        )
+    return path
 
 
 def serve_command(args: argparse.Namespace) -> int:
@@ -72,7 +111,9 @@ def serve_command(args: argparse.Namespace) -> int:
     )
     from virtual_bench.rig.standalone import parse_can_spec, serve
 
+    # Everything that can be refused is checked before anything is opened or recorded.
     interface, channel = parse_can_spec(args.can)
+    check_serial_link_path(args.serial)
     config = load_rig_config(args.rig) if args.rig else RigConfig()
     virtual = VirtualConfig(
         scenario=args.scenario,
@@ -82,10 +123,17 @@ def serve_command(args: argparse.Namespace) -> int:
         blower=config.virtual.blower,
         sensor_faults=config.virtual.sensor_faults,
     )
+    healthy = build_virtual_plant(virtual)
+    codec = BlowerCodec(config.blower.dbc or None, config.blower.signals)
     from hil.bench_record import RecordingPlant
     from hil.recording import software_versions
 
-    sinks = open_sinks(args, "bench", lockstep=args.clock == "lockstep")
+    bus = open_bus(CanConfig(interface=interface, channel=channel, bitrate=0))
+    try:
+        sinks = open_sinks(args, "bench", lockstep=args.clock == "lockstep")
+    except BaseException:
+        bus.shutdown()
+        raise
     metadata = {
         "command": "hil bench serve",
         "argv": sys.argv[1:],
@@ -95,12 +143,6 @@ def serve_command(args: argparse.Namespace) -> int:
         "clock": args.clock,
         "versions": software_versions(),
     }
-    for sink in sinks:
-        sink.start(metadata, {})
-    # every sample the rig serves, with the ground truth the other process never sees
-    plant = RecordingPlant(build_virtual_plant(virtual), sinks)
-    codec = BlowerCodec(config.blower.dbc or None, config.blower.signals)
-    bus = open_bus(CanConfig(interface=interface, channel=channel, bitrate=0))
 
     def ready(device: str) -> None:
         print(
@@ -109,7 +151,12 @@ def serve_command(args: argparse.Namespace) -> int:
             flush=True,
         )
 
+    plant = None
     try:
+        for sink in sinks:
+            sink.start(metadata, {})
+        # every sample the rig serves, with the ground truth the other process never sees
+        plant = RecordingPlant(healthy, sinks)
         rig = serve(
             plant,
             bus,
@@ -125,7 +172,8 @@ def serve_command(args: argparse.Namespace) -> int:
         )
     finally:
         bus.shutdown()
-        plant.flush()
+        if plant is not None:
+            plant.flush()
         close_sinks(sinks)
     print(f"hil bench serve: stopped: {vars(rig.stats)}", file=sys.stderr, flush=True)
     return 0
