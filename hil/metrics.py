@@ -118,19 +118,23 @@ def convergence_breath(
     e2: np.ndarray, tolerance: float = 0.10, final_breaths: int = 3
 ) -> int | None:
     """First breath (counted from 1) from which the error 2-norm stays within ``tolerance`` of
-    its final value (the mean of the last ``final_breaths`` breaths): ``e2[b] <= (1 + tol) *
-    final`` for this breath and every later one.
+    its final value (the mean of the finite ones of the last ``final_breaths`` breaths):
+    ``e2[b] <= (1 + tol) * final`` for this breath and every later one (NaN never is).
 
     Returns
     -------
     int or None
         A breath of the run, 1 to ``len(e2)``; None when the last breath itself is outside the
-        band (the error still grows: it has not settled) or there is no breath.
+        band (the error still grows: it has not settled), or there is no finite final value.
     """
     e2 = np.asarray(e2, dtype=float)
     if e2.size == 0:
         return None
-    final = float(np.mean(e2[-final_breaths:]))
+    tail = e2[-final_breaths:]
+    tail = tail[np.isfinite(tail)]
+    if tail.size == 0:
+        return None
+    final = float(np.mean(tail))
     outside = np.flatnonzero(~(e2 <= (1.0 + tolerance) * final))  # NaN counts as outside
     if not outside.size:
         return 1

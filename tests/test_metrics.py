@@ -32,7 +32,7 @@ def test_error_norm_of_a_constant_offset_is_offset_times_sqrt_n():
     m = _breath(target - 0.5, target=target)
     assert m["e2_sensor"] == pytest.approx(0.5 * math.sqrt(n), rel=1e-12)
     assert m["rms_sensor"] == pytest.approx(0.5, rel=1e-12)
-    assert m["breath"] == 3
+    assert m["breath"] == 4 and isinstance(m["breath"], int)  # index 3 is the 4th breath
 
 
 def test_patient_error_uses_the_true_airway_pressure():
@@ -76,3 +76,32 @@ def test_convergence_breath():
     # final = 10; 11.5 > 11 so breath 4 is still outside; from breath 5 on within 10 %
     assert convergence_breath(e2) == 5
     assert convergence_breath(np.full(6, 3.0)) == 1
+
+
+def test_convergence_breath_names_only_breaths_of_the_run():
+    # the last breath rises above the band: the error has not settled, no breath is named
+    rising = np.array([100.0, 50.0, 20.0, 11.0, 10.0, 10.0, 10.0, 14.0])
+    final = rising[-3:].mean()  # 11.33; 14 > 1.1 * 11.33 = 12.47
+    assert rising[-1] > 1.1 * final
+    assert convergence_breath(rising) is None
+    assert convergence_breath(np.array([])) is None
+    assert convergence_breath(np.array([5.0, np.nan, 5.0])) == 3  # NaN is outside the band
+    for n in range(1, 12):  # any run: a breath 1 .. n, or None
+        for e2 in (np.linspace(10, 1, n), np.linspace(1, 10, n), np.full(n, 2.0)):
+            b = convergence_breath(e2)
+            assert b is None or 1 <= b <= n
+            if b is not None:  # from breath b on (1-based) every error is within the band
+                final = e2[-3:].mean()
+                assert np.all(e2[b - 1 :] <= 1.1 * final)
+                assert b == 1 or e2[b - 2] > 1.1 * final
+
+
+def test_json_breath_numbers_count_from_1_like_the_table(capsys):
+    import json
+
+    from hil.cli import main
+
+    argv = ["run", "--rig", "direct", "--breaths", "2", "--no-record", "--json"]
+    assert main([*argv, "--controller", "integral"]) == 0
+    per_breath = json.loads(capsys.readouterr().out)["per_breath"]["integral"]
+    assert [b["breath"] for b in per_breath] == [1, 2]

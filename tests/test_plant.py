@@ -479,7 +479,7 @@ def test_same_seed_same_samples_and_reset_restarts_the_sequence():
 
 def test_load_plant_factory_good_spec_returns_the_callable():
     factory = load_plant_factory("virtual_bench.plant:make_plant")
-    assert factory is make_plant
+    assert factory.factory is make_plant and factory.spec == "virtual_bench.plant:make_plant"
     assert isinstance(build_plant(get_scenario("adult"), factory), SimulatedPlant)
 
 
@@ -531,3 +531,47 @@ def test_build_plant_refuses_another_sample_time():
 
     with pytest.raises(ConfigError, match=r"ts = 0\.002"):
         build_plant(get_scenario("adult"), factory)
+
+
+def test_a_user_factory_that_raises_is_a_config_error_naming_the_spec(tmp_path, monkeypatch):
+    (tmp_path / "raising_user_plant.py").write_text(
+        "def factory(scenario):\n    raise ZeroDivisionError('no plant today')\n"
+        "def fussy(scenario):\n"
+        "    from drivers.errors import ConfigError\n"
+        "    raise ConfigError('needs a lung', where='my.lung')\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    factory = load_plant_factory("raising_user_plant:factory")
+    with pytest.raises(ConfigError) as info:
+        build_plant(get_scenario("adult"), factory)
+    assert str(info.value).startswith("--plant: plant factory 'raising_user_plant:factory' failed")
+    assert "ZeroDivisionError: no plant today" in str(info.value)
+    assert isinstance(info.value.__cause__, ZeroDivisionError)  # kept for a debugger
+    with pytest.raises(ConfigError, match=r"my\.lung: plant factory .*fussy.*needs a lung"):
+        build_plant(get_scenario("adult"), load_plant_factory("raising_user_plant:fussy"))
+    sys.modules.pop("raising_user_plant", None)
+
+
+def test_a_factory_that_cannot_take_the_scenario_is_refused_when_loaded_or_called():
+    with pytest.raises(ConfigError, match=r"'os:getcwd' cannot be called with one argument"):
+        load_plant_factory("os:getcwd")
+    factory = load_plant_factory("os.path:join")  # join(scenario) binds, then fails on the type
+    with pytest.raises(ConfigError, match=r"'os.path:join' failed: TypeError"):
+        build_plant(get_scenario("adult"), factory)
+
+
+def test_build_plant_refuses_a_plant_whose_ts_is_not_a_number():
+    class Odd:
+        ts = "fast"
+
+        def reset(self, seed=None):
+            return 0.0
+
+        def step(self, command):
+            return 0.0
+
+        def truth(self):
+            return None
+
+    with pytest.raises(ConfigError, match=r"ts = 'fast'"):
+        build_plant(get_scenario("adult"), lambda scenario: Odd())

@@ -430,3 +430,64 @@ def test_hil_scenarios_table_and_one_scenario_in_full(capsys):
 def test_hil_scenarios_unknown_name_exits_2(capsys):
     assert hil_main(["scenarios", "teenager"]) == 2
     assert "unknown scenario 'teenager'" in capsys.readouterr().err
+
+
+# -- switching the leak kind -------------------------------------------------------------------
+
+
+def test_switching_the_leak_kind_keeps_the_flow_at_20_mbar():
+    base = get_scenario("pediatric")
+    linear = with_overrides(base, {"leak.kind": "linear"}).leak
+    # independently: the orifice law at 20 mbar, 0.1 * 20 / sqrt(20.5), divided by 20 mbar
+    assert linear.kind == "linear"
+    assert linear.k == pytest.approx(0.1 / math.sqrt(20.5), rel=1e-12)
+    assert linear.flow(20.0) == pytest.approx(base.leak.flow(20.0), rel=1e-12)
+    # the shipped variant was made the same way, to 2 digits
+    assert linear.k == pytest.approx(get_scenario("pediatric+linear-leak").leak.k, abs=1e-4)
+    back = with_overrides(with_overrides(base, {"leak.kind": "linear"}), {"leak.kind": "orifice"})
+    assert back.leak.k == pytest.approx(base.leak.k, rel=1e-12)
+
+
+def test_a_leak_coefficient_given_with_the_kind_is_kept():
+    leak = with_overrides(get_scenario("pediatric"), {"leak.kind": "linear", "leak.k": "0.01"}).leak
+    assert (leak.kind, leak.k) == ("linear", 0.01)
+    same = with_overrides(get_scenario("pediatric"), {"leak.kind": "orifice"}).leak
+    assert same == get_scenario("pediatric").leak
+
+
+def test_a_switch_whose_coefficient_would_be_out_of_range_names_leak_k():
+    strong = with_overrides(get_scenario("pediatric"), {"leak.kind": "linear", "leak.k": "1.5"})
+    with pytest.raises(ConfigError) as info:
+        with_overrides(strong, {"leak.kind": "orifice"})
+    assert info.value.where == "leak.k" and "set leak.k with leak.kind" in info.value.accepted
+
+
+@pytest.mark.parametrize("base", ['base = "pediatric"\n', ""])
+def test_a_toml_leak_of_another_kind_converts_the_coefficient(tmp_path, base):
+    body = (
+        ""
+        if base
+        else (
+            "[patient]\nresistance = 50.0\ncompliance = 0.01\n"
+            "[ventilation]\nrate_per_min = 20\npeep_mbar = 5\nipap_mbar = 20\n"
+            "inspiratory_time_s = 1\n"
+        )
+    )
+    path = tmp_path / "linear.toml"
+    path.write_text(f'{base}{body}[leak]\nkind = "linear"\n')
+    leak = get_scenario(path).leak
+    assert leak.kind == "linear" and leak.k == pytest.approx(0.1 / math.sqrt(20.5))
+
+
+# -- files that are not TOML text --------------------------------------------------------------
+
+
+def test_a_scenario_file_that_is_not_utf8_or_a_directory_is_a_config_error(tmp_path):
+    latin = tmp_path / "latin.toml"
+    latin.write_bytes('name = "Jürgen"\n'.encode("latin-1"))
+    folder = tmp_path / "folder.toml"
+    folder.mkdir()
+    with pytest.raises(ConfigError, match="not UTF-8"):
+        get_scenario(latin)
+    with pytest.raises(ConfigError, match="is a directory"):
+        get_scenario(str(folder))

@@ -192,7 +192,11 @@ def register(subparsers) -> None:
         help="scenario (default pediatric), or 'all' for a summary over the 24 named ones",
     )
     parser.add_argument("--breaths", type=int, default=14, help="breaths per case (default 14)")
-    parser.add_argument("--seed", type=int, default=0, help="plant noise seed (default 0)")
+    from hil.commands._options import seed_value
+
+    parser.add_argument(
+        "--seed", type=seed_value, default=0, help="plant noise seed, 0 to 2**32-1 (default 0)"
+    )
     parser.add_argument(
         "--faults",
         dest="fault_files",

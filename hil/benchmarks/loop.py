@@ -54,7 +54,11 @@ def register(subparsers) -> None:
     parser.add_argument("--scenario", default="pediatric", help="scenario (default pediatric)")
     parser.add_argument("--controller", choices=("rc", "integral"), default="rc")
     parser.add_argument("--design", metavar="FILE", help="RC design (default: the shipped one)")
-    parser.add_argument("--seed", type=int, default=0, help="plant noise seed (default 0)")
+    from hil.commands._options import seed_value
+
+    parser.add_argument(
+        "--seed", type=seed_value, default=0, help="plant noise seed, 0 to 2**32-1 (default 0)"
+    )
     parser.add_argument(
         "--rig",
         metavar="FILE",

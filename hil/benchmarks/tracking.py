@@ -41,7 +41,11 @@ def register(subparsers) -> None:
     )
     parser.add_argument("--design", metavar="FILE", help="design file (default: the shipped one)")
     parser.add_argument("--plant", metavar="MODULE:FACTORY", help="your own plant model")
-    parser.add_argument("--seed", type=int, default=0, help="plant noise seed (default 0)")
+    from hil.commands._options import seed_value
+
+    parser.add_argument(
+        "--seed", type=seed_value, default=0, help="plant noise seed, 0 to 2**32-1 (default 0)"
+    )
     parser.add_argument("--no-iso", action="store_true", help="only the paper's three patients")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(handler=tracking_command)

@@ -184,7 +184,8 @@ def resolve_fault_factory(
         healthy = factory
 
         def faulty(scenario: Scenario):
-            return FaultyPlant(healthy(scenario), schedule, scenario.ventilation.period_s)
+            plant = build_plant(scenario, healthy)  # a Plant, or a ConfigError naming --plant
+            return FaultyPlant(plant, schedule, scenario.ventilation.period_s)
 
         factory = faulty
     if scenario is not None:
