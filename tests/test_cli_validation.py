@@ -141,6 +141,13 @@ def test_a_bad_plant_factory_is_one_line_before_anything_is_recorded(
     assert not record.exists()
 
 
+def test_identify_checks_its_plant_before_recording(plant_module, tmp_path, capsys):
+    record = tmp_path / "never.mcap"
+    assert main(["identify", "--record", str(record), "--plant", "odd_plants:raises"]) == 2
+    assert "boom" in _one_error_line(capsys)
+    assert not record.exists()
+
+
 def test_a_good_plant_factory_runs(plant_module, capsys):
     assert main(["run", *FAST, "--json", "--plant", "odd_plants:good"]) == 0
 

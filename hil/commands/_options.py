@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -214,17 +215,21 @@ def resolve_scenario(name: str, overrides: list[str]) -> Scenario:
     return with_overrides(scenario, parse_overrides(overrides)) if overrides else scenario
 
 
-def resolve_plant_factory(spec: str | None, scenario: Scenario | None = None) -> PlantFactory:
+def resolve_plant_factory(
+    spec: str | None, scenario: Scenario | Sequence[Scenario] | None = None
+) -> PlantFactory:
     """The plant factory of ``--plant MODULE:FACTORY`` (default the built-in plant).
 
-    With ``scenario``, one plant is built from it at once, so a factory that raises or returns
-    no Plant at the scenario's sample time is a ConfigError before any work starts.
+    With ``scenario`` (one, or several), a plant is built from each at once, so a factory that
+    raises or returns no Plant at the scenario's sample time is a ConfigError naming ``--plant``
+    before any work starts.
     """
     from virtual_bench.plant import build_plant, load_plant_factory, make_plant
 
     factory = make_plant if spec is None else load_plant_factory(spec)
     if scenario is not None:
-        build_plant(scenario, factory)
+        for one in [scenario] if not isinstance(scenario, Sequence) else scenario:
+            build_plant(one, factory)
     return factory
 
 

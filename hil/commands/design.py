@@ -120,7 +120,7 @@ def _identify(args):
 
     scenarios = [resolve_scenario(name, args.overrides) for name in args.scenarios]
     settings = _settings(args)
-    factory = resolve_plant_factory(args.plant)
+    factory = resolve_plant_factory(args.plant, scenarios)  # checked before recording
     sinks = open_sinks(args, "identify", lockstep=True)
     started = time.perf_counter()
     try:
