@@ -19,9 +19,11 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import re
 import signal
 import sys
+from collections.abc import Callable, Iterable
 
 # (command, module that registers it, its one-line help), in the order ``hil --help`` lists them.
 COMMANDS: tuple[tuple[str, str, str], ...] = (
@@ -74,12 +76,61 @@ def strip_rst(text: str) -> str:
     return _RST_LITERAL_BLOCK.sub(r"\1:", text)
 
 
+class LazySubParsersAction(argparse._SubParsersAction):
+    """Subcommands whose module is imported only when the subcommand is used.
+
+    :meth:`add_lazy` adds a placeholder carrying the one-line help (what the parent's ``--help``
+    lists); when the command line names it, the placeholders of its group are removed and the
+    loader registers the real parsers (``module.register(subparsers)``), then parsing goes on.
+    """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._loaders: dict[str, tuple[Callable, tuple[str, ...]]] = {}
+
+    def add_lazy(self, name: str, help: str, load: Callable, group: tuple[str, ...] = ()) -> None:
+        """Add subcommand ``name`` whose parser ``load(self)`` registers when it is used.
+
+        ``group``: every name that ``load`` registers (default just ``name``), e.g. a module
+        that adds both ``identify`` and ``design``.
+        """
+        self.add_parser(name, help=help, add_help=False)
+        self._loaders[name] = (load, tuple(group) or (name,))
+
+    def load(self, name: str) -> None:
+        """Register the real parser of ``name`` (and of its group), if it is still lazy."""
+        entry = self._loaders.get(name)
+        if entry is None:
+            return
+        load, group = entry
+        for member in group:
+            self._loaders.pop(member, None)
+            self._name_parser_map.pop(member, None)
+        self._choices_actions = [a for a in self._choices_actions if a.dest not in group]
+        load(self)
+
+    def load_all(self) -> None:
+        """Register every lazy subcommand (for tests and documentation)."""
+        for name in list(self._loaders):
+            self.load(name)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        if values:
+            self.load(values[0])
+        super().__call__(parser, namespace, values, option_string)
+
+
 class HilArgumentParser(argparse.ArgumentParser):
-    """An ArgumentParser whose help shows no RST markup and whose errors are one line.
+    """An ArgumentParser whose help shows no RST markup, whose errors are one line and whose
+    subcommands may load lazily (:class:`LazySubParsersAction`).
 
     Subparsers are made of the same class (argparse uses ``type(self)``), so every ``hil``
-    command and benchmark gets both.
+    command and benchmark gets all three.
     """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.register("action", "parsers", LazySubParsersAction)
 
     def format_help(self) -> str:
         return strip_rst(super().format_help())
@@ -93,51 +144,55 @@ class HilArgumentParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 
-def _chosen_command(argv: list[str]) -> str | None:
-    """The command named on the command line (the top-level parser has no option but -h)."""
-    for token in argv:
-        if not token.startswith("-"):
-            return token
-        if token == "--":
-            return None
-    return None
+def _module_loader(module_name: str) -> Callable:
+    def load(subparsers) -> None:
+        importlib.import_module(module_name).register(subparsers)
+
+    return load
 
 
-def build_parser(argv: list[str] | None = None, *, full: bool = False) -> argparse.ArgumentParser:
-    """The ``hil`` parser, with the real parser of the command ``argv`` names (or of every
-    command with ``full``) and a placeholder carrying the one-line help for the others.
+def add_lazy_commands(subparsers, commands: Iterable[tuple[str, str, str]]) -> None:
+    """Add ``(name, module, help)`` entries to ``subparsers``, each module imported when one of
+    its commands is used (at once if ``subparsers`` is a plain argparse one). A module may
+    register several names; a module not built yet is left out."""
+    commands = tuple(commands)
+    if not isinstance(subparsers, LazySubParsersAction):
+        for module_name in dict.fromkeys(module for _, module, _ in commands):
+            importlib.import_module(module_name).register(subparsers)
+        return
+    for name, module_name, help_text in commands:
+        if importlib.util.find_spec(module_name) is None:
+            continue
+        group = tuple(n for n, m, _ in commands if m == module_name)
+        subparsers.add_lazy(name, help_text, _module_loader(module_name), group)
+
+
+def build_parser(full: bool = False) -> argparse.ArgumentParser:
+    """The ``hil`` parser; each command's module is imported when the command is parsed.
 
     Parameters
     ----------
-    argv
-        The arguments (without the program name) the parser is built for; only the command they
-        name is imported.
     full
-        Import and register every command (for tests and documentation).
+        Import and register every command and benchmark now (for tests and documentation).
     """
     parser = HilArgumentParser(
         prog="hil",
         description="Ventilator repetitive-control bench: run, identify, design, benchmark.",
     )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
-    chosen = None if full else _chosen_command(list(argv or []))
-    wanted = [
-        module
-        for module in COMMAND_MODULES
-        if full or any(name == chosen and mod == module for name, mod, _ in COMMANDS)
-    ]
-    for name in wanted:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name == name:  # a command not built yet; its absence must not break the others
-                continue
-            raise
-        module.register(subparsers)
-    for name, _, help_text in COMMANDS:
-        if name not in subparsers.choices:
-            subparsers.add_parser(name, help=help_text, add_help=False)
+    add_lazy_commands(subparsers, COMMANDS)
+    if full:
+        load_all_commands(parser)
     return parser
+
+
+def load_all_commands(parser: argparse.ArgumentParser) -> None:
+    """Register every lazy subcommand of ``parser``, at every level."""
+    for action in parser._actions:
+        if isinstance(action, LazySubParsersAction):
+            action.load_all()
+            for child in action.choices.values():
+                load_all_commands(child)
 
 
 def _raise_interrupted(signum: int, frame) -> None:
@@ -170,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     old_handlers = _install_signal_handlers()
     command = "hil"
     try:
-        parser = build_parser(argv)
+        parser = build_parser()
         args = parser.parse_args(argv)
         if args.command:
             command = f"hil {args.command}"

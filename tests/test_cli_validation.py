@@ -41,14 +41,31 @@ def _env(**extra) -> dict[str, str]:
 # ---- help: fast, complete, no RST ---------------------------------------------------------------
 
 
-def test_the_listing_names_every_command_with_the_help_its_module_registers():
-    parser = build_parser(full=True)
-    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+def _lazy_actions(parser):
+    for action in parser._actions:
+        if isinstance(action, cli.LazySubParsersAction):
+            yield action
+
+
+@pytest.mark.parametrize("command", [None, "benchmark"])
+def test_every_listing_shows_the_help_each_module_registers(command):
+    parser = build_parser()
+    if command is not None:
+        (top,) = _lazy_actions(parser)
+        top.load(command)
+        parser = top.choices[command]
+    (sub,) = _lazy_actions(parser)
+    listed = {a.dest: a.help for a in sub._choices_actions}
+    sub.load_all()
     registered = {a.dest: a.help for a in sub._choices_actions}
-    assert registered == {name: help_text for name, _, help_text in COMMANDS}
+    assert listed == registered and len(listed) >= 4
+    if command is None:
+        assert listed == {name: help_text for name, _, help_text in COMMANDS}
 
 
-@pytest.mark.parametrize("argv", [["--help"], ["run", "--help"], ["bench", "serve", "--help"]])
+@pytest.mark.parametrize(
+    "argv", [["--help"], ["run", "--help"], ["bench", "serve", "--help"], ["benchmark", "--help"]]
+)
 def test_help_imports_no_numerics(argv):
     code = (
         "import sys; from hil.cli import main\n"

@@ -2,26 +2,38 @@
 
 from __future__ import annotations
 
-import importlib
-
-# Modules that add a benchmark, each with register(subparsers).
-BENCHMARK_MODULES = (
-    "hil.benchmarks.tracking",
-    "hil.benchmarks.speed",
-    "hil.benchmarks.loop",
-    "hil.benchmarks.faults",
+# (benchmark, module that registers it, its one-line help), in the order ``--help`` lists them;
+# a module is imported only when its benchmark is run (tests check the help against it).
+BENCHMARKS = (
+    (
+        "tracking",
+        "hil.benchmarks.tracking",
+        "RC against the integral controller: paper patients x rise times, and 21 ISO cases",
+    ),
+    (
+        "speed",
+        "hil.benchmarks.speed",
+        "direct-loop speed vs real time, per-step costs, design time",
+    ),
+    (
+        "loop",
+        "hil.benchmarks.loop",
+        "the loop over CAN + serial on the embedded rig: lockstep speed, real-time latency",
+    ),
+    (
+        "faults",
+        "hil.benchmarks.faults",
+        "every injected fault through the safety monitor: detection, peak p_aw, recovery",
+    ),
 )
+# Kept for callers that iterate the modules.
+BENCHMARK_MODULES = tuple(module for _, module, _ in BENCHMARKS)
 
 
 def register(subparsers) -> None:
+    from hil.cli import add_lazy_commands
+
     parser = subparsers.add_parser("benchmark", help="run a benchmark and print a table or JSON")
     bench_sub = parser.add_subparsers(dest="benchmark", metavar="NAME")
-    for name in BENCHMARK_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name == name:
-                continue
-            raise
-        module.register(bench_sub)
+    add_lazy_commands(bench_sub, BENCHMARKS)
     parser.set_defaults(handler=lambda args: parser.print_help() or 2)
