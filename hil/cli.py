@@ -117,6 +117,9 @@ class LazySubParsersAction(argparse._SubParsersAction):
     def __call__(self, parser, namespace, values, option_string=None):
         if values:
             self.load(values[0])
+            chosen = self._name_parser_map.get(values[0])
+            if chosen is not None:  # the innermost command's name wins: "hil bench serve"
+                namespace.hil_prog = chosen.prog
         super().__call__(parser, namespace, values, option_string)
 
 
@@ -228,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
         parser = build_parser()
         args = parser.parse_args(argv)
         if args.command:
-            command = f"hil {args.command}"
+            command = getattr(args, "hil_prog", None) or f"hil {args.command}"
         if not getattr(args, "handler", None):
             parser.print_help()
             return 2

@@ -329,7 +329,8 @@ def test_bench_serve_refuses_a_serial_path_in_a_missing_directory(tmp_path, caps
     argv = ["bench", "serve", "--can", "virtual:x", "--serial", str(missing)]
     assert main([*argv, "--record", str(record), "--duration", "1"]) == 2
     line = _one_error_line(capsys)
-    assert "--serial" in line and "does not exist" in line and "accepted:" in line
+    assert line.startswith("hil bench serve: error: --serial")
+    assert "does not exist" in line and "accepted:" in line
     assert not record.exists()
 
 
