@@ -565,6 +565,16 @@ def run_direct(
             truth = get_truth()
             y = y_next
     except BaseException as exc:
+        if isinstance(exc, KeyboardInterrupt):
+            log.event(
+                RunEvent(
+                    log.n * log.ts,
+                    "interrupted",
+                    "warning",
+                    str(exc) or "interrupted (Ctrl-C)",
+                    log.controller,
+                )
+            )
         exc.run_result = log.result(time.perf_counter() - start, monitor=monitor, error=exc)
         raise
     return log.result(time.perf_counter() - start, monitor=monitor)

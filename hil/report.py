@@ -165,7 +165,7 @@ def breath_slice(columns: Mapping[str, np.ndarray], breath: int) -> np.ndarray:
 def whole_breaths(columns: Mapping[str, np.ndarray]) -> list[int]:
     """Breaths with as many samples as the longest one (the last of a cut run is dropped)."""
     b = columns["breath"]
-    b = b[np.isfinite(b)].astype(int)
+    b = b[np.isfinite(b) & (b >= 0)].astype(int)  # -1: the start-up at PEEP, no breath
     if b.size == 0:
         return []
     counts = np.bincount(b)

@@ -45,7 +45,7 @@ from typing import Any
 
 from drivers.blower import CanBlower
 from drivers.blower_codec import BlowerCodec, BlowerSignals
-from drivers.config import from_mapping, load_toml
+from drivers.config import check_seed, from_mapping, load_toml
 from drivers.errors import BenchError, ConfigError, DriverIOError
 from drivers.sensor import SerialPressureSensor
 from hil.safety import SafetyLimits
@@ -223,6 +223,7 @@ class RigConfig:
                 f"{self.sensor.sample_timeout_s!r} is not > 0",
                 where=f"{where}:sensor.sample_timeout_s",
             )
+        check_seed(self.virtual.seed, where=f"{where}:virtual.seed")
         if self.kind == EMBEDDED:
             from virtual_bench.scenarios import get_scenario
 

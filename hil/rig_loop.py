@@ -201,8 +201,8 @@ def run_rig_loop(
                 if realtime:
                     latency.add((now_ns() - deadline) * 1e-9)
                 k += 1
-    except KeyboardInterrupt as exc:
-        reason, severity, error = "interrupted", "warning", exc
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM/SIGHUP (drivers.errors.Interrupted)
+        reason, severity, error = str(exc) or "interrupted (Ctrl-C)", "warning", exc
     except BenchError as exc:
         reason, severity, error = f"{type(exc).__name__}: {exc}", "fault", exc
     except Exception as exc:  # a bug must still leave the blower safe, and say so

@@ -750,14 +750,18 @@ class SafetyMonitor:
         if stop != self._stopped:
             self._stopped = stop
             if stop:
-                reason = bad or self.learning_held or (
-                    "disconnection"
-                    if self._standby
-                    else "settling after a reconnection"
-                    if self._settling
-                    else "noisy sensor"
-                    if self._noisy
-                    else "pressure far below command"
+                reason = (
+                    bad
+                    or self.learning_held
+                    or (
+                        "disconnection"
+                        if self._standby
+                        else "settling after a reconnection"
+                        if self._settling
+                        else "noisy sensor"
+                        if self._noisy
+                        else "pressure far below command"
+                    )
                 )
                 self._stop_reason = reason
                 self._event("learning_stopped", "info", f"learning stopped: {reason}")
@@ -770,7 +774,8 @@ class SafetyMonitor:
                 action()
         controller = self.controller
         if stop:
-            self.frozen_ticks += 1
+            if self.learning_held is None:  # frozen by an alarm, not held by the loop
+                self.frozen_ticks += 1
             # no measurement, or (pending) disconnection standby: keep the integrator off too
             open_circuit = bad or self._standby or self._low > 0
             u = controller.step(target, target if open_circuit else y)

@@ -24,10 +24,13 @@ from rc.controllers import IntegralController, RepetitiveController
 from rc.design import RCDesign, load_design
 from rc.profile import BreathProfile
 from virtual_bench.plant import PlantFactory, build_plant, make_plant
-from virtual_bench.scenarios import Scenario, with_overrides
+from virtual_bench.scenarios import Scenario
 
 CONTROLLERS = ("integral", "rc")
 DIRECT = "direct"
+# The RC's first learned period at half gain (rc.RepetitiveController, "Soft start"): its full
+# inversion of the start-up's transient error overshot IPAP by 3.6 mbar (iso-15, 0 ms rise).
+SOFT_START_GAIN = 0.5
 
 
 def default_design_path() -> Path:
@@ -62,8 +65,9 @@ def make_controller(
     *,
     u_max: float | None = None,
 ) -> IntegralController | RepetitiveController:
-    """``"integral"``: C(z) = 0.01257/(z - 1); ``"rc"``: the same plus the design's memory loop.
-    Commands are limited to [0, ``u_max``] mbar (default: p_max of the scenario's blower)."""
+    """``"integral"``: C(z) = 0.01257/(z - 1); ``"rc"``: the same plus the design's memory loop,
+    its first learned period at :data:`SOFT_START_GAIN`. Commands are limited to [0, ``u_max``]
+    mbar (default: p_max of the scenario's blower)."""
     u_max = scenario.blower.p_max_mbar if u_max is None else u_max
     if kind == "integral":
         return IntegralController(u_max=u_max)
@@ -78,7 +82,9 @@ def make_controller(
                 accepted=f"a design identified at Ts = {profile.ts * 1e3:g} ms "
                 "(hil identify + hil design at the run's ts)",
             )
-        return RepetitiveController(design, profile.period_samples, u_max=u_max)
+        return RepetitiveController(
+            design, profile.period_samples, u_max=u_max, first_period_gain=SOFT_START_GAIN
+        )
     raise ValueError(f"unknown controller {kind!r}; accepted: {', '.join(CONTROLLERS)}")
 
 
@@ -160,30 +166,20 @@ class RunSpec:
         return round(self.startup_s / profile.ts)
 
     def breath_schedule(self) -> BreathSchedule:
-        """Breaths and their profiles: a rate change (fault kind ``rate``) starts a new profile at
-        the breath boundary nearest its time (times in breaths of the first profile)."""
-        profile = self.profile
-        segments: list[tuple[int, BreathProfile]] = [(0, profile)]
-        if self.faults is not None:
-            period_s = profile.period_samples * profile.ts
-            for t, rate in self.faults.rate_changes(period_s):
-                b = round(t / period_s)
-                scenario = with_overrides(self.scenario, {"ventilation.rate_per_min": rate})
-                p = profile_for(scenario, self.rise_time_s)
-                if b <= segments[-1][0]:
-                    raise ConfigError(
-                        f"rate change at breath {b + 1} (t = {t:g} s)",
-                        where="--fault rate",
-                        accepted=f"one rate change per breath, after breath {segments[-1][0] + 1}",
-                    )
-                if b >= self.n_breaths:
-                    raise ConfigError(
-                        f"rate change at breath {b + 1} of a {self.n_breaths}-breath run",
-                        where="--fault rate",
-                        accepted=f"a start before breath {self.n_breaths}",
-                    )
-                segments.append((b, p))
-        return BreathSchedule(tuple(segments), self.n_breaths)
+        """Breaths and their profiles: each rate change (fault kind ``rate``) starts a new
+        profile at a breath boundary (:func:`virtual_bench.faults.rate_segments` cuts the run
+        and refuses, by name, a change it cannot apply)."""
+        if self.faults is None:
+            return BreathSchedule.constant(self.profile, self.n_breaths)
+        from virtual_bench.faults import rate_segments
+
+        segments = rate_segments(self.faults, self.scenario, self.n_breaths)
+        return BreathSchedule(
+            tuple(
+                (seg.first_breath, profile_for(seg.scenario, self.rise_time_s)) for seg in segments
+            ),
+            self.n_breaths,
+        )
 
     def build_plant(self):
         """The virtual plant: the factory's, with the faults injected."""

@@ -49,7 +49,7 @@ DEFAULT_U_MAX = 60.0
 # 0 ms rise, the worst, reaches -230 mbar in 150 breaths), narrow enough to catch within tens of
 # breaths a target the rig can never reach.
 DEFAULT_WINDUP_BAND = 300.0
-DEFAULT_FIRST_PERIOD_GAIN = 0.5  # learning gain of the first learned period (soft start)
+DEFAULT_FIRST_PERIOD_GAIN = 1.0  # learning gain of the first learned period (1: no soft start)
 """Default upper command limit, mbar (the blower cannot push air out: the lower limit is 0)."""
 
 
@@ -175,7 +175,8 @@ class RepetitiveController:
         How far the integrator state may run beyond the command limits, mbar (default 300).
     first_period_gain
         Learning gain g for the first N learned samples after :meth:`reset` or a cleared
-        :meth:`set_period` (default 0.5; 1 learns the full error at once).
+        :meth:`set_period` (default 1: the paper's RC, the full error at once; the bench runs
+        0.5, ``hil.session.SOFT_START_GAIN``).
 
     Notes
     -----
@@ -207,7 +208,8 @@ class RepetitiveController:
     - Soft start. The first period the memory learns from (after the start-up at PEEP, or
       after a cleared period change) holds the integral loop's large transient error, and its
       full inversion by L overshoots IPAP in the next breath (3.6 mbar on ``iso-15`` at 0 ms
-      rise with the shipped design). That period is learned with gain g = ``first_period_gain``:
+      rise with the shipped design; 2.3 with g = 0.5, the largest transient then in breath
+      3). That period is learned with gain g = ``first_period_gain``:
       s = w + g L_c e. Stability is kept for any 0 < g <= 1: 1 - g T L = (1 - g) + g (1 - T L),
       so |Q (1 - g T L)| <= (1 - g) |Q| + g |Q (1 - T L)| < 1 wherever |Q| <= 1 (a zero-phase
       windowed FIR low-pass) and the design's condition |Q (1 - T L)| < 1 holds; the error

@@ -8,6 +8,7 @@ Runs use ``--rig direct --breaths 2 --no-record`` (about a second each) where a 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import signal
 import subprocess
@@ -271,15 +272,23 @@ def _faults_file(tmp_path, **keys) -> Path:
 
 
 @pytest.mark.parametrize(
-    ("keys", "key", "option"),
+    ("keys", "key", "given", "option"),
     [
-        ({"scenario": "adult"}, "scenario", "--scenario adult"),
-        ({"breaths": 5}, "breaths", "--breaths 5"),
+        ({"scenario": "adult"}, "scenario", ["--scenario", "pediatric"], "--scenario adult"),
+        ({"breaths": 5}, "breaths", ["--breaths", "3"], "--breaths 5"),
     ],
 )
-def test_a_faults_files_scenario_and_breaths_are_not_ignored(tmp_path, capsys, keys, key, option):
+def test_a_faults_files_scenario_and_breaths_apply_unless_an_option_disagrees(
+    tmp_path, capsys, keys, key, given, option
+):
     path = _faults_file(tmp_path, **keys)
-    assert main(["run", *FAST, "--faults", str(path)]) == 2
+    # not given on the command line: the file's value is the run's
+    argv = ["run", "--rig", "direct", "--no-record", "--json", "--faults", str(path)]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["scenario" if key == "scenario" else "breaths"] == keys[key]
+    # given, and different: refused, naming the key and the option that would agree
+    assert main([*argv, *given]) == 2
     line = _one_error_line(capsys)
     assert f"{path}:{key}" in line and option in line
 
@@ -422,11 +431,12 @@ def _run_and_signal(tmp_path, rig: str, sig: int):
         # the metadata and the design come first (about 0.7 MB); then samples, in chunks
         deadline = time.monotonic() + 40
         header = None
+        partial = path.with_name(f"{path.stem}.partial{path.suffix}")  # until it is complete
         while time.monotonic() < deadline and proc.poll() is None:
-            size = path.stat().st_size if path.exists() else 0
+            size = partial.stat().st_size if partial.exists() else 0
             if header is None and size > 0:
                 time.sleep(0.3)
-                header = path.stat().st_size
+                header = partial.stat().st_size
             elif header is not None and size > header + 100_000:  # samples are on disk
                 break
             time.sleep(0.05)
@@ -458,14 +468,7 @@ def test_a_terminated_run_exits_128_plus_signum_with_a_complete_recording(tmp_pa
 @pytest.mark.parametrize(
     "rig",
     [
-        pytest.param(
-            "direct",
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="the direct loop (hil/loop.py, hil/session.py) records no event on "
-                "Ctrl-C yet: the lead's one-tick rewrite; remove this mark when it does",
-            ),
-        ),
+        "direct",
         "embedded",
     ],
 )

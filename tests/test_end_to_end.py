@@ -113,7 +113,7 @@ def test_rc_converges_where_the_blower_saturates_on_the_fall(name, rise_time_s):
     rc = run_controller(run, "rc", design)
     integral = run_controller(run, "integral", None)
     e2 = rc.metric("e2_sensor")
-    saturated = rc.channel("saturated").reshape(40, -1).sum(axis=1)
+    saturated = rc.channel("saturated", breaths_only=True).reshape(40, -1).sum(axis=1)
     assert saturated[-1] > 0
     assert e2[-10:].max() <= 1.1 * e2[20:30].mean()
     assert saturated[-5:].max() <= 1.2 * saturated[20:30].mean() + 2
@@ -227,9 +227,11 @@ def test_a_fault_that_needs_the_safe_state_ends_the_run_and_keeps_the_record(tmp
     assert "safe state" in err and "blower_fault" in err
     recording = read_run(path)
     assert any(e.kind == "blower_fault" for e in recording.events)
-    t = recording.samples["rc"]["t"]
+    t, breath = recording.samples["rc"]["t"], recording.samples["rc"]["breath"]
+    t0 = t[np.argmax(breath >= 0)]  # the first breath, after the start-up at PEEP
+    assert t0 == pytest.approx(3.0)  # one breath period
     # every sample up to the fault (breath 2.2 of 3 s: 6.6 s, detected within 0.2 s)
-    assert 6.6 <= t[-1] <= 6.9 and np.all(np.diff(t) > 0)
+    assert 6.6 <= t[-1] - t0 <= 6.9 and np.all(np.diff(t) > 0)
 
 
 def test_tracking_at_the_patient_with_the_pilot_line_delay():
@@ -256,3 +258,34 @@ def test_the_pilot_line_delay_reaches_the_controller_over_the_wire_too(capsys):
         ]
     # lockstep over CAN and the pty equals the in-process loop (set-point/sensor resolution)
     np.testing.assert_allclose(per_rig["embedded"], per_rig["direct"], rtol=0.01)
+
+
+@pytest.mark.parametrize("rise_time_s", [0.0, 0.05, 0.1])
+def test_the_first_learned_breaths_overshoot_ipap_by_at_most_3_mbar_on_every_scenario(rise_time_s):
+    """Issue 9, start-up: the patient is brought to PEEP before the first breath (learning
+    held) and the RC learns its first period at half gain; then no breath of the RC's
+    transient overshoots IPAP by more than 3 mbar, measured or true, on any named scenario
+    (without either, 12-13 mbar and a high-pressure fault on six of them at 0 ms)."""
+    from virtual_bench.scenarios import scenario_names
+
+    design = load_run_design(None)
+    worst = {}
+    for name in scenario_names():
+        run = DirectRun(get_scenario(name), n_breaths=4, rise_time_s=rise_time_s)
+        result = run_controller(run, "rc", design)  # a high-pressure fault would raise
+        ipap = run.profile.ipap
+        measured = result.channel("measured", breaths_only=True)
+        p_aw = result.channel("p_aw", breaths_only=True)
+        worst[name] = max(measured.max(), p_aw.max()) - ipap
+    assert max(worst.values()) <= 3.0, sorted(worst.items(), key=lambda kv: -kv[1])[:3]
+
+
+def test_hil_run_changes_the_rate_at_a_breath_boundary(capsys):
+    argv = ["run", "--rig", "direct", "--breaths", "8", "--no-record", "--json"]
+    assert main([*argv, "--fault", "rate@4,rate_per_min=24"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    rc = out["per_breath"]["rc"]
+    assert len(rc) == 8
+    # pediatric at 20/min (3 s) for 4 breaths, then 24/min (2.5 s): the RC relearns the new
+    # breath within a few breaths
+    assert rc[-1]["e2_sensor"] < 0.2 * rc[4]["e2_sensor"]

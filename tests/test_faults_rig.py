@@ -59,6 +59,6 @@ def test_blower_stall_over_the_wire_ends_in_the_safe_state():
     stats = result.events[-1].detail
     # every tick's command went out, then the safe-state frame (the faulting tick sent nothing)
     assert stats["blower"]["commands_sent"] == stats["ticks"] + 1
-    t_fault = 1.1 * N * PROFILE.ts
+    t_fault = (N + 1.1 * N) * PROFILE.ts  # after the start-up of one breath period
     t_detect = next(e.t for e in result.events if e.kind == "blower_fault")
     assert 0 < t_detect - t_fault <= 0.2

@@ -110,10 +110,13 @@ def raw_loop(rig, controller, n_breaths: int = 1):
     return run_rig_loop(rig, tick, log, n_breaths * PROFILE.period_samples)
 
 
-def on_rig(config, kind, n_breaths, *, plant=None, seed=0, design=None):
-    """A whole run on a rig, composed as ``hil run --rig`` composes it."""
+def on_rig(config, kind, n_breaths, *, plant=None, seed=0, design=None, startup_s=None):
+    """A whole run on a rig, composed as ``hil run --rig`` composes it (the real-time tests
+    count ticks of whole breaths: they run without the start-up, ``startup_s=0``)."""
     factory = make_plant if plant is None else (lambda scenario: plant)
-    spec = RunSpec(SCENARIO, n_breaths, seed=seed, plant_factory=factory, rig=config)
+    spec = RunSpec(
+        SCENARIO, n_breaths, seed=seed, plant_factory=factory, rig=config, startup_s=startup_s
+    )
     return run_controller(spec, kind, design)
 
 
@@ -179,7 +182,7 @@ def test_ctrl_c_reaches_the_safe_state_and_is_recorded():
     with open_rig(RigConfig(), plant=FirstOrderPlant()) as rig:
         with pytest.raises(KeyboardInterrupt) as info:
             raw_loop(rig, InterruptingController(100))
-        assert rig.blower.safe_state_reason == "interrupted"
+        assert rig.blower.safe_state_reason == "interrupted (Ctrl-C)"
     events = info.value.run_result.events
     assert next(e for e in events if e.kind == "safe_state").severity == "warning"
 
@@ -196,7 +199,7 @@ def test_pressure_above_the_rig_files_limit_is_a_safety_fault_judged_by_the_moni
 def test_realtime_records_every_tick_latency_and_loses_nothing():
     config = realtime_config()
     start = time.monotonic()
-    result = on_rig(config, "integral", 1)
+    result = on_rig(config, "integral", 1, startup_s=0.0)
     wall = time.monotonic() - start
     n = PROFILE.period_samples
     assert wall >= 0.9 * n * PROFILE.ts  # it really ran on the wall clock
@@ -244,7 +247,7 @@ def test_standalone_rig_is_driven_like_hardware():
 
 def test_realtime_meets_lost_samples_by_holding_or_bridging():
     config = realtime_config(SensorFaults(drop_rate=0.01, seed=4))
-    result = on_rig(config, "integral", 1, plant=FirstOrderPlant())
+    result = on_rig(config, "integral", 1, plant=FirstOrderPlant(), startup_s=0.0)
     assert result.data.shape[1] == PROFILE.period_samples  # the breath is whole
     stats = result.events[-1].detail
     bridged = sum(e.detail["lost"] for e in result.events if e.kind == "samples_lost")
@@ -281,7 +284,7 @@ def test_realtime_sensor_that_stops_is_a_timeout_after_holding():
     config = realtime_config(SensorFaults(stop_after_samples=200))
     config = replace(config, sensor=replace(config.sensor, sample_timeout_s=0.05))
     with pytest.raises(BenchTimeoutError, match="no pressure sample for 50 ms") as info:
-        on_rig(config, "integral", 1, plant=FirstOrderPlant())
+        on_rig(config, "integral", 1, plant=FirstOrderPlant(), startup_s=0.0)
     result = info.value.run_result
     assert 200 <= result.data.shape[1] <= 240  # ~25 held ticks, then the fault
     assert next(e for e in result.events if e.kind == "safe_state").severity == "fault"

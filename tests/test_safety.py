@@ -360,13 +360,16 @@ def test_every_alarm_kind_is_named():
 
 
 # -- on the simulated plant ----------------------------------------------------------------------
-def _run(scenario_name, n_breaths, schedule=None, *, monitored=True):
+def _run(scenario_name, n_breaths, schedule=None, *, monitored=True, startup_s=None):
     """A direct run composed as ``hil run --rig direct`` composes it, the monitor holding any
     safe state to the end of the run."""
-    spec = DirectRun(get_scenario(scenario_name), n_breaths, faults=schedule)
+    spec = DirectRun(get_scenario(scenario_name), n_breaths, faults=schedule, startup_s=startup_s)
     result = run_controller(spec, "rc", load_run_design(None), monitored=monitored, on_fault="hold")
     mon = result.monitor
     return result, mon, None if mon is None else mon.controller
+
+
+STARTUP_EVENTS = ["learning_stopped", "armed", "learning_resumed"]
 
 
 @pytest.mark.parametrize("name", ["adult", "pediatric", "baby", "iso-15"])
@@ -375,7 +378,8 @@ def test_the_monitor_is_transparent_on_a_healthy_run(name):
     healthy = FaultSchedule(fault=(parse_fault_option("sensor_offset@0s,offset_mbar=0"),))
     plain, _, _ = _run(name, 4, healthy, monitored=False)
     guarded, mon, _ = _run(name, 4, healthy)
-    assert [e.kind for e in guarded.events] == ["armed"]
+    # learning held for the start-up at PEEP, the check armed while pressurising: nothing else
+    assert [e.kind for e in guarded.events] == STARTUP_EVENTS
     assert mon.frozen_ticks == 0
     np.testing.assert_array_equal(guarded.channel("command"), plain.channel("command"))
 
@@ -386,7 +390,8 @@ def test_the_monitor_is_transparent_on_a_healthy_run(name):
 def test_no_false_alarm_on_any_shipped_scenario(name):
     idle = FaultSchedule(fault=(parse_fault_option("sensor_offset@0s,offset_mbar=0"),))
     result, mon, _ = _run(name, 12, idle)  # a FaultyPlant: with the blower status checks
-    assert [e.kind for e in result.events] == ["armed"], [e.message for e in result.events]
+    kinds = [e.kind for e in result.events]
+    assert kinds == STARTUP_EVENTS, [e.message for e in result.events]
     assert mon.frozen_ticks == 0
 
 
@@ -406,7 +411,7 @@ def test_the_memory_never_sees_the_faulty_values():
     np.testing.assert_array_equal(nan_ctl._s, off_ctl._s)
     np.testing.assert_array_equal(nan_run.channel("command"), off_run.channel("command"))
     # and learning was off exactly while the samples were bad
-    k0 = round(2.1 * 1500)
+    k0 = nan_run.breath_starts[0] + round(2.1 * 1500)  # fault times count from breath 1
     learning = nan_run.channel("learning")
     assert learning[k0 + 1 : k0 + 3].max() == 0.0
     assert learning[k0 + 10 :].min() == 1.0 or learning[k0 + 10 :].mean() > 0.9
@@ -442,7 +447,8 @@ def test_rc_freeze_keeps_faulty_data_out_of_the_memory():
 
 
 def test_rc_freeze_then_resume_does_not_disturb_the_next_breath():
-    result, _, _ = _run("pediatric", 9, monitored=False)
+    # from ambient, no start-up: as the hand-written loop below runs
+    result, _, _ = _run("pediatric", 9, monitored=False, startup_s=0.0)
     reference = result.channel("measured").reshape(9, -1).max(axis=1)
     scenario = get_scenario("pediatric")
     profile = DirectRun(scenario, 9).profile

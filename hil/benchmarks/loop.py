@@ -121,7 +121,8 @@ def run_benchmark(
         raise ConfigError(f"{seconds!r}", where="--seconds", accepted="a duration > 0 s")
     scenario = get_scenario(scenario_name)
     design = load_run_design(design_path) if controller == "rc" else None
-    run = DirectRun(scenario, n_breaths=1, seed=seed)
+    # timing of the loop: the seconds asked are whole breaths, no start-up at PEEP
+    run = DirectRun(scenario, n_breaths=1, seed=seed, startup_s=0.0)
     profile = run.profile
     n_breaths = max(1, math.ceil(seconds / (profile.period_samples * profile.ts)))
     run = dataclasses.replace(run, n_breaths=n_breaths)

@@ -68,6 +68,13 @@ def register(subparsers) -> None:
         "and controller in-process, no wire: fastest) or a rig file "
         "(examples/rigs/: embedded, standalone over vcan, real hardware)",
     )
+    parser.add_argument(
+        "--startup",
+        type=float,
+        metavar="S",
+        help="time at PEEP before the first breath, learning held, s (default: one breath "
+        "period; 0: the first breath starts from ambient, as in the paper)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object, no table")
     add_fault_options(parser)
     add_record_options(parser)
@@ -75,29 +82,16 @@ def register(subparsers) -> None:
     parser.set_defaults(handler=run_command, scenario=None, seed=None)
 
 
-def _fault_schedule(args: argparse.Namespace):
-    """The faults of ``--fault`` and ``--faults`` as one schedule (None: no fault), and the
-    faults file's own ``scenario`` and ``breaths`` (None where it has none)."""
-    from virtual_bench.faults import FaultSchedule, load_fault_file, schedules_from_options
-
-    if not args.fault_options and not args.faults:
-        return None, None, None
-    specs = schedules_from_options(args.fault_options).fault
-    scenario = breaths = None
-    if args.faults:
-        from_file = load_fault_file(args.faults)
-        specs = from_file.fault + specs
-        scenario, breaths = from_file.scenario, from_file.breaths
-    return FaultSchedule(name="hil run", fault=specs), scenario, breaths
-
-
 def build_run_spec(args: argparse.Namespace):
     """The run spec of ``hil run``'s options: command line over rig file and faults file over
     defaults. Everything is checked here, before a sample runs or a file is opened."""
-    from hil.commands._options import resolve_plant_factory, resolve_scenario
+    from hil.commands._options import (
+        resolve_fault_schedule,
+        resolve_plant_factory,
+        resolve_scenario,
+    )
     from hil.session import DIRECT, RunSpec
 
-    faults, faults_scenario, faults_breaths = _fault_schedule(args)
     rig = args.rig
     config = None
     if rig != DIRECT:
@@ -105,9 +99,24 @@ def build_run_spec(args: argparse.Namespace):
 
         config = resolve_rig(rig)
     embedded = config is not None and config.kind == EMBEDDED
-    rig_scenario = config.virtual.scenario if embedded else None
-    scenario_name = args.scenario or faults_scenario or rig_scenario or DEFAULT_SCENARIO
-    scenario = resolve_scenario(scenario_name, args.overrides)
+    # Not given on the command line: the faults file's scenario and length, then the rig
+    # file's scenario and seed, then the defaults (a faults file that disagrees with an
+    # option given is refused by resolve_fault_schedule).
+    args = argparse.Namespace(**vars(args))
+    if args.faults:
+        from virtual_bench.faults import load_fault_file
+
+        from_file = load_fault_file(args.faults)
+        if args.scenario is None and from_file.scenario is not None:
+            args.scenario = from_file.scenario
+        if args.breaths is None and from_file.breaths is not None:
+            args.breaths = from_file.breaths
+    if args.scenario is None:
+        args.scenario = config.virtual.scenario if embedded else DEFAULT_SCENARIO
+    if args.breaths is None:
+        args.breaths = DEFAULT_BREATHS
+    faults = resolve_fault_schedule(args)
+    scenario = resolve_scenario(args.scenario, args.overrides)
     seed = args.seed
     if seed is None:
         seed = config.virtual.seed if embedded else 0
@@ -125,7 +134,7 @@ def build_run_spec(args: argparse.Namespace):
     )
     spec = RunSpec(
         scenario=scenario,
-        n_breaths=args.breaths if args.breaths is not None else faults_breaths or DEFAULT_BREATHS,
+        n_breaths=args.breaths,
         seed=seed,
         rise_time_s=args.rise_time,
         plant_factory=resolve_plant_factory(plant_spec),
@@ -133,9 +142,12 @@ def build_run_spec(args: argparse.Namespace):
         rig=config if config is not None else DIRECT,
         faults=faults,
         virtual_options=virtual_options,
+        startup_s=args.startup,
     )
     spec.rig_config()  # refuses options the rig cannot honour
     spec.breath_schedule()  # and impossible rate changes
+    if config is None or embedded:
+        spec.build_plant()  # a factory that fails, a fault that cannot apply: refused now
     profile = spec.profile
     if not 0 <= args.pilot_line_delay < profile.period_samples:
         from drivers.errors import ConfigError
@@ -316,8 +328,12 @@ def _print_table(console, results, summary, profile) -> None:
     if "ratio_final" in summary:
         console.print(
             "final breath: integral / RC error 2-norm at the sensor = "
-            f"{summary['ratio_final']:.1f}x; RC within 10 % of its final error from breath "
-            f"{summary['rc_converged_breath']}"
+            f"{summary['ratio_final']:.1f}x; "
+            + (
+                f"RC within 10 % of its final error from breath {summary['rc_converged_breath']}"
+                if summary["rc_converged_breath"] is not None
+                else "the RC has not settled (its last breath is not within 10 % of the final)"
+            )
         )
     for kind, r in results.items():
         for e in r.events:
