@@ -16,12 +16,13 @@ import pytest
 from drivers.blower_codec import Mode
 from drivers.errors import BenchTimeoutError, DriverIOError, SafetyFault
 from hil.loop import RunLog
+from hil.records import CHANNEL_INDEX
 from hil.rig import CanConfig, RigConfig, SerialConfig, VirtualConfig, open_rig
 from hil.rig_loop import run_on_rig, run_rig_loop
 from hil.session import DirectRun, load_run_design, make_controller, profile_for, run_controller
 from virtual_bench.plant import make_plant
 from virtual_bench.protocol import PlantTruth
-from virtual_bench.rig.devices import BlowerNodeParams, SensorFaults
+from virtual_bench.rig.devices import BlowerNodeParams, SensorFaults, SensorStream
 from virtual_bench.rig.standalone import serve
 from virtual_bench.scenarios import get_scenario
 
@@ -248,20 +249,42 @@ def test_standalone_rig_is_driven_like_hardware():
         rig_bus.shutdown()
 
 
+def _dropped_sequences(faults: SensorFaults, n: int) -> set[int]:
+    """The sequence numbers among the first ``n`` that the virtual sensor drops after a reset:
+    its faults draw from a random stream seeded per reset, so the pattern is the device's own."""
+    stream = SensorStream(PROFILE.ts, faults)
+    stream.reset(0)
+    return {k for k in range(n) if not stream.frame_bytes(0.0)}
+
+
 def test_realtime_meets_lost_samples_by_holding_or_bridging():
-    config = realtime_config(SensorFaults(drop_rate=0.01, seed=4))
+    faults = SensorFaults(drop_rate=0.01, seed=4)
+    config = realtime_config(faults)
     controller = make_controller("integral", SCENARIO, PROFILE, None)
     result = run_on_rig(
         config, controller, PROFILE, 1, controller_name="integral", plant=FirstOrderPlant()
     )
-    assert result.data.shape[1] == PROFILE.period_samples  # the breath is whole
+    n = PROFILE.period_samples
+    assert result.data.shape[1] == n  # the breath is whole
     stats = result.events[-1].detail
     bridged = sum(e.detail["lost"] for e in result.events if e.kind == "samples_lost")
-    lost = stats["sensor"]["lost"]
+    # The samples the rig dropped within the run, from its own fault stream. The driver's
+    # counter is read after the safe state, while its reader goes on reading the rig's stream:
+    # it may also hold drops after the last tick.
+    dropped = _dropped_sequences(faults, n + 1000)
+    lost = len({k for k in dropped if k < n})
     assert lost > 0
+    assert lost <= stats["sensor"]["lost"] <= len(dropped)
+    # The last tick's sample, if it was late rather than lost, arrives after the run: its
+    # tick is held but it is never counted late.
+    last = result.data[:, -1]
+    held_last = not np.isnan(last[CHANNEL_INDEX["latency_s"]]) and np.isnan(
+        last[CHANNEL_INDEX["p_aw"]]
+    )
+    unresolved = int(held_last and n - 1 not in dropped)
     # A dropped sample is met either at its own tick (held: the command still goes out) or,
     # when the next one is already there, bridged; each tick is accounted for exactly once.
-    assert lost + stats["late_samples"] == bridged + stats["held_ticks"]
+    assert lost + stats["late_samples"] + unresolved == bridged + stats["held_ticks"]
     assert np.isnan(result.channel("latency_s")).sum() == bridged  # bridged ticks sent nothing
 
 

@@ -19,6 +19,7 @@ The machine is shared: quote medians of repeated runs and compare runs side by s
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
@@ -28,6 +29,7 @@ import numpy as np
 
 TARGET_LOCKSTEP_SPEED = 20.0
 TARGET_P99_S = 1e-3
+TARGET_P999_S = 1e-3  # with logging off and on (issue 8)
 TARGET_OVERRUN_FRACTION = 1e-3
 TARGET_FINAL_ERROR_REL = 0.10
 # Logging on (MCAP + Rerun file) may add this fraction to the median tick latency.
@@ -85,6 +87,13 @@ def register(subparsers) -> None:
         help="real-time runs with logging off and on (MCAP + Rerun .rrd file), alternated "
         "off/on/off/on for S/2 s each, to measure what logging costs (default 60; 0: skip)",
     )
+    parser.add_argument(
+        "--logging-sink",
+        choices=("process", "thread"),
+        default="process",
+        help="where the logging phase's MCAP and Rerun sinks run: a logger process fed through "
+        "shared memory (default; hil.sink_process) or threads of the control process",
+    )
     parser.add_argument("--no-realtime", action="store_true", help="only direct and lockstep")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(handler=loop_command)
@@ -105,6 +114,7 @@ def run_benchmark(
     priority: int = 0,
     serial: str | None = None,
     logging_seconds: float = 0.0,
+    logging_sink: str = "process",
 ) -> dict:
     """All three runs (and the logging comparison); returns the JSON-ready result (see the
     module docstring)."""
@@ -191,54 +201,93 @@ def run_benchmark(
         else:
             result["realtime"] = _realtime_figures(rt, le)
         if logging_seconds > 0:
-            result["logging"] = _logging_cost(on_rig, rt_cfg, profile, logging_seconds)
+            result["logging"] = _logging_cost(
+                on_rig, rt_cfg, profile, logging_seconds, logging_sink
+            )
     result["targets"] = _targets(result)
     return result
 
 
-def _logging_cost(on_rig, config, profile, seconds: float) -> dict:
-    """Median tick latency of real-time runs with logging off and on (MCAP recorder and Rerun
-    .rrd file sink), alternated off/on/off/on so that a change in the machine's load hits both
-    alike; the cost is the ratio of the medians of the runs' medians."""
+def _logging_cost(on_rig, config, profile, seconds: float, sink: str = "process") -> dict:
+    """Real-time runs with logging off and on (MCAP recorder and Rerun .rrd file sink),
+    alternated off/on/off/on so that a change in the machine's load hits both alike.
+
+    ``sink``: ``"process"`` runs both sinks in a logger process (:class:`hil.sink_process.
+    ProcessSink`), ``"thread"`` in threads of the control process (the sinks ``hil run`` uses).
+    The cost is the ratio of the medians of the runs' median tick latencies, minus 1. Per mode the
+    worst run's p99.9, max and overrun fraction are kept too (the targets hold for every run), and
+    the load average at each run's end.
+    """
+    import os
     import tempfile
 
     from drivers.errors import BenchError
-    from hil.recording import McapRecorder
-    from hil.rerun_sink import RerunSink
 
     breaths = max(1, math.ceil(seconds / 2 / (profile.period_samples * profile.ts)))
-    medians: dict[str, list[float]] = {"off": [], "on": []}
-    p99: dict[str, list[float]] = {"off": [], "on": []}
+    runs: dict[str, list[dict]] = {"off": [], "on": []}
     with tempfile.TemporaryDirectory(prefix="hil-loop-logging-") as tmp:
         for i, mode in enumerate(("off", "on", "off", "on")):
-            sinks = []
-            if mode == "on":
-                sinks = [
-                    McapRecorder(Path(tmp) / f"run{i}.mcap"),
-                    RerunSink(rrd_path=Path(tmp) / f"run{i}.rrd", name="benchmark"),
-                ]
-                for sink in sinks:
-                    sink.start({"command": "hil benchmark loop", "logging_run": i}, {})
+            sinks = _logging_sinks(Path(tmp), i, sink) if mode == "on" else []
+            for s in sinks:
+                s.start({"command": "hil benchmark loop", "logging_run": i}, {})
             try:
                 run = on_rig(config, breaths, sinks)
             except BenchError as exc:
-                return {"error": f"{type(exc).__name__}: {exc}"}
-            finally:
-                for sink in sinks:
-                    sink.close()
+                for s in sinks:
+                    with contextlib.suppress(BenchError):
+                        s.close()
+                return {
+                    "sink": sink,
+                    "error": f"run {i + 1} of 4 (logging {mode}): {type(exc).__name__}: {exc}",
+                }
+            for s in sinks:
+                s.close()
             latency = run.events[-1].detail["latency"]
-            medians[mode].append(latency["latency_p50_s"])
-            p99[mode].append(latency["latency_p99_s"])
-    off, on = float(np.median(medians["off"])), float(np.median(medians["on"]))
-    return {
+            runs[mode].append(
+                {
+                    **latency,
+                    "load_average_1min": os.getloadavg()[0],
+                    "dropped_samples": sum(getattr(s, "dropped_samples", 0) for s in sinks),
+                }
+            )
+
+    def median(mode: str, key: str) -> float:
+        return float(np.median([r[key] for r in runs[mode]]))
+
+    def worst(mode: str, key: str) -> float:
+        return float(max(r[key] for r in runs[mode]))
+
+    off, on = median("off", "latency_p50_s"), median("on", "latency_p50_s")
+    result = {
+        "sink": sink,
         "seconds_per_run": breaths * profile.period_samples * profile.ts,
         "median_latency_off_s": off,
         "median_latency_on_s": on,
-        "p99_latency_off_s": float(np.median(p99["off"])),
-        "p99_latency_on_s": float(np.median(p99["on"])),
-        "runs_median_latency_s": medians,
         "cost_fraction": on / off - 1.0,
+        "runs_median_latency_s": {m: [r["latency_p50_s"] for r in runs[m]] for m in runs},
+        "runs": runs,
     }
+    for mode in ("off", "on"):
+        result[f"p99_latency_{mode}_s"] = median(mode, "latency_p99_s")
+        result[f"worst_p999_latency_{mode}_s"] = worst(mode, "latency_p999_s")
+        result[f"worst_max_latency_{mode}_s"] = worst(mode, "latency_max_s")
+        result[f"worst_overrun_fraction_{mode}"] = worst(mode, "overrun_fraction")
+    result["dropped_samples_on"] = sum(r["dropped_samples"] for r in runs["on"])
+    return result
+
+
+def _logging_sinks(directory: Path, i: int, sink: str) -> list:
+    """The logging phase's sinks for run ``i``: MCAP and a Rerun .rrd file, in a logger process
+    or in threads of this process."""
+    mcap, rrd = directory / f"run{i}.mcap", directory / f"run{i}.rrd"
+    if sink == "process":
+        from hil.sink_process import McapSpec, ProcessSink, RerunSpec
+
+        return [ProcessSink([McapSpec(mcap), RerunSpec(rrd_path=rrd, name="benchmark")])]
+    from hil.recording import McapRecorder
+    from hil.rerun_sink import RerunSink
+
+    return [McapRecorder(mcap), RerunSink(rrd_path=rrd, name="benchmark")]
 
 
 def _realtime_figures(rt, lockstep_e2: np.ndarray) -> dict:
@@ -312,6 +361,19 @@ def _targets(result: dict) -> dict[str, dict]:
             f"< {TARGET_LOGGING_COST:.0%} of the median tick latency",
             lambda v: v < TARGET_LOGGING_COST,
         )
+        for mode in ("off", "on"):
+            targets[f"logging_{mode}_p999"] = target(
+                log,
+                f"worst_p999_latency_{mode}_s",
+                f"< {TARGET_P999_S * 1e3:g} ms in every run",
+                lambda v: v < TARGET_P999_S,
+            )
+            targets[f"logging_{mode}_overruns"] = target(
+                log,
+                f"worst_overrun_fraction_{mode}",
+                f"< {TARGET_OVERRUN_FRACTION:.1%} in every run",
+                lambda v: v < TARGET_OVERRUN_FRACTION,
+            )
     if rt is not None:
         targets.update(
             {
@@ -348,6 +410,7 @@ def loop_command(args: argparse.Namespace) -> int:
         priority=args.priority,
         serial=args.serial,
         logging_seconds=args.logging_seconds,
+        logging_sink=args.logging_sink,
     )
     faulted = any("error" in result.get(p, {}) for p in ("lockstep", "realtime"))
     if args.json:
@@ -415,7 +478,7 @@ def loop_command(args: argparse.Namespace) -> int:
             table.add_row("real time", "setup", note)
     log = result.get("logging")
     if log and "error" in log:
-        table.add_row("logging", "FAULT", log["error"])
+        table.add_row(f"logging ({log['sink']})", "FAULT", log["error"])
     elif log:
         table.add_row(
             "logging off/on",
@@ -427,6 +490,24 @@ def loop_command(args: argparse.Namespace) -> int:
             "logging off/on",
             "p99 latency",
             f"{log['p99_latency_off_s'] * 1e3:.3f} / {log['p99_latency_on_s'] * 1e3:.3f} ms",
+        )
+        for key, label, scale, unit in (
+            ("worst_p999_latency", "worst p99.9 latency", 1e3, " ms"),
+            ("worst_max_latency", "worst max latency", 1e3, " ms"),
+            ("worst_overrun_fraction", "worst overruns", 100, " %"),
+        ):
+            table.add_row(
+                "logging off/on",
+                label,
+                f"{log[key + '_off' + ('_s' if unit == ' ms' else '')] * scale:.3f} / "
+                f"{log[key + '_on' + ('_s' if unit == ' ms' else '')] * scale:.3f}{unit}",
+            )
+        loads = [r["load_average_1min"] for mode in ("off", "on") for r in log["runs"][mode]]
+        table.add_row(
+            "logging off/on",
+            f"sinks in a {log['sink']}",
+            f"{log['dropped_samples_on']} samples dropped; load average "
+            f"{min(loads):.2f} to {max(loads):.2f}",
         )
     console.print(table)
     for name, t in result["targets"].items():

@@ -45,14 +45,39 @@ def wait_for(blower, predicate, seconds: float = WAIT_S, keep_sending: float | N
     raise AssertionError(f"blower status never satisfied the condition; last {blower.status()}")
 
 
+# Status frames the virtual rig may send between its count being read and the driver's poll, or
+# have counted but not yet delivered (vcan: the kernel's softirq), at each of the two readings.
+IN_FLIGHT_FRAMES = 5
+
+
 def test_status_flows_and_the_setpoint_reaches_the_outlet(contract_rig):
     blower = contract_rig.blower
     assert isinstance(blower, Blower)
     assert blower.wait_status(WAIT_S).counter >= 0
+    virtual = contract_rig.virtual
+    sent = (lambda: virtual.rig.stats.status_sent) if virtual is not None else None
+    if sent is not None:  # everything the rig had sent before this poll is read by it
+        sent_0 = sent()
+        blower.poll()
+        received_0 = blower.stats.status_frames
+    start = time.monotonic()
     drive(blower, 15.0, 0.4)
     status = wait_for(blower, lambda s: s.outlet_pressure > 10.0)
     assert status.fault_bits & Fault.SAFE_STATE == 0
-    assert blower.stats.status_frames > 20  # ~200 at 500 Hz; far fewer under emulation
+    if sent is not None:
+        # The rig sends one status per tick of its own clock: ~200 in 0.4 s at 500 Hz, but as
+        # few as 19 under software emulation, where the rig's thread is slower than its clock.
+        # What it did send must all arrive: the driver counts every frame the rig counted
+        # between the two readings, less those in flight at each reading.
+        sent_1 = sent()
+        blower.poll()
+        rig_sent = sent_1 - sent_0
+        received = blower.stats.status_frames - received_0
+        assert rig_sent >= 1, "the rig sent no status while commanded"
+        assert received >= rig_sent - 2 * IN_FLIGHT_FRAMES, (received, rig_sent)
+    else:  # hardware streams on its own clock at full rate: ~200 frames in 0.4 s at 500 Hz
+        elapsed = time.monotonic() - start
+        assert blower.stats.status_frames > 0.25 * elapsed / 0.002
     assert blower.stats.checksum_errors == 0
 
 
