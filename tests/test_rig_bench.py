@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from hil.benchmarks.loop import run_benchmark
+from hil.recording import read_run
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(60)
@@ -19,6 +20,7 @@ pytestmark = pytest.mark.timeout(60)
 
 def test_serve_prints_ready_links_the_pty_and_cleans_up(tmp_path):
     link = tmp_path / "sensor"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -33,7 +35,8 @@ def test_serve_prints_ready_links_the_pty_and_cleans_up(tmp_path):
             "--clock",
             "realtime",
         ],
-        cwd=ROOT,
+        cwd=tmp_path,  # it records to runs/bench-<time>.mcap by default: not in the checkout
+        env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -58,12 +61,15 @@ def test_serve_prints_ready_links_the_pty_and_cleans_up(tmp_path):
     assert proc.returncode == 0, err
     assert "stopped" in err
     assert not link.exists() and not link.is_symlink()
+    (recording,) = (tmp_path / "runs").glob("bench-*.mcap")  # the default place, under cwd
+    assert read_run(recording).metadata  # a whole file, closed on SIGTERM
 
 
-def test_serve_refuses_a_bad_bus_with_exit_code_2():
+def test_serve_refuses_a_bad_bus_with_exit_code_2(tmp_path):
     result = subprocess.run(
         [sys.executable, "-m", "hil.cli", "bench", "serve", "--can", "vcan0"],
-        cwd=ROOT,
+        cwd=tmp_path,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
         capture_output=True,
         text=True,
         timeout=30,
