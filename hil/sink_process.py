@@ -298,6 +298,11 @@ class ProcessSink:
         """The logger process's id."""
         return self._process.pid
 
+    @property
+    def backlog(self) -> int:
+        """Slots written and not yet taken by the logger (0: it has caught up)."""
+        return self._write - int(self._ring.index[_R]) if self._ring is not None else 0
+
     # ----- control side: never blocks during the run ------------------------------------------
     def _free(self) -> int:
         return self._ring.slots - (self._write - int(self._ring.index[_R]))
