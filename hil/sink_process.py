@@ -186,6 +186,9 @@ class ProcessSink:
         After SIGTERM or SIGHUP the logger closes its sinks at the latest this long after, s.
     nice
         Nice increment of the logger process (0: unchanged).
+    block_when_full
+        For runs with no deadline (lockstep, direct): wait for room instead of dropping, as
+        :class:`hil.recording.McapRecorder` does with the same flag.
     start_timeout_s
         How long to wait for the logger process to build its sinks, s.
 
@@ -206,6 +209,7 @@ class ProcessSink:
         poll_s: float = 0.005,
         grace_s: float = 5.0,
         nice: int = 10,
+        block_when_full: bool = False,
         start_timeout_s: float = START_TIMEOUT_S,
     ):
         specs = tuple(specs)
@@ -220,6 +224,7 @@ class ProcessSink:
                 accepted="at least 2 slots of at least 1 sample",
             )
         self.specs = specs
+        self.block_when_full = block_when_full
         self.path = next((Path(s.path) for s in specs if isinstance(s, McapSpec)), None)
         self._closed = False
         self._started = False
@@ -342,7 +347,7 @@ class ProcessSink:
             data = pickle.dumps(payload, protocol=pickle.HIGHEST_PROTOCOL)
         except (pickle.PicklingError, TypeError, AttributeError):
             data = pickle.dumps(json_safe(payload), protocol=pickle.HIGHEST_PROTOCOL)
-        if not self._put_bytes(kind, data, wait=wait):
+        if not self._put_bytes(kind, data, wait=wait or self.block_when_full):
             self._drop(0)
 
     def start(self, metadata: dict[str, Any], attachments: dict[str, bytes]) -> None:
@@ -359,9 +364,15 @@ class ProcessSink:
         n = data.shape[1]
         width = ring.slot_samples
         pieces = max(1, math.ceil(n / width))
-        if self._free() < pieces:
+        if pieces > ring.slots:  # can never fit: a ring too small for the run's blocks
             self._drop(n)
             return
+        while self._free() < pieces:
+            if not self.block_when_full:
+                self._drop(n)
+                return
+            self._check_alive()
+            time.sleep(0.001)
         name = block.controller.encode()[:_NAME_BYTES].ljust(_NAME_BYTES, b"\0")
         name_words = np.frombuffer(name, np.int64)
         for i in range(pieces):

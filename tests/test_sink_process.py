@@ -122,6 +122,14 @@ def test_a_stalled_logger_never_blocks_the_control_side_and_drops_are_recorded(t
     assert dropped[-1].t == pytest.approx(block(1).data[CHANNEL_INDEX["t"], -1])
 
 
+def test_a_lockstep_run_waits_for_room_instead_of_dropping(tmp_path):
+    with ProcessSink([McapSpec(tmp_path / "w.mcap")], slots=2, block_when_full=True) as sink:
+        feed(sink, 20)  # 40 records through 2 slots
+    assert sink.dropped_items == 0
+    rec = read_run(tmp_path / "w.mcap")
+    assert len(rec.samples["rc"]["t"]) == 20 * BLOCK and len(rec.breaths["rc"]) == 6
+
+
 def test_ctrl_c_at_the_terminal_does_not_stop_the_logger(tmp_path):
     with ProcessSink([McapSpec(tmp_path / "i.mcap")]) as sink:
         sink.start({"command": "test"}, {})

@@ -11,8 +11,14 @@ Three runs of the same controller on the same scenario and seed:
    whose latency reached 2 ms), frames per second each way, frame errors of both links, the rig's
    own overruns, and the final error 2-norm against the lockstep run's.
 
+Then, with ``--logging-seconds``, real-time runs with logging off and on alternated
+(off/on/off/on): MCAP and a Rerun .rrd file, written by a logger process fed through shared memory
+(:mod:`hil.sink_process`; ``--logging-sink thread`` for the sinks' own threads in this process).
+
 Targets (the issue's): lockstep >= 20 x real time with the direct loop's per-breath errors;
-real time p99 < 1 ms, overruns < 0.1 %, no frame lost, final error within 10 % of lockstep.
+real time p99 < 1 ms, overruns < 0.1 %, no frame lost, final error within 10 % of lockstep;
+with logging off and on, p99.9 < 1 ms and overruns < 0.1 % in every run, and logging adding
+< 10 % to the median tick latency.
 The machine is shared: quote medians of repeated runs and compare runs side by side.
 """
 
