@@ -521,9 +521,11 @@ def _logger_main(
     }
     ring.release()
     if report["reason"] != "stop":
-        # Nobody will unlink the segment: the control process is gone.
+        # Nobody else will unlink the segment: the control process is gone (its resource
+        # tracker, if it saw that first, may have done it already). shm_unlink directly:
+        # SharedMemory.unlink would start a resource tracker in this process just to say so.
         with contextlib.suppress(FileNotFoundError):
-            shared_memory.SharedMemory(name=shm_name).unlink()
+            shared_memory._posixshmem.shm_unlink("/" + shm_name.lstrip("/"))
     with contextlib.suppress(Exception):
         conn.send(("closed", report))
 
