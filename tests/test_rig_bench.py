@@ -99,3 +99,40 @@ def test_benchmark_loop_reports_every_figure():
     assert 400 < rt["frames_per_s_host_to_rig"] < 600  # 500 Hz
     assert set(result["targets"]) >= {"lockstep_speed", "realtime_p99", "realtime_overruns"}
     json.dumps(result)  # --json must be able to print it
+
+
+@pytest.mark.parametrize("sink", ["process", "thread"])
+def test_logging_phase_feeds_its_sinks_and_compares_medians(sink, monkeypatch, tmp_path):
+    """The off/on bookkeeping with a stand-in for the real-time run (whose latencies are the
+    machine's): every 'on' run's sinks get the samples and are closed; cost = ratio of medians."""
+    import tempfile
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from hil.benchmarks.loop import _logging_cost
+    from hil.records import SAMPLE_CHANNELS, RunEvent, SampleBlock
+    from hil.session import DirectRun
+    from virtual_bench.scenarios import get_scenario
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where the phase's files go
+    profile = DirectRun(get_scenario("pediatric"), n_breaths=1).profile
+    p50 = iter([1e-4, 1.2e-4, 1.1e-4, 1.3e-4])  # off, on, off, on
+    fed = []
+
+    def on_rig(config, breaths, sinks):
+        for s in sinks:
+            s.write_samples(SampleBlock("rc", np.zeros((len(SAMPLE_CHANNELS), 250))))
+        fed.append(len(sinks))
+        latency = {
+            "latency_p50_s": next(p50), "latency_p99_s": 3e-4, "latency_p999_s": 5e-4,
+            "latency_max_s": 1e-3, "overrun_fraction": 0.0,
+        }  # fmt: skip
+        return SimpleNamespace(events=[RunEvent(0.0, "link_stats", "info", "", detail={
+            "latency": latency})])  # fmt: skip
+
+    result = _logging_cost(on_rig, None, profile, 6.0, sink)
+    assert fed == ([0, 1, 0, 1] if sink == "process" else [0, 2, 0, 2])
+    assert result["cost_fraction"] == pytest.approx(1.25e-4 / 1.05e-4 - 1)
+    assert result["worst_p999_latency_on_s"] == 5e-4 and result["dropped_samples_on"] == 0
+    assert not list(tmp_path.glob("hil-loop-logging-*"))  # its files go with the phase
