@@ -85,12 +85,15 @@ class McapSpec:
         ``"zstd"``, ``"lz4"`` or ``"none"``.
     fsync
         ``os.fsync`` after every flush.
+    overwrite
+        Replace an existing file (``--overwrite``).
     """
 
     path: str | Path
     flush_interval_s: float = 0.5
     compression: str = "zstd"
     fsync: bool = True
+    overwrite: bool = False
 
     def build(self):
         from hil.recording import McapRecorder
@@ -104,6 +107,7 @@ class McapSpec:
             fsync=self.fsync,
             block_when_full=True,
             yield_gil=False,
+            overwrite=self.overwrite,
         )
 
 
@@ -130,6 +134,7 @@ class RerunSpec:
     rrd_path: str | Path | None = None
     port: int = 9876
     name: str | None = None
+    overwrite: bool = False
 
     def build(self):
         from hil.rerun_sink import DEFAULT_PORT, RerunSink
@@ -141,6 +146,7 @@ class RerunSpec:
             port=self.port or DEFAULT_PORT,
             name=self.name,
             block_when_full=True,
+            overwrite=self.overwrite,
         )
 
 

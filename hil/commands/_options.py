@@ -239,8 +239,14 @@ def resolve_plant_factory(
     return factory
 
 
-def open_sinks(args: argparse.Namespace, prefix: str, *, lockstep: bool) -> list[RecordSink]:
+def open_sinks(
+    args: argparse.Namespace, prefix: str, *, lockstep: bool, in_process: bool = True
+) -> list[RecordSink]:
     """The sinks asked for on the command line; prints where the MCAP file goes.
+
+    ``in_process=False`` (a real-time run): the MCAP recorder and the Rerun sink run in a
+    logger process fed through shared memory (:class:`hil.sink_process.ProcessSink`), so their
+    work never competes with the control thread for the interpreter.
 
     Every destination is checked before any is created: an existing ``--record`` or ``--rrd``
     file is refused unless ``--overwrite``, as is one path for both. If a sink cannot be made,
@@ -269,6 +275,18 @@ def open_sinks(args: argparse.Namespace, prefix: str, *, lockstep: bool) -> list
                 accepted="two different files (FILE.mcap and FILE.rrd)",
             )
     sinks: list[RecordSink] = []
+    if not in_process and (record is not None or args.rerun or args.rrd):
+        from hil.sink_process import McapSpec, ProcessSink, RerunSpec
+
+        specs = [McapSpec(record, overwrite=overwrite)] if record is not None else []
+        if args.rerun or args.rrd:
+            specs.append(
+                RerunSpec(spawn=args.rerun, rrd_path=args.rrd, name=prefix, overwrite=overwrite)
+            )
+        sinks.append(ProcessSink(specs, block_when_full=lockstep))
+        if record is not None:
+            print(f"recording to {record} (logger process)", file=sys.stderr)
+        return sinks
     try:
         if record is not None:
             from hil.recording import McapRecorder

@@ -177,7 +177,8 @@ def run_command(args: argparse.Namespace) -> int:
         make_controller(kind, scenario, profile, design)
     faults = args.fault_options + ([args.faults] if args.faults else [])
 
-    sinks = open_sinks(args, "run", lockstep=True)
+    realtime = spec.rig_config() is not None and spec.rig_config().clock == "realtime"
+    sinks = open_sinks(args, "run", lockstep=not realtime, in_process=not realtime)
     results = {}
     error: BaseException | None = None
     record_error: BenchError | None = None
@@ -276,7 +277,7 @@ def run_command(args: argparse.Namespace) -> int:
 def _recording_path(sinks) -> str | None:
     """Where the MCAP recording is (its final name once complete, else the partial file)."""
     for sink in sinks:
-        path = getattr(sink, "final_path", None)
+        path = getattr(sink, "final_path", None) or getattr(sink, "path", None)
         if path is not None:
             return str(path)
     return None
