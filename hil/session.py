@@ -10,7 +10,6 @@ here, before anything runs.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from importlib import resources
@@ -291,14 +290,8 @@ def run_controller(
             controller_name=kind,
         )
 
-    if config is None:
-        plant = run.build_plant()
-        blower = getattr(plant, "blower_status", None)
-        monitor = monitor_for(
-            blower if callable(blower) else None,
-            (lambda: plant.sensor_status) if hasattr(plant, "sensor_status") else None,
-        )
-        tick = make_tick(
+    def tick_for(monitor):
+        return make_tick(
             monitor or controller,
             controller,
             log,
@@ -306,7 +299,15 @@ def run_controller(
             reference_shift=run.reference_shift,
             startup_samples=startup,
         )
-        return run_direct(plant, tick, log, n, seed=run.seed, monitor=monitor)
+
+    if config is None:
+        plant = run.build_plant()
+        blower = getattr(plant, "blower_status", None)
+        monitor = monitor_for(
+            blower if callable(blower) else None,
+            (lambda: plant.sensor_status) if hasattr(plant, "sensor_status") else None,
+        )
+        return run_direct(plant, tick_for(monitor), log, n, seed=run.seed, monitor=monitor)
 
     from hil.rig import open_rig
     from hil.rig_loop import run_rig_loop
@@ -318,17 +319,4 @@ def run_controller(
         )
     with open_rig(config, plant=plant) as rig:
         monitor = monitor_for(rig.blower.status, lambda: rig.sample_status)
-        tick = make_tick(
-            monitor,
-            controller,
-            log,
-            schedule,
-            reference_shift=run.reference_shift,
-            startup_samples=startup,
-        )
-        return run_rig_loop(rig, tick, log, n, seed=run.seed, monitor=monitor)
-
-
-def run_spec_with(run: RunSpec, **changes) -> RunSpec:
-    """``run`` with some fields changed (a frozen dataclass)."""
-    return dataclasses.replace(run, **changes)
+        return run_rig_loop(rig, tick_for(monitor), log, n, seed=run.seed, monitor=monitor)
