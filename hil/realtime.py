@@ -57,14 +57,23 @@ class DeadlineClock:
         return deadline
 
 
+# Latencies kept exactly (a real-time run of up to 70 minutes: 16 MB); a longer run's
+# percentiles come from a histogram of 0.1 us bins up to 50 ms, so memory stays bounded.
+EXACT_TICKS = 1 << 21
+HISTOGRAM_BIN_S = 1e-7
+HISTOGRAM_MAX_S = 0.05
+
+
 @dataclass
 class LatencyRecord:
-    """Latency of every tick, s, preallocated (no allocation in the loop).
+    """Latency of every tick, s, preallocated (no allocation in the loop), in bounded memory.
 
     Parameters
     ----------
     capacity
-        Ticks to record.
+        Ticks expected. Up to :data:`EXACT_TICKS` are kept exactly and their percentiles are
+        exact; beyond that every tick still counts, in a histogram of :data:`HISTOGRAM_BIN_S`
+        bins (percentiles then to 0.1 us; the maximum is always exact).
     period_s
         Tick period, s; a latency >= period is an overrun.
     """
@@ -74,30 +83,56 @@ class LatencyRecord:
     latencies: np.ndarray = field(init=False)
     n: int = field(init=False, default=0)
     overruns: int = field(init=False, default=0)
+    max_s: float = field(init=False, default=0.0)
 
     def __post_init__(self) -> None:
-        self.latencies = np.zeros(self.capacity)
+        self.latencies = np.zeros(min(self.capacity, EXACT_TICKS))
+        self._histogram: np.ndarray | None = None
 
     def add(self, latency_s: float) -> None:
-        self.latencies[self.n] = latency_s
-        self.n += 1
+        n = self.n
+        if n < self.latencies.size:
+            self.latencies[n] = latency_s
+        else:
+            if self._histogram is None:  # the exact record is full: count all in bins now
+                self._histogram = np.zeros(round(HISTOGRAM_MAX_S / HISTOGRAM_BIN_S) + 1, np.int64)
+                np.add.at(self._histogram, self._bins(self.latencies), 1)
+            i = int(latency_s / HISTOGRAM_BIN_S + 0.5)  # plain ints on the 2 ms path
+            top = self._histogram.size - 1
+            self._histogram[top if i > top else (i if i > 0 else 0)] += 1
+        self.n = n + 1
+        if latency_s > self.max_s:
+            self.max_s = latency_s
         if latency_s >= self.period_s:
             self.overruns += 1
 
+    def _bins(self, latency_s):
+        top = self._histogram.size - 1
+        return np.clip(np.round(np.asarray(latency_s) / HISTOGRAM_BIN_S), 0, top).astype(int)
+
     def summary(self) -> dict[str, float]:
         """p50, p99, p99.9 and max latency (s), overruns and their fraction of the ticks."""
-        lat = self.latencies[: self.n]
-        if lat.size == 0:
+        if self.n == 0:
             return {"ticks": 0, "overruns": 0, "overrun_fraction": 0.0}
-        p50, p99, p999 = np.percentile(lat, [50, 99, 99.9])
+        if self._histogram is None:
+            lat = self.latencies[: self.n]
+            p50, p99, p999 = np.percentile(lat, [50, 99, 99.9])
+            peak = float(lat.max())
+        else:
+            cumulative = np.cumsum(self._histogram)
+            p50, p99, p999 = (
+                np.searchsorted(cumulative, q * self.n) * HISTOGRAM_BIN_S
+                for q in (0.5, 0.99, 0.999)
+            )
+            peak = self.max_s
         return {
-            "ticks": int(lat.size),
+            "ticks": int(self.n),
             "latency_p50_s": float(p50),
             "latency_p99_s": float(p99),
             "latency_p999_s": float(p999),
-            "latency_max_s": float(lat.max()),
+            "latency_max_s": peak,
             "overruns": int(self.overruns),
-            "overrun_fraction": self.overruns / lat.size,
+            "overrun_fraction": self.overruns / self.n,
         }
 
 

@@ -55,3 +55,23 @@ def test_realtime_settings_are_applied_and_restored_or_explained():
 def test_an_impossible_cpu_is_explained_not_raised():
     with realtime_thread(cpu=4096) as notes:
         assert any("cannot pin" in n for n in notes)
+
+
+def test_a_long_real_time_run_keeps_its_latency_record_bounded(monkeypatch):
+    """Past EXACT_TICKS the record counts in 0.1 us bins: the same percentiles within a bin,
+    the exact maximum and overruns, and no array the length of the run."""
+    import hil.realtime as realtime
+
+    monkeypatch.setattr(realtime, "EXACT_TICKS", 1000)
+    rng = np.random.default_rng(2)
+    lat = rng.exponential(2e-4, 20_000)
+    lat[::997] = 2.5e-3
+    rec = realtime.LatencyRecord(lat.size, 0.002)
+    for x in lat:
+        rec.add(float(x))
+    assert rec.latencies.size == 1000
+    s = rec.summary()
+    for key, q in (("latency_p50_s", 0.5), ("latency_p99_s", 0.99), ("latency_p999_s", 0.999)):
+        assert s[key] == pytest.approx(np.quantile(lat, q), abs=2 * realtime.HISTOGRAM_BIN_S)
+    assert s["latency_max_s"] == lat.max() and s["ticks"] == lat.size
+    assert s["overruns"] == int(np.sum(lat >= 0.002))
