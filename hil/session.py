@@ -205,10 +205,10 @@ class RunSpec:
         config = resolve_rig(self.rig)
         if config.kind != EMBEDDED and self.virtual_options:
             raise ConfigError(
-                f"{', '.join(self.virtual_options)} cannot apply to a {config.kind} rig "
-                f"({config.source}): a fault, plant model or scenario override can only be "
-                "injected into a virtual plant this process serves",
-                where=self.virtual_options[0],
+                f"cannot apply to a {config.kind} rig ({config.source}): a fault, plant model "
+                "or patient override can only be injected into a virtual plant this process "
+                "serves",
+                where=", ".join(self.virtual_options),
                 accepted="--rig embedded, direct or an embedded rig file; on a standalone rig, "
                 "give them to `hil bench serve`",
             )
