@@ -176,7 +176,7 @@ class RepetitiveController:
     first_period_gain
         Learning gain g for the first N learned samples after :meth:`reset` or a cleared
         :meth:`set_period` (default 1: the paper's RC, the full error at once; the bench runs
-        0.5, ``hil.session.SOFT_START_GAIN``).
+        0.8, ``hil.session.SOFT_START_GAIN``).
 
     Notes
     -----
@@ -208,8 +208,8 @@ class RepetitiveController:
     - Soft start. The first period the memory learns from (after the start-up at PEEP, or
       after a cleared period change) holds the integral loop's large transient error, and its
       full inversion by L overshoots IPAP in the next breath (3.6 mbar on ``iso-15`` at 0 ms
-      rise with the shipped design; 2.3 with g = 0.5, the largest transient then in breath
-      3). That period is learned with gain g = ``first_period_gain``:
+      rise with the shipped design; 1.8 with g = 0.8, the bench's choice in
+      ``hil.session``). That period is learned with gain g = ``first_period_gain``:
       s = w + g L_c e. Stability is kept for any 0 < g <= 1: 1 - g T L = (1 - g) + g (1 - T L),
       so |Q (1 - g T L)| <= (1 - g) |Q| + g |Q (1 - T L)| < 1 wherever |Q| <= 1 (a zero-phase
       windowed FIR low-pass) and the design's condition |Q (1 - T L)| < 1 holds; the error

@@ -263,7 +263,7 @@ def test_the_pilot_line_delay_reaches_the_controller_over_the_wire_too(capsys):
 @pytest.mark.parametrize("rise_time_s", [0.0, 0.05, 0.1])
 def test_the_first_learned_breaths_overshoot_ipap_by_at_most_3_mbar_on_every_scenario(rise_time_s):
     """Issue 9, start-up: the patient is brought to PEEP before the first breath (learning
-    held) and the RC learns its first period at half gain; then no breath of the RC's
+    held) and the RC learns its first period at a reduced gain; then no breath of the RC's
     transient overshoots IPAP by more than 3 mbar, measured or true, on any named scenario
     (without either, 12-13 mbar and a high-pressure fault on six of them at 0 ms)."""
     from virtual_bench.scenarios import scenario_names
