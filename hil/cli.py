@@ -47,6 +47,11 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
         "write the paper's figures (PNG) and a summary page from a recorded run",
     ),
     ("bench", "hil.commands.bench", "serve the virtual rig over CAN and serial"),
+    (
+        "campaign",
+        "hil.commands.campaign",
+        "plan, run and report campaigns: designs judged across many virtual patients",
+    ),
 )
 # Kept for callers that iterate the modules (each once, in listing order).
 COMMAND_MODULES = tuple(dict.fromkeys(module for _, module, _ in COMMANDS))

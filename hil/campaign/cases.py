@@ -1,0 +1,296 @@
+"""One case's runs and their result rows; the batch function (the seam for a batched kernel).
+
+Every run goes through :func:`hil.session.run_controller` (the project's one run path), on the
+direct rig, behind the safety monitor, with ``keep_samples=False``. A case that cannot be built
+(bad parameters) or whose run faults is a row with its error, never an exception out of
+:func:`run_batch`.
+
+Row columns (one row per case and controller, :data:`SCHEMA`): the case's options and parameters,
+``e2_sensor`` / ``e2_patient`` (error 2-norm per breath, mbar, list columns), ``ratio_B`` and
+``ratio_B_patient`` (integral / this controller's e2 at breath B = 5, 10, 30, and at the last
+breath), ``converged_breath`` (:func:`hil.metrics.convergence_breath` at the sensor),
+``peak_p_aw_mbar`` (highest true airway pressure over the run), ``tidal_volume_ml`` (last
+breath) and its error against the ISO listing where known, ``alarms`` (kinds of the monitor's
+warnings and faults), ``bounded``, ``stability_margin`` (an RC's max |Q (1 - T L)| on the case's
+exact linearisation at PEEP and IPAP) and ``stable`` (margin < 1), and ``error``.
+"""
+
+from __future__ import annotations
+
+import math
+import shlex
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from hil.campaign.spec import Case, Controller
+
+RATIO_BREATHS = (5, 10, 30)
+# bounded: the last third of the breaths never exceeds this many times the middle third's
+# mean (the tracking benchmark's 1.5 on breaths 21-30 against 11-20 for 30 breaths).
+BOUNDED_GROWTH = 1.5
+# Frequencies of the stability check on the exact linearisation, Hz (up to Nyquist at 2 ms).
+MARGIN_POINTS = 2000
+
+SCHEMA = pa.schema(
+    [
+        ("case_id", pa.int64()),
+        ("controller_index", pa.int32()),
+        ("controller", pa.string()),
+        ("kind", pa.string()),
+        ("design", pa.string()),
+        ("patient_id", pa.int64()),
+        ("base", pa.string()),
+        ("scenario", pa.string()),
+        ("variant", pa.string()),
+        ("overrides", pa.list_(pa.string())),
+        ("axis_overrides", pa.string()),
+        ("draw", pa.int64()),
+        ("seed", pa.int64()),
+        ("breaths", pa.int64()),
+        ("startup_s", pa.float64()),
+        ("rise_time_s", pa.float64()),
+        ("resistance_mbar_s_per_l", pa.float64()),
+        ("compliance_l_per_mbar", pa.float64()),
+        ("rate_per_min", pa.float64()),
+        ("inspiratory_time_s", pa.float64()),
+        ("ie_ratio", pa.float64()),
+        ("peep_mbar", pa.float64()),
+        ("ipap_mbar", pa.float64()),
+        ("completed_breaths", pa.int64()),
+        ("e2_sensor", pa.list_(pa.float64())),
+        ("e2_patient", pa.list_(pa.float64())),
+        *[(f"ratio_{b}", pa.float64()) for b in RATIO_BREATHS],
+        *[(f"ratio_{b}_patient", pa.float64()) for b in RATIO_BREATHS],
+        ("ratio_final", pa.float64()),
+        ("ratio_final_patient", pa.float64()),
+        ("converged_breath", pa.int64()),
+        ("peak_p_aw_mbar", pa.float64()),
+        ("tidal_volume_ml", pa.float64()),
+        ("iso_expected_tidal_volume_ml", pa.float64()),
+        ("tidal_volume_error_ml", pa.float64()),
+        ("alarms", pa.list_(pa.string())),
+        ("bounded", pa.bool_()),
+        ("stability_margin", pa.float64()),
+        ("stable", pa.bool_()),
+        ("error", pa.string()),
+        ("command", pa.string()),
+    ]
+)
+
+
+def reproduce_command(case: Case, controller: Controller) -> str:
+    """The one ``hil run`` command line that reproduces ``case`` exactly (both controllers:
+    the integral reference and ``controller``'s design), on the direct rig, unrecorded."""
+    argv = ["hil", "run", "--scenario", case.scenario]
+    for item in case.overrides:
+        argv += ["--set", item]
+    argv += ["--seed", str(case.seed), "--breaths", str(case.breaths)]
+    if case.rise_time_s is not None:
+        argv += ["--rise-time", repr(case.rise_time_s)]
+    if case.startup_s is not None:
+        argv += ["--startup", repr(case.startup_s)]
+    if controller.design is not None:
+        argv += ["--design", controller.design]
+    argv += ["--controller", "both", "--rig", "direct", "--no-record"]
+    return shlex.join(argv)
+
+
+def _bounded(e2: np.ndarray, n_breaths: int) -> bool:
+    """All breaths run, all finite, and the last third of the breaths no higher than
+    :data:`BOUNDED_GROWTH` times the mean of the middle third (with fewer than 3 breaths:
+    all run and finite)."""
+    if e2.size < n_breaths or not np.all(np.isfinite(e2)):
+        return False
+    third = n_breaths // 3
+    if third == 0:
+        return True
+    late, middle = e2[-third:], e2[third : 2 * third]
+    return bool(late.max() <= BOUNDED_GROWTH * middle.mean())
+
+
+def stability_margin_on_linearisation(scenario, design) -> float:
+    """max over PEEP and IPAP of ``|Q (1 - T L)|`` with T the exact small-signal closed loop of
+    ``scenario`` under the integral controller (:mod:`virtual_bench.linearise`), on
+    :data:`MARGIN_POINTS` frequencies up to Nyquist; < 1: the RC's condition holds."""
+    from rc.frf import FRF
+    from rc.stability import condition_values
+    from virtual_bench.linearise import closed_loop_response
+
+    nyquist = 0.5 / scenario.ts
+    freq = np.linspace(nyquist / MARGIN_POINTS, nyquist, MARGIN_POINTS)
+    worst = 0.0
+    v = scenario.ventilation
+    for level in (v.peep_mbar, v.ipap_mbar):
+        t = closed_loop_response(scenario, level, freq, design.integral_gain)
+        frf = FRF(freq, t, np.zeros(freq.size), scenario.ts)
+        worst = max(worst, float(np.max(condition_values(frf, design.learning_filter, design.q_filter))))
+    return worst
+
+
+def _case_columns(case: Case, scenario, rise_time_s) -> dict[str, Any]:
+    row: dict[str, Any] = {
+        "case_id": case.case_id,
+        "patient_id": case.patient_id,
+        "base": case.base,
+        "scenario": case.scenario,
+        "variant": case.variant,
+        "overrides": list(case.overrides),
+        "axis_overrides": " ".join(case.axis_overrides),
+        "draw": case.draw,
+        "seed": case.seed,
+        "breaths": case.breaths,
+        "startup_s": case.startup_s,
+        "rise_time_s": rise_time_s,
+    }
+    if scenario is not None:
+        p, v = scenario.patient, scenario.ventilation
+        row.update(
+            resistance_mbar_s_per_l=p.resistance,
+            compliance_l_per_mbar=p.compliance,
+            rate_per_min=v.rate_per_min,
+            inspiratory_time_s=v.inspiratory_time_s,
+            ie_ratio=v.inspiratory_time_s / v.expiratory_time_s,
+            peep_mbar=v.peep_mbar,
+            ipap_mbar=v.ipap_mbar,
+        )
+    if case.iso_expected_tidal_volume_l is not None:
+        row["iso_expected_tidal_volume_ml"] = 1000.0 * case.iso_expected_tidal_volume_l
+    return row
+
+
+def _describe(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+
+
+def _ratio(reference: np.ndarray | None, e2: np.ndarray, breath: int) -> float | None:
+    if reference is None or reference.size < breath or e2.size < breath:
+        return None
+    value = float(reference[breath - 1] / e2[breath - 1])
+    return value if math.isfinite(value) else None
+
+
+def run_case(
+    case: Case, controllers: Sequence[Controller], designs: Mapping[str, Any]
+) -> list[dict[str, Any]]:
+    """Run every controller on ``case``; one row per controller (integral first).
+
+    Parameters
+    ----------
+    case
+        The case (its ``hil run`` options).
+    controllers
+        The campaign's controllers, the integral reference first.
+    designs
+        Controller name -> :class:`rc.design.RCDesign` for each RC.
+
+    Returns
+    -------
+    list of dict
+        Rows of :data:`SCHEMA`; a case that cannot be built or run has its error in every row
+        (a fault ends only that controller's run: its partial breaths are kept).
+    """
+    from drivers.errors import BenchError
+    from hil.commands._options import resolve_scenario
+    from hil.metrics import convergence_breath
+    from hil.session import RunSpec, run_controller
+
+    scenario = spec = None
+    build_error = None
+    try:
+        scenario = resolve_scenario(case.scenario, list(case.overrides))
+        spec = RunSpec(
+            scenario=scenario,
+            n_breaths=case.breaths,
+            seed=case.seed,
+            rise_time_s=case.rise_time_s,
+            startup_s=case.startup_s,
+        )
+        spec.profile  # noqa: B018 - a rise time longer than Ti is refused here
+    except (BenchError, ValueError) as exc:
+        build_error = _describe(exc)
+    rise = None
+    if spec is not None:
+        try:
+            rise = spec.profile.rise_time_s
+        except (BenchError, ValueError) as exc:
+            build_error, spec = _describe(exc), None
+    base = _case_columns(case, scenario, rise if rise is not None else case.rise_time_s)
+
+    rows = []
+    reference: dict[str, np.ndarray] | None = None
+    for index, controller in enumerate(controllers):
+        row = dict(base)
+        row.update(
+            controller_index=index,
+            controller=controller.name,
+            kind=controller.kind,
+            design=controller.design,
+            command=reproduce_command(case, controller),
+            e2_sensor=[],
+            e2_patient=[],
+            alarms=[],
+            completed_breaths=0,
+            bounded=False,
+        )
+        if spec is None:
+            row["error"] = build_error
+            rows.append(row)
+            continue
+        design = designs.get(controller.name)
+        result, error = None, None
+        try:
+            result = run_controller(spec, controller.kind, design, keep_samples=False)
+        except (BenchError, ValueError, ArithmeticError) as exc:
+            result, error = getattr(exc, "run_result", None), _describe(exc)
+        if result is not None:
+            e2s, e2p = result.metric("e2_sensor"), result.metric("e2_patient")
+            row.update(
+                e2_sensor=e2s.tolist(),
+                e2_patient=e2p.tolist(),
+                completed_breaths=int(e2s.size),
+                alarms=sorted({e.kind for e in result.events if e.severity != "info"}),
+                bounded=error is None and _bounded(e2s, case.breaths),
+            )
+            if e2s.size:
+                row["converged_breath"] = convergence_breath(e2s)
+                peak = result.metric("peak_p_aw")
+                row["peak_p_aw_mbar"] = float(np.nanmax(peak)) if np.any(np.isfinite(peak)) else None
+                tidal = float(result.metric("tidal_volume")[-1])
+                row["tidal_volume_ml"] = tidal
+                if row.get("iso_expected_tidal_volume_ml") is not None:
+                    row["tidal_volume_error_ml"] = tidal - row["iso_expected_tidal_volume_ml"]
+            if controller.kind == "integral":
+                reference = {"sensor": e2s, "patient": e2p}
+            ref_s = reference["sensor"] if reference else None
+            ref_p = reference["patient"] if reference else None
+            for b in RATIO_BREATHS:
+                row[f"ratio_{b}"] = _ratio(ref_s, e2s, b)
+                row[f"ratio_{b}_patient"] = _ratio(ref_p, e2p, b)
+            if ref_s is not None and e2s.size == case.breaths == ref_s.size:
+                row["ratio_final"] = _ratio(ref_s, e2s, case.breaths)
+                row["ratio_final_patient"] = _ratio(ref_p, e2p, case.breaths)
+        if design is not None:
+            try:
+                margin = stability_margin_on_linearisation(scenario, design)
+                row.update(stability_margin=margin, stable=margin < 1.0)
+            except (BenchError, ValueError, ArithmeticError) as exc:
+                error = error or f"stability margin: {_describe(exc)}"
+        row["error"] = error
+        rows.append(row)
+    return rows
+
+
+def run_batch(
+    cases: Sequence[Case], controllers: Sequence[Controller], designs: Mapping[str, Any]
+) -> pa.Table:
+    """Run one batch of cases and return its rows as an Arrow table of :data:`SCHEMA`.
+
+    This is the seam where a batched kernel (many cases stepped at once, vectorised or
+    compiled) would plug in: it must return the same table, row for row. Today it runs the
+    cases one after another through :func:`run_case` (the scalar direct loop).
+    """
+    rows = [row for case in cases for row in run_case(case, controllers, designs)]
+    return pa.Table.from_pylist(rows, schema=SCHEMA)

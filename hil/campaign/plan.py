@@ -1,0 +1,80 @@
+"""``hil campaign plan``: how many cases, and how long on this machine.
+
+The cost of a case is proportional to the ticks it runs (start-up plus every breath period, per
+controller), which the spec gives without running anything. A few cases are timed in this
+process (the same :func:`hil.campaign.cases.run_batch` the workers run, on a few breaths), which
+gives seconds per tick; the estimate is total ticks x seconds per tick / workers (the workers are
+independent processes, so the ideal scaling; the overhead of starting the cluster, a few
+seconds, is added).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any
+
+from hil.campaign.spec import CampaignSpec, Case
+
+CLUSTER_START_S = 5.0  # starting an embedded LocalCluster of spawned worker processes, s
+TIMING_BREATHS = 3
+
+
+def case_ticks(case: Case) -> int | None:
+    """Ticks of one controller's run of ``case`` (None if the case cannot be built)."""
+    from drivers.errors import BenchError
+    from hil.commands._options import resolve_scenario
+    from hil.session import RunSpec
+
+    try:
+        scenario = resolve_scenario(case.scenario, list(case.overrides))
+        spec = RunSpec(
+            scenario, case.breaths, case.seed, case.rise_time_s, startup_s=case.startup_s
+        )
+        return spec.startup_samples + spec.breath_schedule().n_samples
+    except (BenchError, ValueError):
+        return None
+
+
+def plan(spec: CampaignSpec, *, workers: int, timed_cases: int = 3) -> dict[str, Any]:
+    """Cases, batches, ticks, and the estimated time on ``workers`` workers of this machine.
+
+    ``timed_cases`` cases spread over the campaign are run for :data:`TIMING_BREATHS` breaths
+    each, with every controller, to measure seconds per tick.
+    """
+    from hil.campaign.cases import run_batch
+    from hil.campaign.execute import load_designs
+
+    cases = spec.cases()
+    ticks = [case_ticks(c) for c in cases]
+    bad = sum(t is None for t in ticks)
+    total_ticks = sum(t for t in ticks if t is not None) * len(spec.controllers)
+    valid = [c for c, t in zip(cases, ticks, strict=True) if t is not None]
+    step = max(1, len(valid) // max(1, timed_cases))
+    sample = valid[::step][:timed_cases]
+    designs = load_designs(spec.controllers)
+    seconds_per_tick = None
+    if sample:
+        short = [dataclasses.replace(c, breaths=min(c.breaths, TIMING_BREATHS)) for c in sample]
+        run_batch(short[:1], spec.controllers, designs)  # warm-up: imports, caches
+        start = time.perf_counter()
+        run_batch(short, spec.controllers, designs)
+        elapsed = time.perf_counter() - start
+        timed_ticks = sum(case_ticks(c) or 0 for c in short) * len(spec.controllers)
+        seconds_per_tick = elapsed / timed_ticks
+    estimate = None
+    if seconds_per_tick is not None:
+        estimate = total_ticks * seconds_per_tick / max(1, workers) + CLUSTER_START_S
+    return {
+        "cases": len(cases),
+        "invalid_cases": bad,
+        "batches": spec.n_batches,
+        "controllers": [c.name for c in spec.controllers],
+        "runs": len(cases) * len(spec.controllers),
+        "patient_breaths": len(valid) * spec.breaths * len(spec.controllers),
+        "ticks": total_ticks,
+        "seconds_per_tick": seconds_per_tick,
+        "timed_cases": len(sample),
+        "workers": workers,
+        "estimated_s": estimate,
+    }
