@@ -261,6 +261,9 @@ def open_client(*, workers: int | None = None, scheduler: str | None = None):
         host=LOCALHOST,
         dashboard_address=None,
         worker_dashboard_address=None,
+        # the scheduler's HTTP server (health and metrics routes; it starts even without the
+        # dashboard) on an ephemeral port of 127.0.0.1, not 8787 that another cluster may hold
+        scheduler_kwargs={"dashboard_address": f"{LOCALHOST}:0"},
         silence_logs=logging.ERROR,
     )
     try:
