@@ -106,8 +106,8 @@ def test_drawn_patients_lie_inside_the_iso_ranges(tmp_path):
     [
         (SMALL.replace("bases =", "basis ="), "basis"),
         (SMALL + "\nworkers = 3\n", "workers"),
-        (SMALL.replace("variants = [\"\", \"no-leak\"]", 'variants = ["no-hose"]'), "variants[0]"),
-        (SMALL + 'resistance = { low = 1, high = 200 }\n', "monte_carlo.resistance.low"),
+        (SMALL.replace('variants = ["", "no-leak"]', 'variants = ["no-hose"]'), "variants[0]"),
+        (SMALL + "resistance = { low = 1, high = 200 }\n", "monte_carlo.resistance.low"),
         (SMALL + "\n[[controllers]]\nkind = 'pid'\n", "controllers[0].kind"),
         (SMALL.replace("breaths = 3", "breaths = 'many'"), "breaths"),
     ],
@@ -277,3 +277,19 @@ def test_a_batch_lost_with_its_worker_is_run_again(tmp_path):
     assert load_results(tmp_path / "out").equals(_reference(spec))
     meta = pq.read_schema(batch_path(tmp_path / "out", 0)).metadata
     assert str(killed) not in json.loads(meta[b"hil_campaign_timing"])["worker"]
+
+
+def test_plan_counts_the_cases_and_estimates_from_timed_ticks(tmp_path, capsys):
+    spec = _spec(tmp_path)
+    assert main(["campaign", "plan", str(tmp_path / "spec.toml"), "--workers", "2", "--json"]) == 0
+    plan = json.loads(capsys.readouterr().out)
+    assert plan["cases"] == spec.n_cases == 4 and plan["batches"] == 2 and plan["workers"] == 2
+    assert plan["patient_breaths"] == 4 * 3 * 2 and plan["invalid_cases"] == 0
+    # ticks: start-up (one period) + 3 breaths, per controller, from each case's own period
+    from hil.commands._options import resolve_scenario
+
+    periods = [
+        resolve_scenario(c.scenario, list(c.overrides)).samples_per_breath for c in spec.cases()
+    ]
+    assert plan["ticks"] == sum(4 * p for p in periods) * 2
+    assert plan["seconds_per_tick"] > 0 and plan["estimated_s"] > 0

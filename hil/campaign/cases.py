@@ -126,7 +126,9 @@ def stability_margin_on_linearisation(scenario, design) -> float:
     for level in (v.peep_mbar, v.ipap_mbar):
         t = closed_loop_response(scenario, level, freq, design.integral_gain)
         frf = FRF(freq, t, np.zeros(freq.size), scenario.ts)
-        worst = max(worst, float(np.max(condition_values(frf, design.learning_filter, design.q_filter))))
+        worst = max(
+            worst, float(np.max(condition_values(frf, design.learning_filter, design.q_filter)))
+        )
     return worst
 
 
@@ -257,7 +259,9 @@ def run_case(
             if e2s.size:
                 row["converged_breath"] = convergence_breath(e2s)
                 peak = result.metric("peak_p_aw")
-                row["peak_p_aw_mbar"] = float(np.nanmax(peak)) if np.any(np.isfinite(peak)) else None
+                row["peak_p_aw_mbar"] = (
+                    float(np.nanmax(peak)) if np.any(np.isfinite(peak)) else None
+                )
                 tidal = float(result.metric("tidal_volume")[-1])
                 row["tidal_volume_ml"] = tidal
                 if row.get("iso_expected_tidal_volume_ml") is not None:

@@ -182,12 +182,13 @@ def _batch_task(
     """What a worker runs: one batch, timed."""
     import socket
 
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.thread_time()
     table = runner(cases, controllers, designs)
     timing = {
         "batch": index,
         "cases": len(cases),
         "wall_time_s": time.perf_counter() - start,
+        "cpu_time_s": time.thread_time() - cpu,
         "worker": f"{socket.gethostname()}:{os.getpid()}",
     }
     return index, table, timing
@@ -362,7 +363,11 @@ def run_campaign(
                 rate = run.cases_computed / max(now - start, 1e-9)
                 left = (n_cases - run.cases_computed) / rate if rate > 0 else float("inf")
                 bar.advance(timing["cases"], status=f"{rate:.2f} cases/s")
-                if not interactive and not quiet and (now - last_line >= 5.0 or run.cases_computed == n_cases):
+                if (
+                    not interactive
+                    and not quiet
+                    and (now - last_line >= 5.0 or run.cases_computed == n_cases)
+                ):
                     last_line = now
                     print(
                         f"{run.cases_computed}/{n_cases} cases, {rate:.2f} cases/s, "

@@ -229,14 +229,24 @@ def write_report(out_dir: str | Path, report_dir: str | Path, *, worst: int = 20
             values = np.array([_num(r[column]) for r in mine])
             values = values[np.isfinite(values)]
             cells.append(
-                " / ".join(_fmt(v) for v in np.quantile(values, QUANTILES)) if values.size else "n/a"
+                " / ".join(_fmt(v) for v in np.quantile(values, QUANTILES))
+                if values.size
+                else "n/a"
             )
         failed = sum(r["error"] is not None for r in mine)
         lines.append(
             f"| {key[0]} | {key[1]} | {key[2]} | {_fmt(key[3])} | {len(mine)} | {failed} | "
             f"{cells[0]} | {cells[1]} |"
         )
-    lines += ["", "## Figures", "", "![ratio CDF](ratio_cdf.png)", "", "![e2 per breath](e2_breaths.png)", ""]
+    lines += [
+        "",
+        "## Figures",
+        "",
+        "![ratio CDF](ratio_cdf.png)",
+        "",
+        "![e2 per breath](e2_breaths.png)",
+        "",
+    ]
     lines += [f"![{m}]({m})\n" for m in maps]
     lines += [
         f"## The {min(worst, len(_worst(rows, worst)))} worst cases",
@@ -251,16 +261,24 @@ def write_report(out_dir: str | Path, report_dir: str | Path, *, worst: int = 20
     worst_rows = _worst(rows, worst)
     for i, r in enumerate(worst_rows, 1):
         comp = r["compliance_l_per_mbar"]
+        comp_ml = None if comp is None else 1000 * comp
         lines.append(
             f"| {i} | {r['case_id']} | {r['controller']} | {r['scenario'].rsplit('/', 1)[-1]} | "
-            f"{_fmt(r['resistance_mbar_s_per_l'])} | {_fmt(None if comp is None else 1000 * comp)} | "
+            f"{_fmt(r['resistance_mbar_s_per_l'])} | {_fmt(comp_ml)} | "
             f"{_fmt(r['rate_per_min'])} | {_fmt(r['rise_time_s'])} | {_fmt(r['ratio_final'])} | "
             f"{_fmt(r['ratio_final_patient'])} | {'yes' if r['bounded'] else 'no'} | "
             f"{', '.join(r['alarms']) or '-'} | {(r['error'] or '-').replace('|', '/')} |"
         )
     lines += ["", "Commands:", ""]
     for i, r in enumerate(worst_rows, 1):
-        lines += [f"{i}. case {r['case_id']} ({r['controller']}):", "", "   ```", f"   {r['command']}", "   ```", ""]
+        lines += [
+            f"{i}. case {r['case_id']} ({r['controller']}):",
+            "",
+            "   ```",
+            f"   {r['command']}",
+            "   ```",
+            "",
+        ]
     page = report_dir / "summary.md"
     page.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return page

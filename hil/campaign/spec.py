@@ -396,10 +396,15 @@ def _resolve_distributions(mc: MonteCarlo, where: str) -> dict[str, tuple[str, f
         iso_low, iso_high = ISO_RANGES[name]
         kind = d.distribution or DEFAULT_DISTRIBUTIONS[name]
         if kind not in DISTRIBUTIONS:
-            raise _err(f"unknown distribution {kind!r}", f"{here}.distribution", ", ".join(DISTRIBUTIONS))
+            raise _err(
+                f"unknown distribution {kind!r}", f"{here}.distribution", ", ".join(DISTRIBUTIONS)
+            )
         low = iso_low if d.low is None else d.low
         high = iso_high if d.high is None else d.high
-        inside = f"{iso_low:g} <= low <= high <= {iso_high:g} {MC_UNITS[name]} (the ISO 80601-2-12 range)"
+        inside = (
+            f"{iso_low:g} <= low <= high <= {iso_high:g} {MC_UNITS[name]} "
+            "(the ISO 80601-2-12 range)"
+        )
         tol = 1e-9 * iso_high
         for key, value in (("low", low), ("high", high)):
             if not (iso_low - tol <= value <= iso_high + tol):
@@ -431,9 +436,7 @@ def _resolve_controllers(entries: tuple[ControllerEntry, ...], root: Path, where
             except Exception as exc:  # DesignFileError: one line naming the file and field
                 raise _err(str(exc), f"{here}.design", "a design file (hil design)") from None
             design = str(path)
-        name = entry.name or (
-            entry.kind if design is None else f"rc:{Path(design).stem}"
-        )
+        name = entry.name or (entry.kind if design is None else f"rc:{Path(design).stem}")
         out.append(Controller(name, entry.kind, design))
     names = [c.name for c in out]
     if len(set(names)) != len(names):

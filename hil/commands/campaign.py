@@ -36,7 +36,9 @@ def _positive_int(text: str) -> int:
     try:
         value = int(text, 10)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer (accepted: 1 to 1024)") from None
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not an integer (accepted: 1 to 1024)"
+        ) from None
     if not 1 <= value <= 1024:
         raise argparse.ArgumentTypeError(f"{value} is out of range (accepted: 1 to 1024)")
     return value
@@ -46,7 +48,9 @@ def _retries(text: str) -> int:
     try:
         value = int(text, 10)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer (accepted: 0 to 10)") from None
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not an integer (accepted: 0 to 10)"
+        ) from None
     if not 0 <= value <= 10:
         raise argparse.ArgumentTypeError(f"{value} is out of range (accepted: 0 to 10)")
     return value
@@ -144,17 +148,23 @@ def plan_command(args: argparse.Namespace) -> int:
         print(json.dumps(result, allow_nan=False))
         return 0
     est = result["estimated_s"]
-    print(f"{spec.name}: {result['cases']} cases x {len(spec.controllers)} controllers "
-          f"({', '.join(result['controllers'])}) x {spec.breaths} breaths = "
-          f"{result['patient_breaths']} patient-breaths, {result['batches']} batches of "
-          f"{spec.batch_size}")
+    print(
+        f"{spec.name}: {result['cases']} cases x {len(spec.controllers)} controllers "
+        f"({', '.join(result['controllers'])}) x {spec.breaths} breaths = "
+        f"{result['patient_breaths']} patient-breaths, {result['batches']} batches of "
+        f"{spec.batch_size}"
+    )
     if result["invalid_cases"]:
-        print(f"{result['invalid_cases']} cases cannot be built (bad parameters): they will be "
-              "rows with their error")
+        print(
+            f"{result['invalid_cases']} cases cannot be built (bad parameters): they will be "
+            "rows with their error"
+        )
     if est is not None:
-        print(f"estimated time on {workers} worker(s) of this machine: {_duration(est)} "
-              f"({result['seconds_per_tick'] * 1e6:.1f} us per tick, timed on "
-              f"{result['timed_cases']} cases)")
+        print(
+            f"estimated time on {workers} worker(s) of this machine: {_duration(est)} "
+            f"({result['seconds_per_tick'] * 1e6:.1f} us per tick, timed on "
+            f"{result['timed_cases']} cases)"
+        )
     return 0
 
 
@@ -172,8 +182,10 @@ def run_command(args: argparse.Namespace) -> int:
 
     spec = load_campaign(args.spec)
     if not args.json:
-        print(f"{spec.name}: {spec.n_cases} cases in {spec.n_batches} batches -> {args.out}",
-              file=sys.stderr)
+        print(
+            f"{spec.name}: {spec.n_cases} cases in {spec.n_batches} batches -> {args.out}",
+            file=sys.stderr,
+        )
     result = run_campaign(
         spec,
         args.out,
