@@ -131,19 +131,27 @@ def test_a_case_that_cannot_be_built_is_a_row_with_its_error(tmp_path):
         tmp_path,
         SMALL.replace("patients_per_base = 1", "patients_per_base = 0").replace(
             'variants = ["", "no-leak"]',
-            'overrides = [[], ["patient.resistance=-1"], ["ventilation.rise_time_s=0.9"]]',
+            'overrides = [[], ["patient.resistance=-1"], ["ventilation.rise_time_s=0.9"], '
+            '["sensor.noise_sigma_mbar=3"]]',
         ),
     )
     table = run_batch(spec.cases(), spec.controllers, load_designs(spec.controllers))
     rows = table.to_pylist()
-    assert len(rows) == spec.n_cases * 2 == 12
+    assert len(rows) == spec.n_cases * 2 == 16
     bad = [r for r in rows if r["error"]]
     assert {r["axis_overrides"] for r in bad} == {
         "patient.resistance=-1",
         "ventilation.rise_time_s=0.9",
+        "sensor.noise_sigma_mbar=3",
     }
-    assert all(r["e2_sensor"] == [] and not r["bounded"] for r in bad)
+    assert not any(r["bounded"] for r in bad)
+    built = [r for r in bad if "noise" not in r["axis_overrides"]]
+    assert all(r["e2_sensor"] == [] and r["completed_breaths"] == 0 for r in built)
     assert any("patient.resistance" in r["error"] for r in bad)
+    # a run the safety monitor ends: a row with the fault, its alarms and its partial breaths
+    faulted = [r for r in bad if "noise" in r["axis_overrides"]]
+    assert len(faulted) == 4 and all(r["error"].startswith("SafetyFault") for r in faulted)
+    assert all("sensor_lost" in r["alarms"] and r["completed_breaths"] < 3 for r in faulted)
     good = [r for r in rows if not r["error"]]
     assert all(len(r["e2_sensor"]) == 3 and r["completed_breaths"] == 3 for r in good)
 
@@ -157,7 +165,17 @@ def test_end_to_end_on_two_workers_is_the_table_of_one_worker_and_reproducible(t
     assert two.workers == 2 and two.batches_computed == spec.n_batches == 2
     table = load_results(tmp_path / "two")
     assert table.schema.equals(SCHEMA)
-    one = run_campaign(spec, tmp_path / "one", workers=1, quiet=True)
+    # the same campaign on an existing cluster of one worker, through --scheduler's path
+    from distributed import LocalCluster
+
+    with LocalCluster(
+        n_workers=1,
+        threads_per_worker=1,
+        host="127.0.0.1",
+        dashboard_address=None,
+        scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+    ) as cluster:
+        one = run_campaign(spec, tmp_path / "one", scheduler=cluster.scheduler_address, quiet=True)
     assert one.workers == 1
     assert load_results(tmp_path / "one").equals(table)
     assert table.equals(_reference(spec))  # Dask changes nothing: the direct computation
