@@ -35,18 +35,20 @@ Unknown keys and wrong types are :class:`~drivers.errors.ConfigError` naming key
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import dataclasses
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from drivers.blower import CanBlower
-from drivers.blower_codec import BlowerCodec, BlowerSignals
+from drivers.blower_codec import LATCHED_FAULTS, BlowerCodec, BlowerSignals
 from drivers.config import check_seed, from_mapping, load_toml
-from drivers.errors import BenchError, ConfigError, DriverIOError
+from drivers.errors import BenchError, BenchTimeoutError, ConfigError, DriverIOError
+from drivers.protocols import PressureSample
 from drivers.sensor import SerialPressureSensor
 from hil.safety import SafetyLimits
 from virtual_bench.protocol import Plant, PlantTruth
@@ -291,48 +293,269 @@ class SampleClock:
         return self.k * self.ts
 
 
-@dataclass
-class Rig:
-    """An open rig: what the loop drives.
+class Rig(abc.ABC):
+    """An open rig: the two drivers, the clock, and the hooks the loop calls on every rig.
 
-    Attributes
+    Like python-can's ``BusABC``, which gives every CAN backend the same shape, every kind of
+    rig has the same methods: the loop calls each hook unconditionally and a kind overrides what
+    it has. The defaults suit a device that runs by itself (hardware): :meth:`pump` does
+    nothing, :meth:`truth` knows nothing, :meth:`stats` and :meth:`notes` are empty, and
+    :meth:`start` acknowledges latched blower faults instead of restarting anything.
+    :func:`open_rig` is the one place that picks the class (:class:`HardwareRig`,
+    :class:`StandaloneVirtualRig`, :class:`EmbeddedVirtualRig`) from the configuration.
+
+    Parameters
     ----------
     config
         The rig configuration.
     blower, sensor
-        The drivers (satisfy :class:`drivers.protocols.Blower` / ``PressureSensor``).
-    clock
-        ``"lockstep"`` or ``"realtime"`` (the rig's and hence the loop's).
-    truth
-        ``truth(sequence) -> PlantTruth | None``, ground truth of the sample with that sensor
-        sequence number; None on hardware and standalone rigs.
-    reset
-        ``reset(seed)`` restarts a virtual plant with ``seed`` and makes it send sample 0; None on
-        hardware.
-    virtual
-        The embedded :class:`virtual_bench.rig.EmbeddedRig` (stats, fault injection), or None.
-    pump
-        For an embedded lockstep rig without its own thread: ``pump()`` lets it handle the
-        frames sent so far (the loop calls it after each command); None otherwise.
+        The drivers over the open transports (they satisfy :class:`drivers.protocols.Blower` and
+        :class:`drivers.protocols.PressureSensor`).
     name
         For messages, e.g. ``"embedded"`` or ``"socketcan:vcan0 + /dev/ttyUSB0"``.
     sample_clock
         Lockstep: the :class:`SampleClock` the blower driver measures status ages on (the loop
         advances it); None in real time (the wall clock).
+
+    Attributes
+    ----------
+    clock
+        ``"lockstep"`` or ``"realtime"`` (the rig's and hence the loop's), from ``config``.
+    sample_status
+        Status bits of the sample the loop is on (the loop sets them every tick, the safety
+        monitor reads them).
+    safe_state_error
+        Why the safe-state frame could not be sent when the rig closed, or None.
+    virtual
+        The in-process :class:`virtual_bench.rig.EmbeddedRig` of an embedded rig, for fault
+        injection and the devices' insides (tests, benchmarks); None on every other rig.
     """
 
-    config: RigConfig
-    blower: CanBlower
-    sensor: SerialPressureSensor
-    clock: str
-    truth: Callable[[int], PlantTruth | None] | None = None
-    reset: Callable[[int], None] | None = None
+    kind: ClassVar[str] = ""  # the RigConfig kind this class opens
     virtual: Any = None
-    pump: Callable[[], int] | None = None
-    name: str = ""
-    safe_state_error: Exception | None = None
-    sample_clock: SampleClock | None = None
-    sample_status: int = 0  # status bits of the sample the loop is on (the monitor reads them)
+
+    def __init__(
+        self,
+        config: RigConfig,
+        blower: CanBlower,
+        sensor: SerialPressureSensor,
+        *,
+        name: str,
+        sample_clock: SampleClock | None = None,
+    ) -> None:
+        self.config = config
+        self.blower = blower
+        self.sensor = sensor
+        self.clock = config.clock
+        self.name = name
+        self.sample_clock = sample_clock
+        self.sample_status = 0
+        self.safe_state_error: Exception | None = None
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.name!r}, clock={self.clock!r})"
+
+    # -- the hooks -----------------------------------------------------------------------------
+
+    def pump(self) -> None:
+        """Let the rig handle the frames sent so far. The loop calls it after every command;
+        a rig with its own thread, or real hardware, needs nothing: a no-op."""
+        return None
+
+    def truth(self, sequence: int) -> PlantTruth | None:
+        """Ground truth of the sample with sensor sequence number ``sequence``, or None where
+        the rig cannot know it (hardware, a rig in another process): None."""
+        return None
+
+    @abc.abstractmethod
+    def reset_plant(self, seed: int) -> None:
+        """Restart the plant with noise seed ``seed``; its next sample is sample 0.
+
+        Raises
+        ------
+        ConfigError
+            On a rig that has no plant to restart (hardware).
+        DriverIOError
+            The reset could not be sent.
+        """
+
+    def stats(self) -> dict[str, Any]:
+        """The rig's own counters, beyond the two links the drivers count, as sections of the
+        run's ``link_stats`` (JSON-serialisable): none."""
+        return {}
+
+    def notes(self) -> list[str]:
+        """What the rig could and could not set up (scheduling of its threads): none."""
+        return []
+
+    def start(self, seed: int, timeout_s: float) -> tuple[PressureSample, int]:
+        """Bring the rig to its first sample.
+
+        Drains both links, waits for a blower status and, if the blower reports latched faults
+        (a watchdog trip of an earlier run, say), acknowledges them with ``clear_faults``; then
+        reads the first sample. A rig that can restart its plant does that instead (see
+        :meth:`StandaloneVirtualRig.start`); ``seed`` is unused here.
+
+        Parameters
+        ----------
+        seed
+            Plant noise seed (for rigs that restart their plant).
+        timeout_s
+            The loop's sample timeout, s (the wait is at least ``10 * status_timeout_s`` and
+            0.5 s, the time a device may need to answer at all).
+
+        Returns
+        -------
+        sample : PressureSample
+            The first sample of the run.
+        cleared_faults : int
+            The blower's fault bits when it had latched faults that were acknowledged (0: it
+            had none); the loop records them.
+        """
+        wait = self._drain()
+        status = self.blower.wait_status(wait)
+        if not status.fault_bits & LATCHED_FAULTS:
+            return self.sensor.read_sample(max(timeout_s, wait)), 0
+        self.blower.clear_faults()
+        self.blower.wait_status(wait)
+        return self.sensor.read_sample(max(timeout_s, wait)), status.fault_bits
+
+    def _drain(self) -> float:
+        """Drop what both links hold from before the run; the start-up wait, s."""
+        self.blower.poll()
+        self.sensor.flush()
+        return max(0.5, 10 * self.config.blower.status_timeout_s)
+
+
+class HardwareRig(Rig):
+    """A real blower and sensor: real time only; latched faults are acknowledged at start and
+    the plant (a patient, a test lung) cannot be reset."""
+
+    kind = "hardware"
+
+    def reset_plant(self, seed: int) -> None:
+        """Refused: a hardware rig has no plant to restart (:class:`ConfigError`)."""
+        raise ConfigError(
+            "a hardware rig has no plant to reset",
+            where=self.name,
+            accepted="an embedded or standalone (virtual) rig",
+        )
+
+
+class StandaloneVirtualRig(Rig):
+    """The virtual rig in another process (``hil bench serve``), reached over the bus and the
+    serial line exactly like hardware, which also accepts SimControl resets: every run starts
+    from the plant's sample 0 (lockstep needs it). No ground truth crosses the wire.
+
+    Parameters
+    ----------
+    bus, codec
+        The open CAN bus and the DBC codec the SimControl frame goes out with (a DBC without a
+        SimControl message: the rig starts like hardware, see :meth:`start`).
+    """
+
+    kind = "standalone"
+
+    def __init__(self, *args: Any, bus: Any, codec: BlowerCodec, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._bus = bus
+        self._codec = codec
+
+    def reset_plant(self, seed: int) -> None:
+        """Send SimControl reset(``seed``): the rig restarts plant and blower (no latched faults
+        after it) and its sensor stream from sequence 0."""
+        import can
+
+        if self._codec.sim_control_id is None:
+            raise ConfigError(
+                "the rig's DBC has no SimControl message: its plant cannot be reset",
+                where=self.name,
+                accepted="a DBC with the SimControl message (drivers/blower.dbc)",
+            )
+        msg = can.Message(
+            arbitration_id=self._codec.sim_control_id,
+            is_extended_id=False,
+            data=self._codec.encode_sim_reset(seed),
+        )
+        try:
+            self._bus.send(msg, timeout=0.1)
+        except (can.CanError, OSError) as exc:
+            raise DriverIOError(f"cannot send SimControl: {exc}", where=self.blower.name) from exc
+
+    def start(self, seed: int, timeout_s: float) -> tuple[PressureSample, int]:
+        """Reset the plant with ``seed`` and read its sample 0 (never any latched faults to
+        clear: the reset cleared them). Without SimControl in the DBC, start as hardware does.
+        Parameters and returns as :meth:`Rig.start`."""
+        if self._codec.sim_control_id is None:
+            return super().start(seed, timeout_s)
+        wait = self._drain()
+        self.reset_plant(seed)
+        self.pump()
+        self.blower.wait_status(wait)
+        # A streaming (real-time) rig may have sent a sample of its old stream between our flush
+        # and the reset: skip to sequence 0 of the new stream.
+        sensor = self.sensor
+        deadline = time.monotonic() + wait
+        while True:
+            sample = sensor.read_sample(max(timeout_s, wait))
+            if sample.sequence == 0:
+                return sample, 0
+            if time.monotonic() > deadline:
+                raise BenchTimeoutError(
+                    f"the rig did not restart its sensor stream after a reset (last sequence "
+                    f"{sample.sequence})",
+                    where=sensor.name,
+                )
+            sensor.restart_sequence()
+
+
+class EmbeddedVirtualRig(StandaloneVirtualRig):
+    """The virtual rig in this process: reached and reset like a standalone one, plus what only
+    an in-process rig offers: the ground truth of every sample, its counters, and (lockstep
+    without its thread) :meth:`pump`, which services it after each command, with no thread
+    hand-off.
+
+    Parameters
+    ----------
+    virtual
+        The running :class:`virtual_bench.rig.EmbeddedRig` (entered).
+    """
+
+    kind = EMBEDDED
+
+    def __init__(self, *args: Any, virtual: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.virtual = virtual
+        self._rig = virtual.rig
+        self._truth_for = virtual.rig.truth_for
+        self._service = virtual.pump or _nothing  # None: the rig runs in its own thread
+
+    def pump(self) -> None:
+        """Let the thread-less lockstep rig handle the frames sent so far (no-op when it has
+        its own thread)."""
+        self._service()
+
+    def truth(self, sequence: int) -> PlantTruth | None:
+        """Ground truth of the sample ``sequence`` (None once it is too old to be kept)."""
+        return self._truth_for(sequence)
+
+    def stats(self) -> dict[str, Any]:
+        """``{"virtual_rig": counters}`` (:class:`virtual_bench.rig.RigStats` as a dict)."""
+        return {"virtual_rig": dict(vars(self._rig.stats))}
+
+    def notes(self) -> list[str]:
+        """What the rig's thread could and could not set up (SCHED_FIFO)."""
+        return list(self._rig.notes)
+
+
+def _nothing() -> None:
+    return None
+
+
+RIG_CLASSES: dict[str, type[Rig]] = {
+    cls.kind: cls for cls in (EmbeddedVirtualRig, StandaloneVirtualRig, HardwareRig)
+}
+"""The class :func:`open_rig` opens for each kind of :data:`KINDS`."""
 
 
 def open_bus(can_config: CanConfig, where: str = "can"):
@@ -370,9 +593,78 @@ def build_virtual_plant(virtual: VirtualConfig) -> Plant:
     return build_plant(scenario, factory)
 
 
+def _start_embedded(
+    config: RigConfig, plant: Plant | None, codec: BlowerCodec, stack: contextlib.ExitStack
+) -> tuple[Any, CanConfig, str, str]:
+    """Start the embedded virtual rig: ``(EmbeddedRig, bus to open, port to open, name)``."""
+    from virtual_bench.rig import EmbeddedRig
+
+    if plant is None:
+        plant = build_virtual_plant(config.virtual)
+    # python-can's virtual bus by default; [can] may name another (socketcan vcan0).
+    interface = config.can.interface
+    virtual = stack.enter_context(
+        EmbeddedRig(
+            plant,
+            clock=config.clock,
+            seed=config.virtual.seed,
+            codec=codec,
+            blower=config.virtual.blower,
+            sensor_faults=config.virtual.sensor_faults,
+            interface=interface,
+            channel=None if interface == "virtual" else config.can.channel,
+            priority=config.virtual.priority,
+            serial=config.virtual.serial,
+            threaded=config.virtual.threaded or config.clock == "realtime",
+        )
+    )
+    bus_config = CanConfig(interface=interface, channel=virtual.channel, bitrate=0)
+    name = "embedded" if interface == "virtual" else f"embedded on {interface}:{virtual.channel}"
+    return virtual, bus_config, virtual.serial_path, name
+
+
+def _open_drivers(
+    config: RigConfig,
+    codec: BlowerCodec,
+    bus_config: CanConfig,
+    port_url: str,
+    sample_clock: SampleClock | None,
+    stack: contextlib.ExitStack,
+) -> tuple[Any, CanBlower, SerialPressureSensor]:
+    """Open the bus and the port (closed by ``stack``) and the drivers over them."""
+    bus = open_bus(bus_config)
+    stack.callback(bus.shutdown)
+    port = open_port(port_url, config.serial.baudrate)
+    stack.callback(port.close)
+    blower = CanBlower(
+        bus,
+        codec=codec,
+        max_setpoint=config.blower.max_setpoint_mbar,
+        setpoint_gain=config.blower.setpoint_gain,
+        setpoint_offset=config.blower.setpoint_offset_mbar,
+        status_timeout_s=config.blower.status_timeout_s,
+        name=f"blower on {bus_config.interface}:{bus_config.channel}",
+        clock=time.monotonic if sample_clock is None else sample_clock.now,
+    )
+    sensor = SerialPressureSensor(
+        port,
+        gain=config.sensor.gain,
+        offset=config.sensor.offset_mbar,
+        poll_s=0.005,
+        name=f"sensor on {port_url}",
+    )
+    if config.clock == "realtime":
+        # The real-time loop must never block in the tty layer: read in a thread of its own.
+        sensor.start_reader(priority=config.realtime.priority)
+    return bus, blower, sensor
+
+
 @contextlib.contextmanager
 def open_rig(config: RigConfig, *, plant: Plant | None = None) -> Iterator[Rig]:
     """Open the rig ``config`` describes; on exit the blower always gets its safe state.
+
+    The one place that chooses real or virtual: ``config.kind`` picks the :class:`Rig` class
+    (:data:`RIG_CLASSES`).
 
     Parameters
     ----------
@@ -389,104 +681,31 @@ def open_rig(config: RigConfig, *, plant: Plant | None = None) -> Iterator[Rig]:
         that frame cannot be sent, ``rig.safe_state_error`` says why (the device watchdog then
         takes over).
     """
+    cls = RIG_CLASSES[config.kind]
     with contextlib.ExitStack() as stack:
         codec = BlowerCodec(config.blower.dbc or None, config.blower.signals)
-        truth = reset = virtual = None
-        if config.kind == EMBEDDED:
-            from virtual_bench.rig import EmbeddedRig
-
-            if plant is None:
-                plant = build_virtual_plant(config.virtual)
-            # python-can's virtual bus by default; [can] may name another (socketcan vcan0).
-            interface = config.can.interface
-            virtual = stack.enter_context(
-                EmbeddedRig(
-                    plant,
-                    clock=config.clock,
-                    seed=config.virtual.seed,
-                    codec=codec,
-                    blower=config.virtual.blower,
-                    sensor_faults=config.virtual.sensor_faults,
-                    interface=interface,
-                    channel=None if interface == "virtual" else config.can.channel,
-                    priority=config.virtual.priority,
-                    serial=config.virtual.serial,
-                    threaded=config.virtual.threaded or config.clock == "realtime",
-                )
-            )
-            bus_config = CanConfig(interface=interface, channel=virtual.channel, bitrate=0)
-            port_url = virtual.serial_path
-            name = (
-                "embedded"
-                if interface == "virtual"
-                else f"embedded on {interface}:{virtual.channel}"
+        extra: dict[str, Any] = {}
+        if cls is EmbeddedVirtualRig:
+            extra["virtual"], bus_config, port_url, name = _start_embedded(
+                config, plant, codec, stack
             )
         else:
             bus_config, port_url = config.can, config.serial.port
             name = f"{config.can.interface}:{config.can.channel} + {port_url}"
-        bus = open_bus(bus_config)
-        stack.callback(bus.shutdown)
-        port = open_port(port_url, config.serial.baudrate)
-        stack.callback(port.close)
         sample_clock = SampleClock() if config.clock == "lockstep" else None
-        blower = CanBlower(
-            bus,
-            codec=codec,
-            max_setpoint=config.blower.max_setpoint_mbar,
-            setpoint_gain=config.blower.setpoint_gain,
-            setpoint_offset=config.blower.setpoint_offset_mbar,
-            status_timeout_s=config.blower.status_timeout_s,
-            name=f"blower on {bus_config.interface}:{bus_config.channel}",
-            clock=time.monotonic if sample_clock is None else sample_clock.now,
+        bus, blower, sensor = _open_drivers(
+            config, codec, bus_config, port_url, sample_clock, stack
         )
-        sensor = SerialPressureSensor(
-            port,
-            gain=config.sensor.gain,
-            offset=config.sensor.offset_mbar,
-            poll_s=0.005,
-            name=f"sensor on {port_url}",
-        )
-        if config.clock == "realtime":
-            # The real-time loop must never block in the tty layer: read in a thread of its own.
-            sensor.start_reader(priority=config.realtime.priority)
-        if config.kind != "hardware" and codec.sim_control_id is not None:
-            import can
-
-            def reset(seed: int) -> None:
-                msg = can.Message(
-                    arbitration_id=codec.sim_control_id,
-                    is_extended_id=False,
-                    data=codec.encode_sim_reset(seed),
-                )
-                try:
-                    bus.send(msg, timeout=0.1)
-                except (can.CanError, OSError) as exc:
-                    raise DriverIOError(
-                        f"cannot send SimControl: {exc}", where=blower.name
-                    ) from exc
-
-        if virtual is not None:
-            truth = virtual.rig.truth_for
-        rig = Rig(
-            config,
-            blower,
-            sensor,
-            config.clock,
-            truth=truth,
-            reset=reset,
-            virtual=virtual,
-            name=name,
-            pump=virtual.pump if virtual is not None else None,
-            sample_clock=sample_clock,
-        )
+        if issubclass(cls, StandaloneVirtualRig):
+            extra.update(bus=bus, codec=codec)
+        rig = cls(config, blower, sensor, name=name, sample_clock=sample_clock, **extra)
         try:
             yield rig
         finally:
             if blower.safe_state_reason is None:
                 try:
                     blower.enter_safe_state("rig closed")
-                    if rig.pump is not None:
-                        rig.pump()
+                    rig.pump()
                 except (BenchError, OSError) as exc:
                     rig.safe_state_error = exc
             blower.close()

@@ -37,7 +37,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from drivers.blower_codec import LATCHED_FAULTS, Fault
+from drivers.blower_codec import Fault
 from drivers.errors import BenchError, BenchTimeoutError
 from drivers.sensor_codec import SEQUENCE_MODULO, sequence_delta
 from hil.loop import NAN_TRUTH, RunLog, RunResult
@@ -131,7 +131,7 @@ def run_rig_loop(
             start_wall = time.perf_counter()
             clock = DeadlineClock(ts, time.perf_counter_ns() + round(rt.phase_margin_s * 1e9))
             seq0 = sample.sequence
-            truth_of, pump = rig.truth, rig.pump
+            truth_of, pump = rig.truth, rig.pump  # no-ops where the rig has nothing to do
             send, poll_status = blower.send_command, blower.poll
             read, poll = sensor.read_sample, sensor.poll_sample
             hold_after_ns = round((ts - rt.phase_margin_s - HOLD_GUARD_S) * 1e9)
@@ -192,12 +192,11 @@ def run_rig_loop(
                 # a held tick has no new sample: the monitor is told so
                 rig.sample_status = sample.status | SAMPLE_HELD if held else sample.status
                 poll_status()  # drain the status frames: the monitor reads the latest
-                truth = truth_of(sample.sequence) if truth_of is not None and not held else None
+                truth = None if held else truth_of(sample.sequence)
                 lat_ns = now_ns() - deadline if realtime else 0
                 u = tick(k, y, lat_ns * 1e-9, truth if truth is not None else NAN_TRUTH)
                 send(u)
-                if pump is not None:
-                    pump()
+                pump()
                 if realtime:
                     latency.add((now_ns() - deadline) * 1e-9)
                 k += 1
@@ -212,8 +211,7 @@ def run_rig_loop(
     judged = monitor is not None and getattr(monitor, "fault", None) is not None
     try:
         blower.enter_safe_state(reason)
-        if rig.pump is not None:
-            rig.pump()  # a thread-less lockstep rig handles the safe-state frame now
+        rig.pump()  # a thread-less lockstep rig handles the safe-state frame now
         if not judged:  # the monitor already recorded its safe state, with the cause
             log.event(
                 RunEvent(t_end, "safe_state", severity, f"safe state: {reason}", log.controller)
@@ -255,47 +253,20 @@ def run_rig_loop(
 
 
 def _start(rig: Rig, log: RunLog, seed: int, timeout: float):
-    """Bring the rig to sample 0: drain both links, reset a virtual plant (or clear latched
-    faults on hardware), wait for a blower status, read the first sample."""
-    blower, sensor = rig.blower, rig.sensor
-    blower.poll()
-    sensor.flush()
-    wait = max(0.5, 10 * rig.config.blower.status_timeout_s)
-    if rig.reset is not None:
-        rig.reset(seed)  # also resets the virtual blower: no latched faults after it
-        if rig.pump is not None:
-            rig.pump()
-        blower.wait_status(wait)
-        # A streaming (real-time) rig may have sent a sample of its old stream between our flush
-        # and the reset: skip to sequence 0 of the new stream.
-        deadline = time.monotonic() + wait
-        while True:
-            sample = sensor.read_sample(max(timeout, wait))
-            if sample.sequence == 0:
-                return sample
-            if time.monotonic() > deadline:
-                raise BenchTimeoutError(
-                    f"the rig did not restart its sensor stream after a reset (last sequence "
-                    f"{sample.sequence})",
-                    where=sensor.name,
-                )
-            sensor.restart_sequence()
-    else:
-        status = blower.wait_status(wait)
-        if status.fault_bits & LATCHED_FAULTS:
-            log.event(
-                RunEvent(
-                    0.0,
-                    "clear_faults",
-                    "warning",
-                    f"blower had latched faults at start ({Fault.describe(status.fault_bits)});"
-                    " acknowledged",
-                    log.controller,
-                )
+    """Bring the rig to sample 0 (:meth:`hil.rig.Rig.start`: a virtual plant is reset, latched
+    faults on hardware are acknowledged, and recorded here); the first sample."""
+    sample, cleared = rig.start(seed, timeout)
+    if cleared:
+        log.event(
+            RunEvent(
+                0.0,
+                "clear_faults",
+                "warning",
+                f"blower had latched faults at start ({Fault.describe(cleared)}); acknowledged",
+                log.controller,
             )
-            blower.clear_faults()
-            status = blower.wait_status(wait)
-    return sensor.read_sample(max(timeout, wait))
+        )
+    return sample
 
 
 def _bridge(log: RunLog, tick: Tick, k: int, behind: int, y: float, n_samples: int) -> int:
@@ -329,7 +300,8 @@ def link_stats(
     held_ticks: int = 0,
     late_samples: int = 0,
 ) -> dict[str, Any]:
-    """Counters of one run (JSON-serialisable): latency summary, both links, the virtual rig."""
+    """Counters of one run (JSON-serialisable): latency summary, both links, and what the rig
+    itself counts (:meth:`hil.rig.Rig.stats`)."""
     detail: dict[str, Any] = {
         "clock": rig.clock,
         "rig": rig.name,
@@ -343,8 +315,6 @@ def link_stats(
     }
     if rig.clock == "realtime":
         detail["latency"] = latency.summary()
-    if rig.virtual is not None and rig.virtual.rig is not None:
-        detail["virtual_rig"] = dict(vars(rig.virtual.rig.stats))
-        detail["realtime_notes"] += rig.virtual.rig.notes
-    detail["realtime_notes"] += rig.sensor.reader_notes
+    detail.update(rig.stats())  # the rig's own counters (the embedded rig's "virtual_rig")
+    detail["realtime_notes"] += rig.notes() + rig.sensor.reader_notes
     return detail
