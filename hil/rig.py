@@ -48,7 +48,7 @@ from drivers.blower import CanBlower
 from drivers.blower_codec import LATCHED_FAULTS, BlowerCodec, BlowerSignals
 from drivers.config import check_seed, from_mapping, load_toml
 from drivers.errors import BenchError, BenchTimeoutError, ConfigError, DriverIOError
-from drivers.protocols import PressureSample
+from drivers.protocols import Blower, PressureSample, PressureSensor
 from drivers.sensor import SerialPressureSensor
 from hil.safety import SafetyLimits
 from virtual_bench.protocol import Plant, PlantTruth
@@ -337,8 +337,8 @@ class Rig(abc.ABC):
     def __init__(
         self,
         config: RigConfig,
-        blower: CanBlower,
-        sensor: SerialPressureSensor,
+        blower: Blower,
+        sensor: PressureSensor,
         *,
         name: str,
         sample_clock: SampleClock | None = None,
@@ -419,6 +419,20 @@ class Rig(abc.ABC):
         self.blower.clear_faults()
         self.blower.wait_status(wait)
         return self.sensor.read_sample(max(timeout_s, wait)), status.fault_bits
+
+    def close(self) -> None:
+        """Send the blower its safe state unless it is in it already (a frame that cannot be
+        sent is kept in :attr:`safe_state_error`: the device watchdog then takes over), then
+        release both drivers. :func:`open_rig` calls it on every exit; the transports close
+        after it."""
+        if self.blower.safe_state_reason is None:
+            try:
+                self.blower.enter_safe_state("rig closed")
+                self.pump()
+            except (BenchError, OSError) as exc:
+                self.safe_state_error = exc
+        self.blower.close()
+        self.sensor.close()
 
     def _drain(self) -> float:
         """Drop what both links hold from before the run; the start-up wait, s."""
@@ -702,14 +716,7 @@ def open_rig(config: RigConfig, *, plant: Plant | None = None) -> Iterator[Rig]:
         try:
             yield rig
         finally:
-            if blower.safe_state_reason is None:
-                try:
-                    blower.enter_safe_state("rig closed")
-                    rig.pump()
-                except (BenchError, OSError) as exc:
-                    rig.safe_state_error = exc
-            blower.close()
-            sensor.close()
+            rig.close()
 
 
 def describe_rig(config: RigConfig) -> dict[str, Any]:
