@@ -15,6 +15,10 @@ ports. Three kinds:
 ``hardware``
     A real blower and sensor. Real time only.
 
+Each kind opens as its own :class:`Rig` subclass (:class:`EmbeddedVirtualRig`,
+:class:`StandaloneVirtualRig`, :class:`HardwareRig`), all of one shape: the loop calls the same
+hooks on every rig, and a kind overrides what it has.
+
 Example (see ``examples/rigs/``)::
 
     kind = "hardware"
