@@ -101,6 +101,7 @@ def test_benchmark_loop_reports_every_figure():
     json.dumps(result)  # --json must be able to print it
 
 
+@pytest.mark.timeout(300)  # two logger processes start (a fresh interpreter each): slow when loaded
 @pytest.mark.parametrize("sink", ["process", "thread"])
 def test_logging_phase_feeds_its_sinks_and_compares_medians(sink, monkeypatch, tmp_path):
     """The off/on bookkeeping with a stand-in for the real-time run (whose latencies are the
