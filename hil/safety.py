@@ -6,6 +6,13 @@ the blower status, if it has a source for one), decides what to do, steps the co
 and returns the blower command to send. It costs about 1.5 us per tick (``hil benchmark faults``
 prints the direct loop's speed with and without it); messages are only built for events.
 
+Structure: one small detector per alarm family, each with its own state and a ``reset``
+(:class:`SensorPlausibility`, :class:`HighPressure`, :class:`Roughness`, :class:`StuckSensor`,
+:class:`Disconnection` with the reconnection, :class:`Occlusion`, :class:`BlowerChecks`), judging
+the tick in the order below and returning a verdict only when something happens; one
+:class:`AlarmStateMachine` turns the verdicts into alarm start/end events, the latched safe state,
+learning stop/resume and the disconnection standby.
+
 Alarms, their thresholds (:class:`SafetyLimits` defaults) and reactions
 -------------------------------------------------------------------------
 ``high_pressure`` (reaction: safe state)
@@ -254,8 +261,676 @@ class SafetyLimits:
         return min(ipap + self.high_pressure_margin_mbar, self.high_pressure_abs_mbar)
 
 
+# -- detectors -------------------------------------------------------------------------------------
+# A detector keeps the evidence of one alarm (its counters, its model of the plant) and a
+# ``reset``; it judges one tick and returns None, or a verdict for the alarm state machine:
+# ``(action, kind, message, detail)`` with action START, END, INFO or SAFE. Verdicts (and their
+# messages) are built only when something happens: a healthy tick formats nothing.
+START, END, INFO, SAFE = "start", "end", "info", "safe"
+
+
+class HighPressure:
+    """``high_pressure``: a sample above :attr:`limit` (mbar). Stateless: the monitor compares
+    ``y > limit`` inline (the cheapest test on the 2 ms path) and asks for the verdict."""
+
+    __slots__ = ("limit",)
+
+    def __init__(self, limit: float) -> None:
+        self.limit = limit
+
+    def reset(self) -> None:
+        """Nothing to forget."""
+
+    def verdict(self, y: float) -> tuple:
+        return (
+            SAFE,
+            "high_pressure",
+            f"measured {y:.2f} mbar > limit {self.limit:.2f} mbar",
+            {"threshold": self.limit, "measured": y},
+        )
+
+
+class SensorPlausibility:
+    """``sensor_invalid`` / ``sensor_lost``: NaN, out of range, flagged, or a step that physics
+    does not allow from the last good sample; the last good sample bridges a rejected one.
+
+    State: the last good sample ``y_good``, ``gap`` (samples since it that carried no value:
+    they widen the step bound), ``rejected`` (rejected in a row)."""
+
+    __slots__ = ("bridge_samples", "gap", "hi", "keep", "lo", "noise", "rejected", "rise", "y_good")
+
+    def __init__(self, lim: SafetyLimits) -> None:
+        self.lo, self.hi = lim.sensor_min_mbar, lim.sensor_max_mbar
+        self.rise = lim.max_rise_step_mbar
+        self.keep = 1.0 - lim.max_fall_fraction
+        self.noise = lim.step_noise_mbar
+        self.bridge_samples = lim.sensor_bridge_samples
+        self.reset()
+
+    def reset(self) -> None:
+        self.y_good = math.nan
+        self.gap = 0
+        self.rejected = 0
+
+    def value_fault(self, y: float, bits: int) -> str:
+        """Why sample ``y`` carries no value ("" if it does): NaN, out of range, flagged."""
+        if y != y:
+            return "NaN sample"
+        if not self.lo <= y <= self.hi:
+            return f"sample {y:.2f} mbar outside the sensor range [{self.lo:g}, {self.hi:g}] mbar"
+        if bits & _BAD_SENSOR_BITS:
+            return f"sensor status {_describe_bits(bits)}"
+        return ""
+
+    def step_fault(self, y: float) -> str:
+        """Why the step from the last good sample to ``y`` is not physical ("" if it is)."""
+        y_good = self.y_good
+        if y_good == y_good:
+            n = self.gap + 1  # samples since y_good that carried no value (NaN, flagged)
+            if y - y_good > self.rise * n:
+                return (
+                    f"rise {y - y_good:.2f} mbar in {n} sample(s) > "
+                    f"{self.rise * n:.2f} mbar physics allows"
+                )
+            if y < y_good * self.keep**n - self.noise:
+                return (
+                    f"fall from {y_good:.2f} to {y:.2f} mbar in {n} sample(s), faster than the "
+                    f"pilot line allows (to >= {y_good * self.keep**n:.2f}"
+                    f" - {self.noise:g} mbar)"
+                )
+        return ""
+
+    def reject(self, y: float, why: str, carried_value: bool) -> tuple:
+        """Count a rejected sample; the ``sensor_invalid`` start."""
+        if not carried_value:
+            self.gap += 1
+        self.rejected += 1
+        return (
+            START,
+            "sensor_invalid",
+            f"{why}; bridged with the last good sample",
+            {"measured": y},
+        )
+
+    def lost(self, y: float, why: str) -> tuple | None:
+        """The ``sensor_lost`` verdict once more than ``sensor_bridge_samples`` are rejected."""
+        if self.rejected <= self.bridge_samples:
+            return None
+        return (
+            SAFE,
+            "sensor_lost",
+            f"{self.rejected} implausible samples in a row (> {self.bridge_samples}); last: {why}",
+            {"measured": y},
+        )
+
+    def bridge(self, target: float) -> float:
+        """What stands in for a rejected sample: the last good one (or the target)."""
+        return self.y_good if self.y_good == self.y_good else target
+
+    def accept(self, y: float) -> tuple | None:
+        """A good sample: the new ``y_good``; the ``sensor_invalid`` end if one was rejected."""
+        self.gap = 0
+        self.y_good = y
+        if self.rejected:
+            self.rejected = 0
+            return (END, "sensor_invalid", f"sensor plausible again ({y:.2f} mbar)", {})
+        return None
+
+
+class Roughness:
+    """``sensor_noisy``: ``noisy_count`` of the last :data:`ROUGH_WINDOW` good samples with a
+    second difference above ``max_curvature_mbar``; ``sensor_lost`` after ``noisy_max_samples``.
+
+    State: the last two good samples, the window of rough flags and their count, ``since`` (the
+    tick the alarm started; 0: none)."""
+
+    __slots__ = (
+        "count",
+        "count_limit",
+        "curvature",
+        "max_samples",
+        "since",
+        "ts",
+        "window",
+        "y1",
+        "y2",
+    )
+
+    def __init__(self, lim: SafetyLimits, ts: float) -> None:
+        self.curvature = lim.max_curvature_mbar
+        self.count_limit = lim.noisy_count
+        self.max_samples = lim.noisy_max_samples
+        self.ts = ts
+        self.reset()
+
+    def reset(self) -> None:
+        self.window = [False] * ROUGH_WINDOW
+        self.count = 0
+        self.since = 0
+        self.y1 = self.y2 = math.nan
+
+    def update(self, k: int, y: float) -> tuple | None:
+        """Judge good sample ``y`` of tick ``k``."""
+        y1, y2 = self.y1, self.y2
+        rough = y2 == y2 and abs(y - 2.0 * y1 + y2) > self.curvature
+        slot = k % ROUGH_WINDOW
+        self.count += rough - self.window[slot]
+        self.window[slot] = rough
+        self.y2 = y1
+        self.y1 = y
+        if self.count >= self.count_limit:
+            if not self.since:
+                self.since = k
+                return (
+                    START,
+                    "sensor_noisy",
+                    f"{self.count} of the last {ROUGH_WINDOW} samples with a second difference "
+                    f"> {self.curvature:g} mbar (>= {self.count_limit})",
+                    {"measured": y},
+                )
+            if k - self.since > self.max_samples:
+                return (
+                    SAFE,
+                    "sensor_lost",
+                    f"sensor noisy for more than {self.max_samples * self.ts:.2f} s",
+                    {"measured": y},
+                )
+        elif self.since and self.count == 0:
+            self.since = 0
+            return (END, "sensor_noisy", f"sensor smooth again ({y:.2f} mbar)", {})
+        return None
+
+
+class StuckSensor:
+    """``sensor_stuck``: ``stuck_samples`` identical good samples while the command, taken
+    ``response_delay_samples`` earlier from the shared command history, moved by more than
+    ``stuck_command_span_mbar``."""
+
+    __slots__ = ("delay", "hi", "history", "lo", "same", "samples", "span_limit", "y_prev")
+
+    def __init__(self, lim: SafetyLimits, history: list[float]) -> None:
+        self.history = history
+        self.delay = lim.response_delay_samples
+        self.samples = lim.stuck_samples
+        self.span_limit = lim.stuck_command_span_mbar
+        self.reset()
+
+    def reset(self) -> None:
+        self.y_prev = math.nan
+        self.same = 0
+        self.lo = math.inf
+        self.hi = -math.inf
+
+    def update(self, k: int, y: float) -> tuple | None:
+        """Judge good sample ``y`` of tick ``k``."""
+        if y == self.y_prev:
+            self.same += 1
+            c = self.history[(k - self.delay) % _HISTORY]
+            if c < self.lo:
+                self.lo = c
+            if c > self.hi:
+                self.hi = c
+            span = self.hi - self.lo
+            if self.same + 1 >= self.samples and span > self.span_limit:
+                return (
+                    SAFE,
+                    "sensor_stuck",
+                    f"{self.same + 1} identical samples ({y:.2f} mbar) while the command "
+                    f"moved {span:.2f} mbar (> {self.span_limit:g})",
+                    {"measured": y, "command_span": span},
+                )
+        else:
+            self.same = 0
+            self.lo = math.inf
+            self.hi = -math.inf
+        self.y_prev = y
+        return None
+
+
+class Disconnection:
+    """``disconnection`` and the reconnection: the evidence for entering and leaving standby.
+
+    State: ``armed`` (pressurised once), ``low`` (samples of the disconnection condition in a
+    row; > 0 is a pending disconnection), ``reconnected`` (standby samples at the reconnection
+    pressure), ``settled`` and ``settle_deadline`` (after the hand-over). The standby itself is
+    a state of the :class:`AlarmStateMachine`."""
+
+    __slots__ = (
+        "armed",
+        "excess",
+        "fraction",
+        "low",
+        "p_reconnect",
+        "p_standby",
+        "reconnect_samples",
+        "reconnected",
+        "samples",
+        "settle_deadline",
+        "settle_error",
+        "settle_samples",
+        "settle_timeout",
+        "settled",
+        "startup_timeout",
+        "target_fraction",
+        "ts",
+    )
+
+    def __init__(self, lim: SafetyLimits, p_standby: float, p_reconnect: float, ts: float) -> None:
+        self.fraction = lim.disconnect_fraction
+        self.target_fraction = lim.disconnect_target_fraction
+        self.excess = lim.disconnect_excess_mbar
+        self.samples = lim.disconnect_samples
+        self.reconnect_samples = lim.reconnect_samples
+        self.settle_error = lim.settle_error_mbar
+        self.settle_samples = lim.settle_samples
+        self.settle_timeout = lim.settle_timeout_samples
+        self.startup_timeout = lim.startup_timeout_samples
+        self.p_standby, self.p_reconnect, self.ts = p_standby, p_reconnect, ts
+        self.reset()
+
+    def reset(self) -> None:
+        self.armed = False
+        self.low = 0
+        self.reconnected = 0
+        self.settled = 0
+        self.settle_deadline = 0
+
+    def not_pressurised(self, k: int, y: float) -> tuple:
+        """Start-up timeout (the monitor asks once ``k >= startup_timeout`` unarmed)."""
+        self.armed = True
+        return (
+            START,
+            "disconnection",
+            f"measured {y:.2f} mbar never reached {self.p_reconnect:.2f} mbar in "
+            f"{k * self.ts:.2f} s; standby at {self.p_standby:.2f} mbar",
+            {"threshold": self.p_reconnect, "measured": y},
+        )
+
+    def update(self, y: float, u_prev: float, target: float, standby: bool) -> tuple | None:
+        """Judge good sample ``y`` against the last command ``u_prev`` and the target."""
+        if not self.armed:
+            if y >= self.p_reconnect:
+                self.armed = True
+                return (
+                    INFO,
+                    "armed",
+                    f"pressurised (measured {y:.2f} mbar): disconnection check armed",
+                    {},
+                )
+        elif (
+            y < self.fraction * u_prev
+            and y < self.target_fraction * target
+            and u_prev - y > self.excess
+        ):
+            self.low += 1
+            if self.low >= self.samples and not standby:
+                self.reconnected = 0
+                return (
+                    START,
+                    "disconnection",
+                    f"measured {y:.2f} mbar < {self.fraction:g} x command "
+                    f"{u_prev:.2f} mbar, for {self.low} samples; standby at "
+                    f"{self.p_standby:.2f} mbar",
+                    {"threshold": self.fraction * u_prev, "measured": y},
+                )
+        else:
+            self.low = 0
+        return None
+
+    def reconnect(self, k: int, y: float, bad: str, in_phase: bool) -> tuple | None:
+        """In standby: the reconnection's end verdict once confirmed and ``in_phase``."""
+        if not bad and y >= self.p_reconnect:
+            self.reconnected += 1
+        else:
+            self.reconnected = 0
+        if self.reconnected < self.reconnect_samples or not in_phase:
+            return None
+        self.low = 0
+        self.settled = 0
+        self.settle_deadline = k + self.settle_timeout
+        return (
+            END,
+            "disconnection",
+            f"reconnected: measured {y:.2f} mbar >= {self.p_reconnect:.2f} mbar for "
+            f"{self.reconnected} samples; back to closed-loop control at the breath "
+            "phase of the alarm (memory and integrator as they were)",
+            {"measured": y},
+        )
+
+    def settle(self, k: int, y: float, target: float, bad: str) -> tuple | None:
+        """After the hand-over: the ``settled`` verdict once |error| is small long enough (or
+        the timeout)."""
+        if not bad and abs(target - y) < self.settle_error:
+            self.settled += 1
+        else:
+            self.settled = 0
+        if self.settled >= self.settle_samples:
+            message = (
+                f"after the reconnection: |error| < {self.settle_error:g} mbar for "
+                f"{self.settled} samples"
+            )
+        elif k >= self.settle_deadline:
+            message = (
+                f"after the reconnection: not settled in {self.settle_timeout} samples; "
+                "learning anyway"
+            )
+        else:
+            return None
+        return (INFO, "settled", message, {})
+
+
+class Occlusion:
+    """``occlusion``: the command exceeds the (not disconnected) reading by more than
+    ``occlusion_drop_mbar`` for ``occlusion_samples``. State: the samples in a row."""
+
+    __slots__ = ("count", "drop", "fraction", "samples")
+
+    def __init__(self, lim: SafetyLimits) -> None:
+        self.drop = lim.occlusion_drop_mbar
+        self.fraction = lim.disconnect_fraction
+        self.samples = lim.occlusion_samples
+        self.reset()
+
+    def reset(self) -> None:
+        self.count = 0
+
+    def update(self, y: float, u_prev: float) -> tuple | None:
+        """Judge good sample ``y`` against the last command ``u_prev``."""
+        if u_prev - y > self.drop and y >= self.fraction * u_prev:
+            self.count += 1
+            if self.count >= self.samples:
+                return (
+                    SAFE,
+                    "occlusion",
+                    f"command {u_prev:.2f} mbar exceeds measured {y:.2f} mbar by more than "
+                    f"{self.drop:g} mbar for {self.count} samples",
+                    {"threshold": self.drop, "measured": y},
+                )
+        else:
+            self.count = 0
+        return None
+
+
+class BlowerChecks:
+    """``blower_fault`` and ``outlet_high_pressure`` from the blower's status: latched fault
+    bits, the status age, the outlet above the limit, and an outlet that does not follow the
+    command through the blower model (dead time ``blower_delay_samples`` from the shared command
+    history, first-order lag ``blower_time_constant_s``).
+
+    State: samples above the outlet limit, samples off the model, the model's outlet."""
+
+    __slots__ = (
+        "alpha",
+        "delay",
+        "history",
+        "max_age",
+        "model",
+        "outlet_high",
+        "outlet_samples",
+        "p_hard",
+        "p_high",
+        "tracking",
+        "tracking_mbar",
+        "tracking_samples",
+    )
+
+    def __init__(
+        self, lim: SafetyLimits, history: list[float], ts: float, p_high: float, p_hard: float
+    ) -> None:
+        self.history = history
+        self.delay = lim.blower_delay_samples
+        self.alpha = 1.0 - math.exp(-ts / lim.blower_time_constant_s)
+        self.max_age = lim.status_max_age_s
+        self.p_high, self.p_hard = p_high, p_hard
+        self.outlet_samples = lim.outlet_samples
+        self.tracking_mbar = lim.blower_tracking_mbar
+        self.tracking_samples = lim.blower_tracking_samples
+        self.reset()
+
+    def reset(self) -> None:
+        self.outlet_high = 0
+        self.tracking = 0
+        self.model = 0.0
+
+    def update(self, k: int, status: BlowerStatus) -> tuple | None:
+        """Judge the blower status of tick ``k``."""
+        outlet = status.outlet_pressure
+        if status.fault_bits & LATCHED_FAULTS:
+            return (
+                SAFE,
+                "blower_fault",
+                f"blower reports {Fault.describe(status.fault_bits)}",
+                {"fault_bits": status.fault_bits},
+            )
+        if status.age_s > self.max_age:
+            return (
+                SAFE,
+                "blower_fault",
+                f"blower status {status.age_s * 1e3:.1f} ms old (> {self.max_age * 1e3:.0f} ms)",
+                {"age_s": status.age_s},
+            )
+        if outlet > self.p_high:
+            self.outlet_high += 1
+            if self.outlet_high >= self.outlet_samples or outlet > self.p_hard:
+                return (
+                    SAFE,
+                    "outlet_high_pressure",
+                    f"blower outlet {outlet:.2f} mbar > {self.p_high:.2f} mbar for "
+                    f"{self.outlet_high} samples (hard limit {self.p_hard:.2f} mbar)",
+                    {"threshold": self.p_high, "measured": outlet},
+                )
+        else:
+            self.outlet_high = 0
+        # The outlet the command should give: the blower's dead time and lag.
+        c = self.history[(k - self.delay) % _HISTORY]
+        expected = self.model
+        expected += self.alpha * (c - expected)
+        self.model = expected
+        if abs(outlet - expected) > self.tracking_mbar:
+            self.tracking += 1
+            if self.tracking >= self.tracking_samples:
+                return (
+                    SAFE,
+                    "blower_fault",
+                    f"outlet {outlet:.2f} mbar does not follow the command: expected "
+                    f"{expected:.2f} mbar (> {self.tracking_mbar:g} mbar apart for "
+                    f"{self.tracking} samples)",
+                    {"measured": outlet, "expected": expected},
+                )
+        else:
+            self.tracking = 0
+        return None
+
+
+# -- the alarm state machine -----------------------------------------------------------------------
+class AlarmStateMachine:
+    """What the detectors' verdicts do: alarm start and end events, the latched safe state,
+    learning stop and resume (the controller's ``freeze``/``resume``), the disconnection
+    standby with its phase-aligned hand-over and the settling after it.
+
+    Every event is stamped with the tick ``k`` it is given (a safe state with the end of its
+    tick, ``k + 1``, as the monitor has always stamped it)."""
+
+    __slots__ = (
+        "_freeze",
+        "_resume",
+        "active",
+        "alarm_k",
+        "blower_off_mbar",
+        "blower_off_samples",
+        "controller",
+        "controller_name",
+        "emit",
+        "events",
+        "fault",
+        "frozen_ticks",
+        "learning_held",
+        "off_reported",
+        "raise_on_fault",
+        "safe_k",
+        "safe_state_reason",
+        "settling",
+        "standby",
+        "stop_reason",
+        "stopped",
+        "ts",
+    )
+
+    def __init__(
+        self,
+        controller,
+        *,
+        ts: float,
+        emit: Callable[[RunEvent], None] | None,
+        raise_on_fault: bool,
+        controller_name: str,
+        limits: SafetyLimits,
+    ) -> None:
+        self.controller = controller
+        self.controller_name = controller_name
+        self.ts = ts
+        self.emit = emit
+        self.raise_on_fault = raise_on_fault
+        self.blower_off_mbar = limits.blower_off_mbar
+        self.blower_off_samples = limits.blower_off_samples
+        self._freeze = getattr(controller, "freeze", None)
+        self._resume = getattr(controller, "resume", None)
+        self.events: list[RunEvent] = []
+        self.reset()
+
+    def reset(self) -> None:
+        """No alarm, no safe state, learning not stopped (the events so far are kept)."""
+        self.active: dict[str, float] = {}  # alarm -> start time, s
+        self.fault: SafetyFault | None = None
+        self.safe_k = 0
+        self.safe_state_reason: str | None = None
+        self.off_reported = False
+        self.frozen_ticks = 0
+        self.stopped = False
+        self.stop_reason = ""
+        self.learning_held: str | None = None
+        self.standby = False
+        self.alarm_k = 0
+        self.settling = False
+
+    # -- events
+    def event(self, k: int, kind: str, severity: str, message: str, **detail) -> None:
+        event = RunEvent(k * self.ts, kind, severity, message, self.controller_name, detail)
+        self.events.append(event)
+        if self.emit is not None:
+            self.emit(event)
+
+    def start(self, k: int, kind: str, message: str, **detail) -> None:
+        """An alarm starts (once: a start while it is active says nothing)."""
+        if kind in self.active:
+            return
+        severity = "fault" if kind in SAFE_STATE_ALARMS else "warning"
+        self.active[kind] = k * self.ts
+        self.event(k, kind, severity, message, state="start", **detail)
+
+    def end(self, k: int, kind: str, message: str, **detail) -> None:
+        """An active alarm ends (with its duration)."""
+        start = self.active.pop(kind, None)
+        if start is None:
+            return
+        self.event(k, kind, "info", message, state="end", duration_s=k * self.ts - start, **detail)
+
+    def apply(self, k: int, verdict: tuple) -> None:
+        """A START, END or INFO verdict."""
+        action, kind, message, detail = verdict
+        if action is START:
+            self.start(k, kind, message, **detail)
+        elif action is END:
+            self.end(k, kind, message, **detail)
+        else:
+            self.event(k, kind, "info", message, **detail)
+
+    # -- the safe state (latched)
+    def safe_state(self, k: int, verdict: tuple) -> float:
+        """Enter the safe state on a SAFE verdict: command 0 (raises the fault when the run
+        ends on it)."""
+        _, kind, message, detail = verdict
+        self.start(k, kind, message, **detail)
+        self.controller.learning = False  # not stepped from now on: it learns nothing
+        if self.fault is None:
+            self.safe_k = k
+            self.safe_state_reason = f"{kind}: {message}"
+            self.fault = SafetyFault(f"safe state (blower off) after {kind}: {message}")
+            self.event(
+                k,
+                "safe_state",
+                "fault",
+                f"safe state: blower command 0 after {kind} ({message})",
+                cause=kind,
+            )
+        if self.raise_on_fault:
+            raise self.fault
+        return 0.0
+
+    def check_blower_off(self, k: int, status: BlowerStatus) -> None:
+        """Tick ``k`` in the safe state: the outlet must fall; still above ``blower_off_mbar``
+        ``blower_off_samples`` after the safe state, the blower does not obey (said once)."""
+        outlet = status.outlet_pressure
+        if outlet <= self.blower_off_mbar:
+            self.off_reported = True  # reached: nothing to say
+            return
+        if k - self.safe_k >= self.blower_off_samples:
+            self.off_reported = True
+            self.event(
+                k + 1,
+                "safe_state_not_reached",
+                "fault",
+                f"blower outlet still {outlet:.2f} mbar "
+                f"{(k - self.safe_k) * self.ts * 1e3:.0f} ms after the safe state (> "
+                f"{self.blower_off_mbar:g} mbar): it does not obey; cut its power",
+                measured=outlet,
+            )
+
+    # -- standby (disconnection) and settling
+    def enter_standby(self, k: int, verdict: tuple, *, phase: bool = True) -> None:
+        """A disconnection: standby at PEEP. ``phase``: the hand-over waits for this tick's
+        breath phase (False for the start-up timeout, which has no phase of its own)."""
+        self.standby = True
+        if phase:
+            self.settling = False
+            self.alarm_k = k
+        self.apply(k, verdict)
+
+    def in_phase(self, k: int, period_samples: int | None) -> bool:
+        """Tick ``k`` is at the breath phase of the disconnection's start."""
+        return period_samples is None or (k - self.alarm_k) % period_samples == 0
+
+    def leave_standby(self, k: int, verdict: tuple) -> None:
+        """Reconnected: back to closed-loop control, learning off until settled."""
+        self.standby = False
+        self.settling = True
+        self.apply(k, verdict)
+
+    def settled(self, k: int, verdict: tuple) -> None:
+        self.settling = False
+        self.apply(k, verdict)
+
+    # -- learning
+    def set_learning(self, k: int, stop: bool, reason: str) -> None:
+        """Learning stops (``reason``) or resumes: the event and the controller's freeze or
+        resume."""
+        self.stopped = stop
+        if stop:
+            self.stop_reason = reason
+            self.event(k, "learning_stopped", "info", f"learning stopped: {reason}")
+        else:
+            self.event(k, "learning_resumed", "info", f"learning resumed after: {self.stop_reason}")
+        action = self._freeze if stop else self._resume
+        if action is not None:
+            action()
+
+
 class SafetyMonitor:
     """Limits and alarms around one controller; call :meth:`step` once per tick.
+
+    The detectors (:class:`SensorPlausibility`, :class:`HighPressure`, :class:`Roughness`,
+    :class:`StuckSensor`, :class:`Disconnection`, :class:`Occlusion`, :class:`BlowerChecks`)
+    judge each tick; their verdicts drive one :class:`AlarmStateMachine`.
 
     Parameters
     ----------
@@ -293,6 +968,8 @@ class SafetyMonitor:
         The :class:`SafetyFault` of the safe state, or None.
     frozen_ticks
         Ticks during which learning was frozen by the monitor.
+    active
+        The alarms now active: name -> start time, s.
     """
 
     def __init__(
@@ -320,17 +997,39 @@ class SafetyMonitor:
         self.p_high = lim.high_pressure_limit(self.ipap)
         self.p_outlet_high = self.p_high + lim.outlet_allowance_mbar
         self.p_outlet_hard = self.p_high + lim.outlet_hard_allowance_mbar
-        self._blower_alpha = 1.0 - math.exp(-self.ts / lim.blower_time_constant_s)
         self.p_standby = max(self.peep, lim.standby_min_mbar)
         self.p_reconnect = lim.reconnect_fraction * self.p_standby
         self._blower_status = blower_status
         self._sensor_status = sensor_status
-        self._emit = emit
         self.on_fault = on_fault
         self.controller_name = controller_name
-        self._freeze = getattr(controller, "freeze", None)
-        self._resume = getattr(controller, "resume", None)
-        self.events: list[RunEvent] = []
+        self._alarms = AlarmStateMachine(
+            controller,
+            ts=self.ts,
+            emit=emit,
+            raise_on_fault=on_fault == "end",
+            controller_name=controller_name,
+            limits=lim,
+        )
+        self._u_hist = [0.0] * _HISTORY  # commands of the last _HISTORY ticks (shared)
+        self._high = HighPressure(self.p_high)
+        self._plausibility = SensorPlausibility(lim)
+        self._roughness = Roughness(lim, self.ts)
+        self._stuck = StuckSensor(lim, self._u_hist)
+        self._disconnection = Disconnection(lim, self.p_standby, self.p_reconnect, self.ts)
+        self._occlusion = Occlusion(lim)
+        self._blower = BlowerChecks(
+            lim, self._u_hist, self.ts, self.p_outlet_high, self.p_outlet_hard
+        )
+        self.detectors = (
+            self._high,
+            self._plausibility,
+            self._roughness,
+            self._stuck,
+            self._disconnection,
+            self._occlusion,
+            self._blower,
+        )
         self.reset()
 
     # The loop records these from "the controller": the monitor passes the wrapped one's through,
@@ -346,6 +1045,31 @@ class SafetyMonitor:
     @property
     def learning(self) -> bool:
         return self.controller.learning
+
+    # The state machine's public state.
+    @property
+    def events(self) -> list[RunEvent]:
+        return self._alarms.events
+
+    @property
+    def fault(self) -> SafetyFault | None:
+        return self._alarms.fault
+
+    @property
+    def active(self) -> dict[str, float]:
+        return self._alarms.active
+
+    @property
+    def frozen_ticks(self) -> int:
+        return self._alarms.frozen_ticks
+
+    @property
+    def safe_state_reason(self) -> str | None:
+        return self._alarms.safe_state_reason
+
+    @property
+    def learning_held(self) -> str | None:
+        return self._alarms.learning_held
 
     @classmethod
     def for_direct_run(
@@ -382,7 +1106,7 @@ class SafetyMonitor:
     def hold_learning(self, reason: str | None) -> None:
         """Hold the controller's learning (``reason``, e.g. the start-up at PEEP) or release it
         (None); it stops and resumes through the same path as an alarm's learning stop."""
-        self.learning_held = reason
+        self._alarms.learning_held = reason
 
     def set_period(self, period_samples: int) -> None:
         """The breath period changes (at a breath boundary): the controller follows it
@@ -396,79 +1120,27 @@ class SafetyMonitor:
         """Back to the start of a run: no alarm, no safe state, tick 0 (the controller is not
         touched)."""
         self.k = 0
-        self.fault: SafetyFault | None = None
-        self._safe_k = 0
-        self._off_reported = False
-        self.safe_state_reason: str | None = None
-        self.active: dict[str, float] = {}  # alarm -> start time, s
-        self.frozen_ticks = 0
-        self._stopped = False
-        self.learning_held: str | None = None  # why the loop holds learning (start-up)
-        self._stop_reason = ""
-        self._u_hist = [0.0] * _HISTORY
         self._u = 0.0
-        self._y_good = math.nan
-        self._y_good_prev = math.nan
-        self._rejected = 0
-        self._gap = 0
-        self._rough = [False] * ROUGH_WINDOW
-        self._rough_count = 0
-        self._noisy = 0  # tick the noise alarm started (0: none)
-        self._y_prev = math.nan
-        self._same = 0
-        self._same_cmd_lo = math.inf
-        self._same_cmd_hi = -math.inf
-        self._low = 0
-        self._high_drop = 0
-        self._tracking = 0
-        self._outlet_high = 0
-        self._outlet_model = 0.0
-        self._standby = False
-        self._reconnected = 0
-        self._alarm_k = 0
-        self._settling = False
-        self._settled = 0
-        self._settle_deadline = 0
-        self._armed = False
+        self._u_hist[:] = [0.0] * _HISTORY  # in place: the detectors share it
+        self._alarms.reset()
+        for detector in self.detectors:
+            detector.reset()
 
-    # -- events ----------------------------------------------------------------------------------
-    def _event(self, kind: str, severity: str, message: str, **detail) -> None:
-        event = RunEvent(self.k * self.ts, kind, severity, message, self.controller_name, detail)
-        self.events.append(event)
-        if self._emit is not None:
-            self._emit(event)
-
-    def _alarm_start(self, kind: str, message: str, severity: str = "", **detail) -> None:
-        if kind in self.active:
-            return
-        severity = severity or ("fault" if kind in SAFE_STATE_ALARMS else "warning")
-        self.active[kind] = self.k * self.ts
-        self._event(kind, severity, message, state="start", **detail)
-
-    def _alarm_end(self, kind: str, message: str, **detail) -> None:
-        start = self.active.pop(kind, None)
-        if start is None:
-            return
-        self._event(
-            kind, "info", message, state="end", duration_s=self.k * self.ts - start, **detail
-        )
-
-    def _safe_state(self, kind: str, message: str, **detail) -> float:
-        self._alarm_start(kind, message, **detail)
-        self.controller.learning = False  # not stepped from now on: it learns nothing
-        if self.fault is None:
-            self._safe_k = self.k
-            self.safe_state_reason = f"{kind}: {message}"
-            self.fault = SafetyFault(f"safe state (blower off) after {kind}: {message}")
-            self._event(
-                "safe_state",
-                "fault",
-                f"safe state: blower command 0 after {kind} ({message})",
-                cause=kind,
+    def _stop_reason(self, bad: str) -> str:
+        alarms = self._alarms
+        return (
+            bad
+            or alarms.learning_held
+            or (
+                "disconnection"
+                if alarms.standby
+                else "settling after a reconnection"
+                if alarms.settling
+                else "noisy sensor"
+                if self._roughness.since
+                else "pressure far below command"
             )
-        if self.on_fault == "end":
-            raise self.fault
-        return 0.0
+        )
 
     # -- the tick --------------------------------------------------------------------------------
     def step(self, target: float, measured: float) -> float:
@@ -477,358 +1149,124 @@ class SafetyMonitor:
         Returns 0.0 in the safe state (and from then on), the standby pressure during a
         disconnection, otherwise the controller's command.
         """
-        lim = self.limits
         k = self.k
         y = measured
-        if self.fault is not None:
+        alarms = self._alarms
+        if alarms.fault is not None:
             self.k = k + 1
-            self.frozen_ticks += 1
-            if self.on_fault == "end":
-                raise self.fault
-            if self._blower_status is not None and not self._off_reported:
-                self._check_blower_off(k)
+            alarms.frozen_ticks += 1
+            if alarms.raise_on_fault:
+                raise alarms.fault
+            if self._blower_status is not None and not alarms.off_reported:
+                status = self._blower_status()
+                if status is not None:
+                    alarms.check_blower_off(k, status)
             return 0.0
 
-        if not self._armed and k >= lim.startup_timeout_samples:
-            self._armed = True
-            self._standby = True
-            self._alarm_start(
-                "disconnection",
-                f"measured {y:.2f} mbar never reached {self.p_reconnect:.2f} mbar in "
-                f"{k * self.ts:.2f} s; standby at {self.p_standby:.2f} mbar",
-                threshold=self.p_reconnect,
-                measured=y,
-            )
+        disconnection = self._disconnection
+        if not disconnection.armed and k >= disconnection.startup_timeout:
+            alarms.enter_standby(k, disconnection.not_pressurised(k, y), phase=False)
 
-        # 1. Sensor plausibility: replace a bad sample by the last good one (bridge).
+        # 1. Sensor plausibility and high pressure: a bad sample is bridged by the last good one.
+        plausibility = self._plausibility
         bits = self._sensor_status() if self._sensor_status is not None else 0
-        y_good = self._y_good
-        bad = ""
         held = bits & SAMPLE_HELD
+        bad = ""
         if held:
             # no new sample this tick: nothing to judge (the loop times out silence), but the
             # next one may have moved further
-            self._gap += 1
-        elif y != y:
-            bad = "NaN sample"
-        elif not lim.sensor_min_mbar <= y <= lim.sensor_max_mbar:
-            bad = (
-                f"sample {y:.2f} mbar outside the sensor range "
-                f"[{lim.sensor_min_mbar:g}, {lim.sensor_max_mbar:g}] mbar"
-            )
-        elif bits & _BAD_SENSOR_BITS:
-            bad = f"sensor status {_describe_bits(bits)}"
-        elif y > self.p_high:
-            # 2. High pressure, on any in-range sample (plausible or not: a spike this high is
-            # not worth the risk of being real): cut at the first sample above the limit.
-            self.k = k + 1
-            return self._safe_state(
-                "high_pressure",
-                f"measured {y:.2f} mbar > limit {self.p_high:.2f} mbar",
-                threshold=self.p_high,
-                measured=y,
-            )
-        elif y_good == y_good:
-            n = self._gap + 1  # samples since y_good that carried no value (NaN, flagged)
-            if y - y_good > lim.max_rise_step_mbar * n:
-                bad = (
-                    f"rise {y - y_good:.2f} mbar in {n} sample(s) > "
-                    f"{lim.max_rise_step_mbar * n:.2f} mbar physics allows"
-                )
-            elif y < y_good * (1.0 - lim.max_fall_fraction) ** n - lim.step_noise_mbar:
-                bad = (
-                    f"fall from {y_good:.2f} to {y:.2f} mbar in {n} sample(s), faster than the "
-                    f"pilot line allows (to >= {y_good * (1.0 - lim.max_fall_fraction) ** n:.2f}"
-                    f" - {lim.step_noise_mbar:g} mbar)"
-                )
+            plausibility.gap += 1
+        else:
+            bad = plausibility.value_fault(y, bits)
+            carried_value = not bad
+            if carried_value:
+                # High pressure, on any in-range sample (plausible or not: a spike this high is
+                # not worth the risk of being real): cut at the first sample above the limit.
+                if y > self._high.limit:
+                    self.k = k + 1
+                    return alarms.safe_state(k + 1, self._high.verdict(y))
+                bad = plausibility.step_fault(y)
         if bad:
-            if (
-                y != y
-                or bits & _BAD_SENSOR_BITS
-                or not (lim.sensor_min_mbar <= y <= lim.sensor_max_mbar)
-            ):
-                self._gap += 1
-            self._rejected += 1
-            self._alarm_start(
-                "sensor_invalid", f"{bad}; bridged with the last good sample", measured=y
-            )
-            if self._rejected > lim.sensor_bridge_samples:
+            alarms.apply(k, plausibility.reject(y, bad, carried_value))
+            verdict = plausibility.lost(y, bad)
+            if verdict is not None:
                 self.k = k + 1
-                return self._safe_state(
-                    "sensor_lost",
-                    f"{self._rejected} implausible samples in a row (> "
-                    f"{lim.sensor_bridge_samples}); last: {bad}",
-                    measured=y,
-                )
-            y = y_good if y_good == y_good else target
+                return alarms.safe_state(k + 1, verdict)
+            y = plausibility.bridge(target)
         elif not held:
-            self._gap = 0
-            if self._rejected:
-                self._rejected = 0
-                self._alarm_end("sensor_invalid", f"sensor plausible again ({y:.2f} mbar)")
-            # Roughness: a pressure through the pilot line is smooth; count the samples of the
-            # last ROUGH_WINDOW whose second difference is large (an abrupt but physical change,
-            # e.g. a disconnection, gives 2 or 3 of them; a noisy sensor gives one in two).
-            prev2 = self._y_good_prev
-            rough = prev2 == prev2 and abs(y - 2.0 * y_good + prev2) > lim.max_curvature_mbar
-            slot = k % ROUGH_WINDOW
-            self._rough_count += rough - self._rough[slot]
-            self._rough[slot] = rough
-            if self._rough_count >= lim.noisy_count:
-                if not self._noisy:
-                    self._noisy = k
-                    self._alarm_start(
-                        "sensor_noisy",
-                        f"{self._rough_count} of the last {ROUGH_WINDOW} samples with a second "
-                        f"difference > {lim.max_curvature_mbar:g} mbar (>= {lim.noisy_count})",
-                        measured=y,
-                    )
-                elif k - self._noisy > lim.noisy_max_samples:
+            verdict = plausibility.accept(y)
+            if verdict is not None:
+                alarms.apply(k, verdict)
+            # 2. Roughness (noisy sensor).
+            verdict = self._roughness.update(k, y)
+            if verdict is not None:
+                if verdict[0] is SAFE:
                     self.k = k + 1
-                    return self._safe_state(
-                        "sensor_lost",
-                        f"sensor noisy for more than {lim.noisy_max_samples * self.ts:.2f} s",
-                        measured=y,
-                    )
-            elif self._noisy and self._rough_count == 0:
-                self._noisy = 0
-                self._alarm_end("sensor_noisy", f"sensor smooth again ({y:.2f} mbar)")
-            self._y_good_prev = y_good
-            self._y_good = y
-
-        u_hist = self._u_hist
-        u_prev = self._u
-        if not bad and not held:
+                    return alarms.safe_state(k + 1, verdict)
+                alarms.apply(k, verdict)
             # 3. Stuck sensor: identical samples while the (delayed) command moved.
-            if y == self._y_prev:
-                self._same += 1
-                c = u_hist[(k - lim.response_delay_samples) % _HISTORY]
-                if c < self._same_cmd_lo:
-                    self._same_cmd_lo = c
-                if c > self._same_cmd_hi:
-                    self._same_cmd_hi = c
-                span = self._same_cmd_hi - self._same_cmd_lo
-                if self._same + 1 >= lim.stuck_samples and span > lim.stuck_command_span_mbar:
-                    self.k = k + 1
-                    return self._safe_state(
-                        "sensor_stuck",
-                        f"{self._same + 1} identical samples ({y:.2f} mbar) while the command "
-                        f"moved {span:.2f} mbar (> {lim.stuck_command_span_mbar:g})",
-                        measured=y,
-                        command_span=span,
-                    )
-            else:
-                self._same = 0
-                self._same_cmd_lo = math.inf
-                self._same_cmd_hi = -math.inf
-            self._y_prev = y
+            verdict = self._stuck.update(k, y)
+            if verdict is not None:
+                self.k = k + 1
+                return alarms.safe_state(k + 1, verdict)
             # 4. Disconnection / occlusion from measured vs command (armed once pressurised).
-            excess = u_prev - y
-            if not self._armed:
-                if y >= self.p_reconnect:
-                    self._armed = True
-                    self._event(
-                        "armed",
-                        "info",
-                        f"pressurised (measured {y:.2f} mbar): disconnection check armed",
-                    )
-            elif (
-                y < lim.disconnect_fraction * u_prev
-                and y < lim.disconnect_target_fraction * target
-                and excess > lim.disconnect_excess_mbar
-            ):
-                self._low += 1
-                if self._low >= lim.disconnect_samples and not self._standby:
-                    self._standby = True
-                    self._settling = False
-                    self._reconnected = 0
-                    self._alarm_k = k
-                    self._alarm_start(
-                        "disconnection",
-                        f"measured {y:.2f} mbar < {lim.disconnect_fraction:g} x command "
-                        f"{u_prev:.2f} mbar, for {self._low} samples; standby at "
-                        f"{self.p_standby:.2f} mbar",
-                        threshold=lim.disconnect_fraction * u_prev,
-                        measured=y,
-                    )
-            else:
-                self._low = 0
-            if excess > lim.occlusion_drop_mbar and y >= lim.disconnect_fraction * u_prev:
-                self._high_drop += 1
-                if self._high_drop >= lim.occlusion_samples:
-                    self.k = k + 1
-                    return self._safe_state(
-                        "occlusion",
-                        f"command {u_prev:.2f} mbar exceeds measured {y:.2f} mbar by more than "
-                        f"{lim.occlusion_drop_mbar:g} mbar for {self._high_drop} samples",
-                        threshold=lim.occlusion_drop_mbar,
-                        measured=y,
-                    )
-            else:
-                self._high_drop = 0
+            u_prev = self._u
+            verdict = disconnection.update(y, u_prev, target, alarms.standby)
+            if verdict is not None:
+                if verdict[0] is START:
+                    alarms.enter_standby(k, verdict)
+                else:
+                    alarms.apply(k, verdict)
+            verdict = self._occlusion.update(y, u_prev)
+            if verdict is not None:
+                self.k = k + 1
+                return alarms.safe_state(k + 1, verdict)
 
         # 5. Blower status.
         if self._blower_status is not None:
             status = self._blower_status()
             if status is not None:
-                outlet = status.outlet_pressure
-                if status.fault_bits & LATCHED_FAULTS:
+                verdict = self._blower.update(k, status)
+                if verdict is not None:
                     self.k = k + 1
-                    return self._safe_state(
-                        "blower_fault",
-                        f"blower reports {Fault.describe(status.fault_bits)}",
-                        fault_bits=status.fault_bits,
-                    )
-                if status.age_s > lim.status_max_age_s:
-                    self.k = k + 1
-                    return self._safe_state(
-                        "blower_fault",
-                        f"blower status {status.age_s * 1e3:.1f} ms old (> "
-                        f"{lim.status_max_age_s * 1e3:.0f} ms)",
-                        age_s=status.age_s,
-                    )
-                if outlet > self.p_outlet_high:
-                    self._outlet_high += 1
-                    if self._outlet_high >= lim.outlet_samples or outlet > self.p_outlet_hard:
-                        self.k = k + 1
-                        return self._safe_state(
-                            "outlet_high_pressure",
-                            f"blower outlet {outlet:.2f} mbar > {self.p_outlet_high:.2f} mbar "
-                            f"for {self._outlet_high} samples (hard limit "
-                            f"{self.p_outlet_hard:.2f} mbar)",
-                            threshold=self.p_outlet_high,
-                            measured=outlet,
-                        )
-                else:
-                    self._outlet_high = 0
-                # The outlet the command should give: the blower's dead time and lag.
-                c = u_hist[(k - lim.blower_delay_samples) % _HISTORY]
-                expected = self._outlet_model
-                expected += self._blower_alpha * (c - expected)
-                self._outlet_model = expected
-                if abs(outlet - expected) > lim.blower_tracking_mbar:
-                    self._tracking += 1
-                    if self._tracking >= lim.blower_tracking_samples:
-                        self.k = k + 1
-                        return self._safe_state(
-                            "blower_fault",
-                            f"outlet {outlet:.2f} mbar does not follow the command: expected "
-                            f"{expected:.2f} mbar (> {lim.blower_tracking_mbar:g} mbar apart for "
-                            f"{self._tracking} samples)",
-                            measured=outlet,
-                            expected=expected,
-                        )
-                else:
-                    self._tracking = 0
+                    return alarms.safe_state(k + 1, verdict)
 
         # 6. The controller. While a sample is bad, a disconnection is pending or in standby,
         # its memory is frozen; a bad sample or a disconnection also keep the integrator off.
-        if self._settling:
-            if not bad and abs(target - y) < lim.settle_error_mbar:
-                self._settled += 1
-            else:
-                self._settled = 0
-            if self._settled >= lim.settle_samples or k >= self._settle_deadline:
-                self._settling = False
-                self._event(
-                    "settled",
-                    "info",
-                    f"after the reconnection: |error| < {lim.settle_error_mbar:g} mbar for "
-                    f"{self._settled} samples"
-                    if self._settled >= lim.settle_samples
-                    else f"after the reconnection: not settled in {lim.settle_timeout_samples} "
-                    "samples; learning anyway",
-                )
+        if alarms.settling:
+            verdict = disconnection.settle(k, y, target, bad)
+            if verdict is not None:
+                alarms.settled(k, verdict)
         stop = (
             bool(bad)
-            or self._standby
-            or self._low > 0
-            or self._noisy > 0
-            or self._settling
-            or self.learning_held is not None
+            or alarms.standby
+            or disconnection.low > 0
+            or self._roughness.since > 0
+            or alarms.settling
+            or alarms.learning_held is not None
         )
-        if stop != self._stopped:
-            self._stopped = stop
-            if stop:
-                reason = (
-                    bad
-                    or self.learning_held
-                    or (
-                        "disconnection"
-                        if self._standby
-                        else "settling after a reconnection"
-                        if self._settling
-                        else "noisy sensor"
-                        if self._noisy
-                        else "pressure far below command"
-                    )
-                )
-                self._stop_reason = reason
-                self._event("learning_stopped", "info", f"learning stopped: {reason}")
-            else:
-                self._event(
-                    "learning_resumed", "info", f"learning resumed after: {self._stop_reason}"
-                )
-            action = self._freeze if stop else self._resume
-            if action is not None:
-                action()
+        if stop != alarms.stopped:
+            alarms.set_learning(k, stop, self._stop_reason(bad) if stop else "")
         controller = self.controller
         if stop:
-            if self.learning_held is None:  # frozen by an alarm, not held by the loop
-                self.frozen_ticks += 1
+            if alarms.learning_held is None:  # frozen by an alarm, not held by the loop
+                alarms.frozen_ticks += 1
             # no measurement, or (pending) disconnection standby: keep the integrator off too
-            open_circuit = bad or self._standby or self._low > 0
+            open_circuit = bad or alarms.standby or disconnection.low > 0
             u = controller.step(target, target if open_circuit else y)
             controller.learning = False
         else:
             u = controller.step(target, y)
-        if self._standby:
-            if not bad and y >= self.p_reconnect:
-                self._reconnected += 1
-            else:
-                self._reconnected = 0
-            n = self.period_samples
-            in_phase = n is None or (k - self._alarm_k) % n == 0
-            if self._reconnected >= lim.reconnect_samples and in_phase:
-                self._standby = False
-                self._low = 0
-                self._settling = True
-                self._settled = 0
-                self._settle_deadline = k + lim.settle_timeout_samples
-                self._alarm_end(
-                    "disconnection",
-                    f"reconnected: measured {y:.2f} mbar >= {self.p_reconnect:.2f} mbar for "
-                    f"{self._reconnected} samples; back to closed-loop control at the breath "
-                    "phase of the alarm (memory and integrator as they were)",
-                    measured=y,
-                )
+        if alarms.standby:
+            verdict = disconnection.reconnect(k, y, bad, alarms.in_phase(k, self.period_samples))
+            if verdict is not None:
+                alarms.leave_standby(k, verdict)
             else:
                 u = self.p_standby
-        u_hist[k % _HISTORY] = u
+        self._u_hist[k % _HISTORY] = u
         self._u = u
         self.k = k + 1
         return u
-
-    def _check_blower_off(self, k: int) -> None:
-        """In the safe state: the outlet must fall; if it stays above ``blower_off_mbar`` for
-        ``blower_off_samples`` after the safe state, the blower does not obey (say so, once)."""
-        lim = self.limits
-        status = self._blower_status()
-        if status is None:
-            return
-        if status.outlet_pressure <= lim.blower_off_mbar:
-            self._off_reported = True  # reached: nothing to say
-            return
-        if k - self._safe_k >= lim.blower_off_samples:
-            self._off_reported = True
-            self._event(
-                "safe_state_not_reached",
-                "fault",
-                f"blower outlet still {status.outlet_pressure:.2f} mbar "
-                f"{(k - self._safe_k) * self.ts * 1e3:.0f} ms after the safe state (> "
-                f"{lim.blower_off_mbar:g} mbar): it does not obey; cut its power",
-                measured=status.outlet_pressure,
-            )
 
     def rearm(self) -> None:
         """Leave the safe state (an operator acknowledged it): the controller is reset and the
@@ -837,4 +1275,4 @@ class SafetyMonitor:
         self.reset()
         self.k = k
         self.controller.reset()
-        self._event("rearm", "info", "safe state acknowledged; controller reset")
+        self._alarms.event(k, "rearm", "info", "safe state acknowledged; controller reset")
