@@ -132,6 +132,7 @@ pilot line (p_aw looks right, the patient gets no volume), a stuck sensor that s
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, fields
@@ -148,7 +149,7 @@ from hil.records import RunEvent
 SAMPLE_HELD = 0x100
 _BAD_SENSOR_BITS = int(SensorStatus.SENSOR_FAULT | SensorStatus.OVER_RANGE | SensorStatus.STALE)
 ROUGH_WINDOW = 32  # samples over which rough (large second difference) samples are counted
-_HISTORY = 64  # command history ring (>= every delay used below), power of two
+_HISTORY = 256  # command history ring (> every delay a scenario can declare), power of two
 SAFE_STATE_ALARMS = (
     "high_pressure",
     "outlet_high_pressure",
@@ -177,9 +178,9 @@ class SafetyLimits:
     high_pressure_mbar: float | None = None
     high_pressure_margin_mbar: float = 12.0
     high_pressure_abs_mbar: float = 60.0
-    outlet_allowance_mbar: float = 5.0
+    outlet_allowance_mbar: float | None = None
     outlet_samples: int = 50
-    outlet_hard_allowance_mbar: float = 20.0
+    outlet_hard_allowance_mbar: float | None = None
     sensor_min_mbar: float = -5.0
     sensor_max_mbar: float = 100.0
     max_rise_step_mbar: float = 6.0
@@ -191,7 +192,7 @@ class SafetyLimits:
     sensor_bridge_samples: int = 10
     stuck_samples: int = 20
     stuck_command_span_mbar: float = 2.0
-    response_delay_samples: int = 12
+    response_delay_samples: int | None = None
     disconnect_fraction: float = 0.2
     disconnect_target_fraction: float = 0.5
     disconnect_excess_mbar: float = 3.0
@@ -202,10 +203,10 @@ class SafetyLimits:
     settle_error_mbar: float = 2.0
     settle_samples: int = 25
     settle_timeout_samples: int = 250
-    occlusion_drop_mbar: float = 8.0
+    occlusion_drop_mbar: float | None = None
     occlusion_samples: int = 100
-    blower_delay_samples: int = 1
-    blower_time_constant_s: float = 0.015
+    blower_delay_samples: int | None = None
+    blower_time_constant_s: float | None = None
     blower_tracking_mbar: float = 4.0
     blower_tracking_samples: int = 40
     status_max_age_s: float = 0.05
@@ -246,8 +247,14 @@ class SafetyLimits:
                 where="safety.sensor_max_mbar",
                 accepted="sensor_max_mbar > sensor_min_mbar",
             )
+        if self.blower_time_constant_s is not None and not self.blower_time_constant_s > 0:
+            raise ConfigError(
+                f"{self.blower_time_constant_s!r} s",
+                where="safety.blower_time_constant_s",
+                accepted="> 0 s",
+            )
         for name in ("response_delay_samples", "blower_delay_samples"):
-            if getattr(self, name) >= _HISTORY:
+            if getattr(self, name) is not None and getattr(self, name) >= _HISTORY:
                 raise ConfigError(
                     f"{getattr(self, name)} samples is too long",
                     where=f"safety.{name}",
@@ -259,6 +266,111 @@ class SafetyLimits:
         if self.high_pressure_mbar is not None:
             return float(self.high_pressure_mbar)
         return min(ipap + self.high_pressure_margin_mbar, self.high_pressure_abs_mbar)
+
+    @classmethod
+    def for_rig(cls, scenario=None, overrides: SafetyLimits | None = None) -> SafetyLimits:
+        """The limits of one run: the thresholds that depend on the plant derived from what the
+        rig declares, the values given in ``overrides`` (a rig file's ``[safety]`` table) winning.
+
+        Parameters
+        ----------
+        scenario
+            The :class:`virtual_bench.scenarios.Scenario` a virtual rig simulates (its blower,
+            hose, sensor, patient and ventilation), or None for a rig that declares no plant
+            (hardware, standalone): then :data:`DERIVED_DEFAULTS`, the shipped plant's values.
+        overrides
+            Explicit thresholds; a field left None is derived (see :func:`derived_limits`).
+
+        Returns
+        -------
+        SafetyLimits
+            Every field set (no None but ``high_pressure_mbar``).
+        """
+        base = overrides or cls()
+        values = DERIVED_DEFAULTS if scenario is None else derived_limits(scenario, base)
+        missing = {name: value for name, value in values.items() if getattr(base, name) is None}
+        return dataclasses.replace(base, **missing) if missing else base
+
+    def resolved(self) -> SafetyLimits:
+        """These limits with every derived threshold not given set to its shipped default."""
+        return self.for_rig(None, self)
+
+
+# The thresholds that follow the plant (None in SafetyLimits: derive them), with the values used
+# when the rig declares no plant: the shipped one (blower 1 sample + 15 ms, hose 5 and pilot line 5
+# samples, hose R = 1 mbar*s/L).
+DERIVED_DEFAULTS = {
+    "blower_delay_samples": 1,
+    "blower_time_constant_s": 0.015,
+    "response_delay_samples": 12,
+    "occlusion_drop_mbar": 8.0,
+    "outlet_allowance_mbar": 5.0,
+    "outlet_hard_allowance_mbar": 20.0,
+}
+OCCLUSION_MARGIN_MBAR = 7.0  # occlusion: command - measured beyond the expected hose drop
+OUTLET_ALLOWANCE_MBAR = 5.0  # outlet: allowance beyond the hose drop the IPAP margin leaves
+OUTLET_HARD_ALLOWANCE_MBAR = 20.0
+
+
+def derived_limits(scenario, limits: SafetyLimits | None = None) -> dict[str, float | int]:
+    """The plant-dependent thresholds for ``scenario`` (see the module docstring's table).
+
+    - ``blower_delay_samples`` = the blower's dead time; ``blower_time_constant_s`` = its time
+      constant plus its second one (a cascade of lags as one lag of their sum).
+    - ``response_delay_samples`` = blower dead time + hose delay + pilot-line delay + 1 (the
+      loop's own sample): 12 on the shipped plant.
+    - The hose drop expected at the inspiratory flow ``t`` after a step to IPAP,
+      ``D(t) = R_h Q + R2_h Q^2`` with ``Q = (IPAP - PEEP) / (R + R_h) exp(-t / tau) +
+      leak(IPAP)``, ``tau = (R + R_h) C`` (patient R, total C; hose R_h, R2_h): the command
+      exceeds the reading by about that while the lung fills. ``occlusion_drop_mbar`` =
+      :data:`OCCLUSION_MARGIN_MBAR` [7] + D(occlusion persistence) (8.5 on pediatric, 8.2 on
+      iso-15; 26.5 on iso-3 with the narrow hose); ``outlet_allowance_mbar`` =
+      :data:`OUTLET_ALLOWANCE_MBAR` [5] + max(0, D(outlet persistence) - IPAP margin) and the
+      hard allowance 20 + the same (5 and 20 on every named scenario with the default hose).
+
+    Parameters
+    ----------
+    scenario
+        A :class:`virtual_bench.scenarios.Scenario` (duck-typed: ``blower``, ``hose``,
+        ``sensor``, ``patient``, ``ventilation``, ``leak``, ``ts``).
+    limits
+        The persistences used (``occlusion_samples``, ``outlet_samples``) and the IPAP margin;
+        default :class:`SafetyLimits`.
+
+    Raises
+    ------
+    ConfigError
+        A loop delay longer than the monitor's command history (naming the override to set).
+    """
+    lim = limits or SafetyLimits()
+    blower, hose, sensor = scenario.blower, scenario.hose, scenario.sensor
+    patient, vent, ts = scenario.patient, scenario.ventilation, scenario.ts
+    delay = blower.dead_time_samples + hose.delay_samples + sensor.delay_samples + 1
+    if delay >= _HISTORY:
+        raise ConfigError(
+            f"a loop delay of {delay} samples (blower + hose + pilot line + 1) is longer than "
+            f"the monitor tracks",
+            where="safety.response_delay_samples",
+            accepted=f"set it below {_HISTORY} in the rig file's [safety] table",
+        )
+    r_total = patient.resistance + hose.resistance
+    tau = r_total * patient.total_compliance
+    step = vent.ipap_mbar - vent.peep_mbar
+    leak = scenario.leak.flow(vent.ipap_mbar)
+
+    def hose_drop(t: float) -> float:
+        q = step / r_total * math.exp(-t / tau) + leak
+        return hose.resistance * q + hose.resistance_quadratic * q * q
+
+    outlet_extra = max(0.0, hose_drop(lim.outlet_samples * ts) - lim.high_pressure_margin_mbar)
+    return {
+        "blower_delay_samples": blower.dead_time_samples,
+        "blower_time_constant_s": blower.time_constant_s + blower.second_time_constant_s,
+        "response_delay_samples": delay,
+        "occlusion_drop_mbar": OCCLUSION_MARGIN_MBAR + hose_drop(lim.occlusion_samples * ts),
+        "outlet_allowance_mbar": OUTLET_ALLOWANCE_MBAR + outlet_extra,
+        "outlet_hard_allowance_mbar": OUTLET_HARD_ALLOWANCE_MBAR + outlet_extra,
+    }
 
 
 # -- detectors -------------------------------------------------------------------------------------
@@ -991,7 +1103,7 @@ class SafetyMonitor:
             raise ConfigError(f"{on_fault!r}", where="on_fault", accepted="'hold' or 'end'")
         self.period_samples = period_samples
         self.controller = controller
-        self.limits = lim = limits or SafetyLimits()
+        self.limits = lim = (limits or SafetyLimits()).resolved()
         self.ts = float(ts)
         self.peep, self.ipap = float(peep), float(ipap)
         self.p_high = lim.high_pressure_limit(self.ipap)

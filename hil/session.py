@@ -267,10 +267,14 @@ def run_controller(
     log = RunLog(kind, profile, sinks=sinks, on_breath=on_breath, keep_samples=keep_samples)
     startup = run.startup_samples
     n = startup + schedule.n_samples
-    limits = run.limits
-    if limits is None and config is not None:
-        limits = config.safety
-    limits = limits or SafetyLimits()
+    # Thresholds that follow the plant: derived from the scenario a virtual rig simulates (a
+    # hardware or standalone rig declares none: the shipped plant's), the run's or the rig
+    # file's [safety] values winning.
+    virtual = config is None or config.kind == "embedded"
+    limits = SafetyLimits.for_rig(
+        run.scenario if virtual else None,
+        run.limits if run.limits is not None else config.safety if config is not None else None,
+    )
 
     def monitor_for(blower_status, sensor_status):
         if not monitored:

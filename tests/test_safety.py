@@ -77,7 +77,7 @@ def test_high_pressure_limit_default_and_override():
         ({"max_fall_fraction": 1.5}, "max_fall_fraction"),
         ({"sensor_min_mbar": 10.0, "sensor_max_mbar": 5.0}, "sensor_max_mbar"),
         ({"status_max_age_s": math.nan}, "status_max_age_s"),
-        ({"response_delay_samples": 100}, "response_delay_samples"),
+        ({"response_delay_samples": 300}, "response_delay_samples"),
     ],
 )
 def test_impossible_limits_are_config_errors_naming_the_key(values, key):
@@ -234,7 +234,7 @@ def test_noise_is_detected_and_smooth_pressure_is_not():
 
 
 def test_stuck_sensor_needs_the_command_to_move():
-    lim = SafetyLimits()
+    lim = SafetyLimits().resolved()  # the shipped plant's response delay
     # flat command: identical samples for a long time are no alarm (a noiseless plateau)
     mon, _ = monitor(Scripted(10.0))
     feed(mon, PEEP, PEEP, 2 * lim.response_delay_samples)
@@ -312,7 +312,7 @@ def test_blower_status_alarms_trip_at_once(status, alarm):
 
 
 def test_outlet_above_the_limit_trips_after_its_persistence():
-    lim = SafetyLimits()
+    lim = SafetyLimits().resolved()
     outlet = 47.0 + lim.outlet_allowance_mbar + 0.1
     mon, _ = monitor(Scripted(outlet), blower_status=lambda: BlowerStatus(outlet, 0.0, 0, 0, 0.0))
     feed(mon, PEEP, PEEP, lim.outlet_samples - 1)
