@@ -22,14 +22,15 @@ Alarms, their thresholds (:class:`SafetyLimits` defaults) and reactions
     Detection: the first sample above the limit, plausible or not (the sensor shows p_aw about
     6 samples = 12 ms late). Safe state: the command of that same tick is 0.
 ``outlet_high_pressure`` (safe state; needs a blower status)
-    blower outlet pressure > ``p_high`` + ``outlet_allowance_mbar`` [5] for ``outlet_samples``
-    [50 = 100 ms], or > ``p_high`` + ``outlet_hard_allowance_mbar`` [20] at once. The airway is
-    fed only by the outlet, so this bounds p_aw even when the airway sensor lies; a sensor that
-    reads a few mbar low on a plateau is caught sooner by the occlusion check (command far above
-    the reading). The allowances let the fast filling of a large lung through, where the hose
-    drop is large: on ``iso-3`` the shipped RC holds the outlet 12.7 mbar above IPAP (0.7 above
-    the limit) for 25 samples every breath while p_aw stays 0.3 mbar above IPAP, and after the
-    lung doubles (C = 41 mL/mbar) it drives the outlet to 58 mbar with p_aw at IPAP + 2.7.
+    blower outlet pressure > ``p_high`` + ``outlet_allowance_mbar`` [5, derived] for
+    ``outlet_samples`` [50 = 100 ms], or > ``p_high`` + ``outlet_hard_allowance_mbar``
+    [20, derived] at once. The airway is fed only by the outlet, so this bounds p_aw even when the
+    airway sensor lies; a sensor that reads a few mbar low on a plateau is caught sooner by the
+    occlusion check (command far above the reading). The allowances let the fast filling of a large
+    lung through, where the hose drop is large: on ``iso-3`` the shipped RC holds the outlet 12.7
+    mbar above IPAP (0.7 above the limit) for 25 samples every breath while p_aw stays 0.3 mbar
+    above IPAP, and after the lung doubles (C = 41 mL/mbar) it drives the outlet to 58 mbar with
+    p_aw at IPAP + 2.7.
 ``sensor_invalid`` (bridge with learning off, then safe state)
     a sample that is NaN, outside [``sensor_min_mbar``, ``sensor_max_mbar``] [-5, 100],
     flagged SENSOR_FAULT / OVER_RANGE / STALE by the sensor, or that steps further than physics
@@ -50,7 +51,7 @@ Alarms, their thresholds (:class:`SafetyLimits` defaults) and reactions
     none of the last 32 is rough.
 ``sensor_stuck`` (safe state)
     the same value ``stuck_samples`` [20 = 40 ms] times in a row while the command, taken
-    ``response_delay_samples`` [12] earlier (the loop's delay), moved by more than
+    ``response_delay_samples`` [12, derived] earlier (the loop's delay), moved by more than
     ``stuck_command_span_mbar`` [2]: a live sensor would have seen that. (A noiseless simulated
     sensor on a flat plateau does not trip it: the command does not move there.)
 ``disconnection`` (standby: learning off, command held at PEEP; automatic recovery)
@@ -70,18 +71,55 @@ Alarms, their thresholds (:class:`SafetyLimits` defaults) and reactions
     shipped design: relearning from a settled integral loop overshoots IPAP by 19 mbar on
     ``pediatric`` in the first learned breath.)
 ``occlusion`` (safe state)
-    command - measured > ``occlusion_drop_mbar`` [8] while measured >= ``disconnect_fraction``
-    of the command, for ``occlusion_samples`` [100 = 200 ms]: the blower pushes and the airway
-    does not follow (a blocked inspiratory line). A complete occlusion upstream of the pilot line
-    looks like a disconnection to a pressure-only bench and is reported as one.
+    command - measured > ``occlusion_drop_mbar`` [8, derived] while measured >=
+    ``disconnect_fraction`` of the command, for ``occlusion_samples`` [100 = 200 ms]: the blower
+    pushes and the airway does not follow (a blocked inspiratory line). A complete occlusion
+    upstream of the pilot line looks like a disconnection to a pressure-only bench and is reported
+    as one.
 ``blower_fault`` (safe state; needs a blower status)
     latched fault bits (watchdog, over-pressure, over-temperature); a status older than
     ``status_max_age_s`` [50 ms]; or an outlet that does not follow the command: the outlet
     more than ``blower_tracking_mbar`` [4] from what the command should give (the command
-    ``blower_delay_samples`` [1] earlier through a first-order lag of ``blower_time_constant_s``
-    [15 ms], the blower's documented dynamics) for ``blower_tracking_samples`` [40 = 80 ms]: a
+    ``blower_delay_samples`` [1, derived] earlier through a first-order lag of
+    ``blower_time_constant_s`` [15 ms, derived], the blower's documented dynamics) for
+    ``blower_tracking_samples`` [40 = 80 ms]: a
     stall, or a blower that ignores commands (detected once the command moves away from what
     the blower holds).
+
+Thresholds that follow the rig (:meth:`SafetyLimits.for_rig`, called by
+:func:`hil.session.run_controller`)
+------------------------------------------------------------------------------------------------
+The fields below are None in :class:`SafetyLimits` ("derive"); a value given in the rig file's
+``[safety]`` table (or :attr:`hil.session.RunSpec.limits`) wins over the derived one. A virtual
+rig (direct, embedded) derives them from its scenario (:func:`derived_limits`); a hardware or
+standalone rig declares no plant and gets the shipped plant's values [in brackets].
+
+============================== ========================================================== ======
+field                          derived from the scenario                                  [none]
+============================== ========================================================== ======
+``blower_delay_samples``       ``blower.dead_time_samples``                               1
+``blower_time_constant_s``     ``blower.time_constant_s + blower.second_time_constant_s`` 0.015
+``response_delay_samples``     blower dead time + ``hose.delay_samples`` +                12
+                               ``sensor.delay_samples`` + 1 (the loop's sample)
+``occlusion_drop_mbar``        7 + D(``occlusion_samples`` Ts)                            8
+``outlet_allowance_mbar``      5 + max(0, D(``outlet_samples`` Ts) - IPAP margin)         5
+``outlet_hard_allowance_mbar`` 20 + the same                                              20
+============================== ========================================================== ======
+
+D(t) is the hose drop expected ``t`` into the inflation: ``R_h Q + R2_h Q^2`` with
+``Q = (IPAP - PEEP) / (R + R_h) exp(-t / ((R + R_h) C)) + leak(IPAP)``: while the lung fills,
+the command exceeds the reading (and the outlet the airway) by about that much. D(200 ms) is
+1.5 mbar on ``pediatric`` (occlusion 8.5), 0.9 on ``iso-15`` (7.9), 2.2 on ``iso-3`` (9.2),
+16.7 on ``iso-3+narrow-hose`` (23.7); 7.5 to 9.2 over the 24 named scenarios. The outlet
+allowances grow only where the hose drop exceeds the IPAP margin (6 of the 192 hose and leak
+variants; ``iso-3+narrow-hose`` 28.8 and 43.8 mbar: with such a hose the outlet bounds the
+airway pressure only loosely, and the airway limit does the work). With the fixed 8 mbar the
+integral controller alone tripped the occlusion check on ``iso-3`` with a longer or narrower hose
+and on the narrow hose of ``adult`` and ``pediatric``; with the derived values none of the 24 named
+scenarios, their 8 hose and leak variants, each with a blower twice as slow, a hose twice as long
+(delay and resistance) or 6 more pilot-line samples, raises an alarm
+(``tests/test_safety_variants.py``). On ``pediatric`` every detection time of ``hil benchmark
+faults`` is the same as with the fixed values.
 
 Start-up: the disconnection check is armed when the measured pressure first reaches the
 reconnection pressure (pressurising from ambient is not a disconnection); not pressurised within
@@ -323,8 +361,8 @@ def derived_limits(scenario, limits: SafetyLimits | None = None) -> dict[str, fl
       ``D(t) = R_h Q + R2_h Q^2`` with ``Q = (IPAP - PEEP) / (R + R_h) exp(-t / tau) +
       leak(IPAP)``, ``tau = (R + R_h) C`` (patient R, total C; hose R_h, R2_h): the command
       exceeds the reading by about that while the lung fills. ``occlusion_drop_mbar`` =
-      :data:`OCCLUSION_MARGIN_MBAR` [7] + D(occlusion persistence) (8.5 on pediatric, 8.2 on
-      iso-15; 26.5 on iso-3 with the narrow hose); ``outlet_allowance_mbar`` =
+      :data:`OCCLUSION_MARGIN_MBAR` [7] + D(occlusion persistence) (8.5 on pediatric, 7.9 on
+      iso-15, 23.7 on iso-3 with the narrow hose); ``outlet_allowance_mbar`` =
       :data:`OUTLET_ALLOWANCE_MBAR` [5] + max(0, D(outlet persistence) - IPAP margin) and the
       hard allowance 20 + the same (5 and 20 on every named scenario with the default hose).
 
