@@ -149,9 +149,10 @@ Stated times (Ts = 2 ms; measured figures from ``hil benchmark faults``, pediatr
   outlet not following 80 ms; outlet above the limit 100 ms.
 - From the fault's start (the benchmark's targets, measured on pediatric): disconnection
   <= 100 ms (62), occlusion <= 500 ms (210; the slowest of the 24 named scenarios, adult at
-  IPAP 15, 434), stuck sensor <= 150 ms (94), NaN or dead sensor 0 ms and its safe state 22 ms,
-  noisy sensor <= 60 ms (46), blower stall <= 200 ms (82), deaf blower <= 200 ms (162: it shows
-  once the command moves, here 100 ms after the fault).
+  IPAP 15, 490 with its derived 9.0 mbar drop, 434 with the fixed 8), stuck sensor <= 150 ms
+  (94), NaN or dead sensor 0 ms and its safe state 22 ms, noisy sensor <= 60 ms (46), blower
+  stall <= 200 ms (82), deaf blower <= 200 ms (162: it shows once the command moves, here 100 ms
+  after the fault).
 
 Every alarm start and end is a :class:`hil.records.RunEvent` (kind = alarm name, ``detail``
 with ``state`` = ``"start"``/``"end"``, severity ``warning`` or ``fault``, the message naming
