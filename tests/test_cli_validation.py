@@ -254,10 +254,16 @@ def test_switching_the_leak_kind_keeps_the_leak_not_the_coefficient(capsys):
     summary = json.loads(capsys.readouterr().out)
     faults = [e for events in summary["events"].values() for e in events if e["severity"] != "info"]
     assert faults == []
-    # the orifice coefficient read as a linear one is a 2 L/s leak: the monitor sees an occlusion
+    # the orifice coefficient read as a linear one is a 2 L/s leak (at 20 mbar): the run honours
+    # it, and the safety monitor expects the hose drop of that declared leak (the fixed 8 mbar
+    # occlusion threshold took it for an occlusion; hil.safety.derived_limits)
+    from hil.safety import derived_limits
+    from virtual_bench.scenarios import get_scenario, with_overrides
+
     argv = ["run", *FAST, "--set", "leak.kind=linear", "--set", "leak.k=0.1"]
-    assert main(argv) == 3
-    assert "occlusion" in capsys.readouterr().err
+    assert main(argv) == 0
+    big = with_overrides(get_scenario("pediatric"), {"leak.kind": "linear", "leak.k": 0.1})
+    assert derived_limits(big)["occlusion_drop_mbar"] > 15.0
 
 
 # ---- faults -------------------------------------------------------------------------------------
