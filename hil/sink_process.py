@@ -496,9 +496,6 @@ def _logger_main(
     with contextlib.suppress(OSError, AttributeError):
         if os.sched_getscheduler(0) != os.SCHED_OTHER:  # never compete with the control thread
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    if nice > 0:
-        with contextlib.suppress(OSError):
-            os.nice(nice)
     sinks = []
     try:
         shm = _attach(shm_name)
@@ -513,6 +510,11 @@ def _logger_main(
             conn.send((type(exc).__name__ if isinstance(exc, ConfigError) else "error", str(exc)))
         return
     conn.send(("ready", None))
+    # Lower the logger's priority only once its sinks are built: at nice 10 a fresh interpreter
+    # importing numpy, mcap and rerun behind ordinary load took over 60 s to start (load 8).
+    if nice > 0:
+        with contextlib.suppress(OSError):
+            os.nice(nice)
     report = _serve(ring, sinks, parent_pid, poll_s, terminate_at)
     errors = []
     for sink in sinks:

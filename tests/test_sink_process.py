@@ -180,14 +180,20 @@ def test_a_killed_logger_is_an_error_at_close_and_the_file_reads_to_its_last_flu
     path = tmp_path / "k.mcap"
     sink = ProcessSink([McapSpec(path)])
     feed(sink, 4)
-    time.sleep(1.5)  # three flush intervals of the recorder (0.5 s)
+    partial = path.with_name("k.partial.mcap")
+    # wait for the recorder's flush (every 0.5 s) to put the four blocks on disk: on a loaded
+    # machine the niced logger may need many intervals for it
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        time.sleep(0.5)
+        if len(read_run(partial).samples.get("rc", {}).get("t", [])) == 4 * BLOCK:
+            break
     os.kill(sink.pid, signal.SIGKILL)
     wait_gone(sink.pid, 10)
     sink.write_samples(block(4))  # the control side goes on regardless
     with pytest.raises(BenchError, match="recording failed"):
         sink.close()
     # the recording was never completed: it stays under its partial name (hil.recording)
-    partial = path.with_name("k.partial.mcap")
     assert not path.exists() and partial.exists()
     messages = 0
     with open(partial, "rb") as fh, pytest.raises(EndOfFile):  # no footer: ends mid-stream
