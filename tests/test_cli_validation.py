@@ -394,9 +394,11 @@ def _maps_numpy(pid: int) -> bool:
 @pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="needs /proc")
 @pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_a_signal_during_start_up_is_one_line(sig, code):
-    # the signal lands while the run's modules load (numpy mapped: main is running, not done)
+    # the signal lands while the run's modules load (numpy mapped: main is running, not done);
+    # a long run, so that a loaded machine that delays this loop cannot let it finish first
+    argv = [*HIL, "run", "--rig", "direct", "--breaths", "2000", "--no-record"]
     proc = subprocess.Popen(
-        [*HIL, "run", *FAST], stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=_env()
+        argv, stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=_env()
     )
     deadline = time.monotonic() + 30
     while not _maps_numpy(proc.pid) and time.monotonic() < deadline and proc.poll() is None:
