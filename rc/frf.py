@@ -171,6 +171,35 @@ def multisine(
     return Multisine(signal, bins)
 
 
+def _period_spectra(x, y, x_name, period_samples, n_periods_transient, excited_bins):
+    """Checked inputs and the DFT of every kept period at the excited bins: ``(xk, yk, bins,
+    p, n_p)``, ``xk``/``yk`` of shape ``(n_p, len(bins))``; the first ``n_periods_transient``
+    periods are dropped (the loop's transient)."""
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if x.ndim != 1 or x.shape != y.shape:
+        raise RCParameterError(
+            "y", f"shape {y.shape}", f"a 1-D signal of the shape of {x_name} {x.shape}"
+        )
+    p = integer("period_samples", period_samples, minimum=4)
+    n_tr = integer("n_periods_transient", n_periods_transient, minimum=0)
+    n_p = x.size // p - n_tr
+    if n_p < 2:
+        raise RCParameterError(
+            "n_periods_transient",
+            n_tr,
+            f"at most {x.size // p - 2} (the signals hold {x.size // p} periods of {p} samples, "
+            "and 2 must remain)",
+        )
+    bins = np.asarray(excited_bins, dtype=int)
+    if bins.ndim != 1 or bins.size == 0 or bins.min() < 1 or bins.max() > p // 2:
+        raise RCParameterError("excited_bins", "bins", f"1-D DFT bins in [1, {p // 2}]")
+    seg = slice(n_tr * p, (n_tr + n_p) * p)
+    xk = np.fft.rfft(x[seg].reshape(n_p, p), axis=1)[:, bins]
+    yk = np.fft.rfft(y[seg].reshape(n_p, p), axis=1)[:, bins]
+    return xk, yk, bins, p, n_p
+
+
 def estimate_frf(
     r: np.ndarray,
     y: np.ndarray,
@@ -203,26 +232,9 @@ def estimate_frf(
         ``response = mean_p(Y_p) / mean_p(R_p)``, ``variance = var_p(Y_p / R_p) / n_p`` (sample
         variance over the ``n_p`` kept periods, divided by ``n_p``: the variance of the mean).
     """
-    r = np.asarray(r, dtype=float)
-    y = np.asarray(y, dtype=float)
-    if r.ndim != 1 or r.shape != y.shape:
-        raise RCParameterError("y", f"shape {y.shape}", f"a 1-D signal of the shape of r {r.shape}")
-    p = integer("period_samples", period_samples, minimum=4)
-    n_tr = integer("n_periods_transient", n_periods_transient, minimum=0)
-    n_p = r.size // p - n_tr
-    if n_p < 2:
-        raise RCParameterError(
-            "n_periods_transient",
-            n_tr,
-            f"at most {r.size // p - 2} (the signals hold {r.size // p} periods of {p} samples, "
-            "and 2 must remain)",
-        )
-    bins = np.asarray(excited_bins, dtype=int)
-    if bins.ndim != 1 or bins.size == 0 or bins.min() < 1 or bins.max() > p // 2:
-        raise RCParameterError("excited_bins", "bins", f"1-D DFT bins in [1, {p // 2}]")
-    seg = slice(n_tr * p, (n_tr + n_p) * p)
-    rk = np.fft.rfft(r[seg].reshape(n_p, p), axis=1)[:, bins]
-    yk = np.fft.rfft(y[seg].reshape(n_p, p), axis=1)[:, bins]
+    rk, yk, bins, p, n_p = _period_spectra(
+        r, y, "r", period_samples, n_periods_transient, excited_bins
+    )
     if np.any(np.abs(rk.mean(axis=0)) == 0):
         raise RCParameterError("excited_bins", "bins", "bins where r has energy")
     response = yk.mean(axis=0) / rk.mean(axis=0)
@@ -274,27 +286,10 @@ def estimate_frf_plant_input(
         ``response = T(mean_p Y_p / mean_p U_p)``; ``variance = var_p(T_p) / n_p`` with ``T_p``
         the per-period estimates (the variance of the mean).
     """
-    u = np.asarray(u, dtype=float)
-    y = np.asarray(y, dtype=float)
-    if u.ndim != 1 or u.shape != y.shape:
-        raise RCParameterError("y", f"shape {y.shape}", f"a 1-D signal of the shape of u {u.shape}")
-    p = integer("period_samples", period_samples, minimum=4)
-    n_tr = integer("n_periods_transient", n_periods_transient, minimum=0)
-    n_p = u.size // p - n_tr
-    if n_p < 2:
-        raise RCParameterError(
-            "n_periods_transient",
-            n_tr,
-            f"at most {u.size // p - 2} (the signals hold {u.size // p} periods of {p} samples, "
-            "and 2 must remain)",
-        )
-    bins = np.asarray(excited_bins, dtype=int)
-    if bins.ndim != 1 or bins.size == 0 or bins.min() < 1 or bins.max() > p // 2:
-        raise RCParameterError("excited_bins", "bins", f"1-D DFT bins in [1, {p // 2}]")
+    uk, yk, bins, p, n_p = _period_spectra(
+        u, y, "u", period_samples, n_periods_transient, excited_bins
+    )
     gain = positive("integral_gain", integral_gain)
-    seg = slice(n_tr * p, (n_tr + n_p) * p)
-    uk = np.fft.rfft(u[seg].reshape(n_p, p), axis=1)[:, bins]
-    yk = np.fft.rfft(y[seg].reshape(n_p, p), axis=1)[:, bins]
     if np.any(np.abs(uk.mean(axis=0)) == 0):
         raise RCParameterError("excited_bins", "bins", "bins where u has energy")
     zi = np.exp(-2j * np.pi * bins / p)
