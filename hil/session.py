@@ -318,11 +318,8 @@ def run_controller(
     from hil.rig import open_rig
     from hil.rig_loop import run_rig_loop
 
+    # (build_plant refuses a plant at another Ts than the scenario's, which the profile's is)
     plant = run.build_plant() if config.kind == "embedded" else None
-    if config.kind == "embedded" and plant.ts != profile.ts:
-        raise ConfigError(
-            f"plant Ts {plant.ts} s != profile Ts {profile.ts} s", where="ts", accepted="equal"
-        )
     with open_rig(config, plant=plant) as rig:
         monitor = monitor_for(rig.blower.status, lambda: rig.sample_status)
         return run_rig_loop(rig, tick_for(monitor), log, n, seed=run.seed, monitor=monitor)
