@@ -1222,38 +1222,6 @@ class SafetyMonitor:
     def learning_held(self) -> str | None:
         return self._alarms.learning_held
 
-    @classmethod
-    def for_direct_run(
-        cls,
-        controller,
-        profile,
-        plant,
-        *,
-        emit: Callable[[RunEvent], None] | None = None,
-        limits: SafetyLimits | None = None,
-        on_fault: Literal["hold", "end"] = "hold",
-        controller_name: str = "",
-    ) -> SafetyMonitor:
-        """A monitor for :func:`hil.loop.run_direct` on ``plant``: the profile (an
-        :class:`rc.profile.BreathProfile`) gives PEEP, IPAP, Ts and N; the plant's
-        ``blower_status()`` and ``sensor_status`` (a :class:`virtual_bench.faults.FaultyPlant`
-        has both) are used where it has them."""
-        blower = getattr(plant, "blower_status", None)
-        sensor = (lambda: plant.sensor_status) if hasattr(plant, "sensor_status") else None
-        return cls(
-            controller,
-            peep=profile.peep,
-            ipap=profile.ipap,
-            ts=profile.ts,
-            limits=limits,
-            blower_status=blower if callable(blower) else None,
-            sensor_status=sensor,
-            emit=emit,
-            on_fault=on_fault,
-            period_samples=profile.period_samples,
-            controller_name=controller_name,
-        )
-
     def hold_learning(self, reason: str | None) -> None:
         """Hold the controller's learning (``reason``, e.g. the start-up at PEEP) or release it
         (None); it stops and resumes through the same path as an alarm's learning stop."""
@@ -1427,3 +1395,14 @@ class SafetyMonitor:
         self.k = k
         self.controller.reset()
         self._alarms.event(k, "rearm", "info", "safe state acknowledged; controller reset")
+
+
+def plant_status_sources(
+    plant,
+) -> tuple[Callable[[], BlowerStatus | None] | None, Callable[[], int] | None]:
+    """What an in-process plant offers the monitor: its ``blower_status()`` and the status bits
+    of its last sample (``sensor_status``), each None where it has none (a
+    :class:`virtual_bench.faults.FaultyPlant` has both, the plain simulated plant neither)."""
+    blower = getattr(plant, "blower_status", None)
+    sensor = (lambda: plant.sensor_status) if hasattr(plant, "sensor_status") else None
+    return (blower if callable(blower) else None), sensor

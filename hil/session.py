@@ -256,7 +256,7 @@ def run_controller(
         Keep every sample in :attr:`RunResult.data` (False: bounded memory, samples only in the
         sinks).
     """
-    from hil.safety import SafetyLimits, SafetyMonitor
+    from hil.safety import SafetyLimits, SafetyMonitor, plant_status_sources
 
     config = run.rig_config()  # refuses what cannot apply, before anything runs
     schedule = run.breath_schedule()
@@ -308,11 +308,7 @@ def run_controller(
 
     if config is None:
         plant = run.build_plant()
-        blower = getattr(plant, "blower_status", None)
-        monitor = monitor_for(
-            blower if callable(blower) else None,
-            (lambda: plant.sensor_status) if hasattr(plant, "sensor_status") else None,
-        )
+        monitor = monitor_for(*plant_status_sources(plant))
         return run_direct(plant, tick_for(monitor), log, n, seed=run.seed, monitor=monitor)
 
     from hil.rig import open_rig

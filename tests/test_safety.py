@@ -487,16 +487,21 @@ def test_limits_change_the_thresholds():
     assert mon.safe_state_reason.startswith("high_pressure")
 
 
-def test_for_direct_run_uses_what_the_plant_offers():
+def test_a_direct_run_monitors_what_the_plant_offers():
+    from hil.safety import plant_status_sources
+
     scenario = get_scenario("pediatric")
-    profile = DirectRun(scenario, 1).profile
-    controller = make_controller("rc", scenario, profile, load_run_design(None))
-    plain = SafetyMonitor.for_direct_run(controller, profile, make_plant(scenario))
-    assert plain._blower_status is None and plain._sensor_status is None
-    assert plain.period_samples == profile.period_samples and plain.p_high == 47.0
+    assert plant_status_sources(make_plant(scenario)) == (None, None)
     schedule = FaultSchedule(fault=(parse_fault_option("sensor_dead@0.5s"),))
     plant = FaultyPlant(make_plant(scenario), schedule, 3.0)
-    guarded = SafetyMonitor.for_direct_run(controller, profile, plant)
+    blower, sensor = plant_status_sources(plant)
+    assert blower is not None and sensor is not None
+    # and the run composition gives them to its monitor
+    _, mon, _ = _run("pediatric", 1)
+    assert mon._blower_status is None and mon._sensor_status is None
+    assert mon.period_samples == DirectRun(scenario, 1).profile.period_samples
+    assert mon.p_high == 47.0
+    _, guarded, _ = _run("pediatric", 1, schedule)
     assert guarded._blower_status is not None and guarded._sensor_status is not None
 
 

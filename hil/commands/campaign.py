@@ -32,28 +32,25 @@ import sys
 HELP = "plan, run and report campaigns: designs judged across many virtual patients"
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text, 10)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"{text!r} is not an integer (accepted: 1 to 1024)"
-        ) from None
-    if not 1 <= value <= 1024:
-        raise argparse.ArgumentTypeError(f"{value} is out of range (accepted: 1 to 1024)")
-    return value
+def _int_in(low: int, high: int):
+    """An argparse type: a decimal integer in [low, high], else one line saying what is accepted."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text, 10)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{text!r} is not an integer (accepted: {low} to {high})"
+            ) from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"{value} is out of range (accepted: {low} to {high})")
+        return value
+
+    return parse
 
 
-def _retries(text: str) -> int:
-    try:
-        value = int(text, 10)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"{text!r} is not an integer (accepted: 0 to 10)"
-        ) from None
-    if not 0 <= value <= 10:
-        raise argparse.ArgumentTypeError(f"{value} is out of range (accepted: 0 to 10)")
-    return value
+_positive_int = _int_in(1, 1024)
+_retries = _int_in(0, 10)
 
 
 def _scheduler(text: str) -> str:
