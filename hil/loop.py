@@ -211,6 +211,8 @@ class RunLog:
         self.on_breath = on_breath
         self.set_profile(profile)
         self.period0 = self.period
+        # extra per-breath metrics of a triggered mode: (target, measured, p_aw) -> dict
+        self.breath_extra: Callable[..., dict[str, float]] | None = None
         self.n = 0
         self.breaths = BreathTable()
         self.breath_starts: list[int] = [0]
@@ -294,6 +296,8 @@ class RunLog:
                 inspiratory_samples=self.inspiratory_samples,
                 ts=self.ts,
             )
+            if self.breath_extra is not None:
+                metrics.update(self.breath_extra(target, measured, p_aw))
             self.breaths.append(metrics)
             for sink in self.sinks:
                 sink.write_breath(self.controller, metrics)
@@ -422,6 +426,7 @@ def make_tick(
     *,
     reference_shift: int = 0,
     startup_samples: int = 0,
+    breaths: SpontaneousBreaths | None = None,
 ) -> Callable[[int, float, float, tuple[float, ...]], float]:
     """The control step of a run: ``tick(k, y, latency_s, truth) -> u``.
 
@@ -445,6 +450,11 @@ def make_tick(
         (``monitor.hold_learning``, or the controller's ``freeze``/``resume`` without a
         monitor), so the memory does not learn the pressurisation and replay it as an overshoot
         of IPAP in the first learned breath.
+    breaths
+        A triggered mode (:class:`SpontaneousBreaths`): breath starts are decided online by its
+        :class:`hil.ventilation.BreathCycler` (triggers, backup breaths, cycling) instead of
+        the fixed schedule, the target restarted at each breath start and indexed by the time
+        since it. None (the sedated, time-cycled mode): the fixed schedule, as it always was.
     """
     segments = list(schedule.segments[1:])
     peep = float(schedule.profile.peep)
@@ -464,6 +474,10 @@ def make_tick(
         log.start_breaths_at(startup_samples)
     ts = log.ts
     record, step, end_breath = log.record, monitor.step, log.end_breath
+    if breaths is not None:
+        return _triggered_tick(
+            monitor, controller, log, breaths, peep, reference_shift, startup_samples, hold_learning
+        )
 
     def lists(profile) -> tuple[list[float], list[float]]:
         target = profile.samples()
@@ -521,6 +535,168 @@ def make_tick(
                 period = len(target)
                 monitor.set_period(period)
                 log.set_profile(profile)
+        return u
+
+    return tick
+
+
+@dataclass
+class SpontaneousBreaths:
+    """What a triggered mode adds to the control step (:func:`make_tick`).
+
+    Attributes
+    ----------
+    cycler
+        The online breath logic (:class:`hil.ventilation.BreathCycler`).
+    hose_flow
+        ``hose_flow(y) -> L/s``: the flow through the hose estimated this tick from the blower's
+        outlet pressure and the measured pressure ``y`` (mbar); None: no flow estimate (the
+        pressure trigger only).
+    tracker
+        The asynchrony bookkeeping (:class:`hil.metrics.AsynchronyTracker`), fed the plant's
+        effort truth every tick; None where the plant has none (hardware).
+    aligned_samples
+        N of the nominal breath, samples: the aligned error is expressed over a breath of this
+        length (:func:`hil.metrics.aligned_error`).
+    """
+
+    cycler: Any
+    hose_flow: Callable[[float], float] | None = None
+    tracker: Any = None
+    aligned_samples: int = 0
+
+
+def _truth_index(name: str) -> int | None:
+    """Where channel ``name`` sits in a plant's truth tuple (None if the record has none)."""
+    i = CHANNEL_INDEX.get(name)
+    return None if i is None else i - CHANNEL_INDEX["p_aw"]
+
+
+def _triggered_tick(monitor, controller, log, breaths, peep, shift, startup_samples, hold_learning):
+    """:func:`make_tick` for a triggered mode: the breath starts come from ``breaths.cycler``."""
+    from hil.metrics import aligned_error
+    from hil.ventilation import BACKUP, CYCLE, EVENT_KINDS, NONE, TRIGGER
+
+    cycler = breaths.cycler
+    hose_flow = breaths.hose_flow
+    tracker = breaths.tracker
+    n_aligned = breaths.aligned_samples or cycler.n_profile
+    i_mus, i_onset = _truth_index("p_mus"), _truth_index("effort_onset")
+    if i_mus is None or i_onset is None:
+        tracker = None
+    ts = log.ts
+    record, step, end_breath = log.record, monitor.step, log.end_breath
+    start_breath = getattr(controller, "start_breath", None)
+    note_breath = getattr(monitor, "breath_started", None)
+    apnoea_of = (lambda: monitor.apnoea) if hasattr(monitor, "apnoea") else (lambda: False)
+    name = log.controller
+    nan = math.nan
+    startup_left = startup_samples
+    observe_from = startup_samples // 2  # the second half of the start-up: the lung is full
+    # the reference lags the target by `shift` samples: a ring of the last targets
+    ring = [peep] * (shift + 1)
+    first = True
+    breath = 0
+    insp_samples = [0]  # the current breath's inspiratory samples (set at its cycle)
+
+    def extra(target, measured, p_aw) -> dict:
+        out = {
+            "e2_aligned_sensor": aligned_error(target - measured, n_aligned),
+            "e2_aligned_patient": aligned_error(target - p_aw, n_aligned),
+            "length_s": target.size * ts,
+            "inspiratory_s": insp_samples[0] * ts,
+        }
+        out.update(cycler_kind_row())
+        if tracker is not None:
+            out.update(tracker.breath_row())
+        return out
+
+    def cycler_kind_row() -> dict:
+        return {"triggered": 1 if current_kind[0] == TRIGGER else 0}
+
+    current_kind = [BACKUP]
+    log.breath_extra = extra
+
+    def event(k: int, code: int, y: float) -> None:
+        kind = EVENT_KINDS[code]
+        q = cycler.q_patient
+        q_text = "" if q != q else f", estimated patient flow {60.0 * q:.2f} L/min"
+        if code == CYCLE:
+            message = f"breath {breath + 1}: inspiration ends after {cycler.phase * ts:.3f} s{q_text}"
+        elif code == TRIGGER:
+            message = f"breath {breath + 1} triggered: measured {y:.2f} mbar{q_text}"
+        else:
+            message = f"breath {breath + 1}: backup breath (no trigger in {cycler.backup * ts:.2f} s)"
+        log.event(
+            RunEvent(
+                k * ts,
+                kind,
+                "info",
+                message,
+                name,
+                {"breath": breath + 1, "measured": y, "q_patient": None if q != q else q},
+            )
+        )
+
+    def tick(k: int, y: float, latency_s: float, truth: tuple[float, ...]) -> float:
+        nonlocal startup_left, first, breath
+        q_hose = hose_flow(y) if hose_flow is not None else nan
+        code = NONE
+        if startup_left:
+            r = ref = peep
+            b = -1
+            if startup_left <= observe_from:
+                cycler.observe_startup(y, q_hose)
+        else:
+            cycler.apnoea = apnoea_of()
+            if first:
+                first = False
+                cycler.end_startup()
+                cycler.start_breath(BACKUP)
+                code = BACKUP
+            else:
+                code = cycler.update(y, q_hose)
+                if code == TRIGGER or code == BACKUP:
+                    end_breath()
+                    breath += 1
+                elif code == CYCLE:
+                    insp_samples[0] = cycler.phase
+                    event(k, code, y)
+            if code == TRIGGER or code == BACKUP:
+                current_kind[0] = code
+                insp_samples[0] = 0
+                if start_breath is not None:
+                    start_breath()
+                if note_breath is not None:
+                    note_breath(code == TRIGGER)
+                if breath:  # the first breath is the end of the start-up, not an event
+                    event(k, code, y)
+            r = cycler.target
+            b = breath
+            ring[k % len(ring)] = r
+            ref = ring[(k - shift) % len(ring)] if k - shift >= startup_samples else peep
+        u = step(ref, y)
+        record(
+            (
+                k * ts,
+                b,
+                r,
+                y,
+                r - y,
+                u,
+                controller.rc_output,
+                1.0 if controller.saturated else 0.0,
+                1.0 if controller.learning else 0.0,
+                latency_s,
+                *truth,
+            )
+        )
+        if startup_left:
+            startup_left -= 1
+            if not startup_left:
+                hold_learning(None)
+        elif tracker is not None:
+            tracker.update(k, truth[i_mus], truth[i_onset], truth[0], code)
         return u
 
     return tick

@@ -141,3 +141,253 @@ def convergence_breath(
     if outside[-1] == e2.size - 1:
         return None
     return int(outside[-1]) + 2
+
+
+# -- spontaneous breathing -----------------------------------------------------------------------
+# Units of the per-breath metrics a triggered mode adds (hil.loop.SpontaneousBreaths).
+SPONTANEOUS_METRIC_UNITS = {
+    "e2_aligned_sensor": "mbar",
+    "e2_aligned_patient": "mbar",
+    "length_s": "s",
+    "inspiratory_s": "s",
+    "triggered": "",  # 1: the patient (or an auto-trigger) started the breath; 0: a backup breath
+    "trigger_delay": "s",
+    "rise_delay": "s",
+    "ptp_trigger": "mbar*s",
+    "ineffective": "",
+    "auto_trigger": "",
+    "double_trigger": "",
+}
+# The effort is active while the muscle pressure is above this, mbar.
+EFFORT_ACTIVE_MBAR = 1e-6
+# Pressure rise: the true airway pressure reaches PEEP + this fraction of IPAP - PEEP.
+RISE_FRACTION = 0.1
+
+
+def aligned_error(error: np.ndarray, n_nominal: int) -> float:
+    """The aligned error 2-norm of one breath, mbar.
+
+    ``error`` is the breath's error on its own time-since-start axis (target restarted at the
+    breath's start minus the pressure), shape ``(n,)``. Breaths of a spontaneously breathing
+    patient differ in length, and a plain 2-norm grows with the length; this is the RMS over the
+    breath times ``sqrt(n_nominal)``: the 2-norm of a breath of the nominal length N with the
+    same mean square error. For a breath of exactly N samples it is the plain 2-norm (so a
+    sedated run's is its ``e2``).
+    """
+    n = error.size
+    if n == 0:
+        return math.nan
+    return float(np.sqrt(np.sum(error**2) * (n_nominal / n)))
+
+
+class AsynchronyTracker:
+    """Patient-ventilator asynchrony, judged online against the plant's effort truth.
+
+    Fed every tick of the breaths (not the start-up) with the muscle pressure, the effort-onset
+    indicator, the true airway pressure and the breath event of the tick; :meth:`breath_row`
+    gives the breath's figures when it ends.
+
+    Definitions (``ts`` s per tick):
+
+    - An effort runs from its onset tick to the first tick its muscle pressure is back at 0
+      (<= :data:`EFFORT_ACTIVE_MBAR`), or to the next onset (a double effort).
+    - A trigger during an effort is *synchronous* if it is the effort's first: its
+      ``trigger_delay`` is the time from the onset to the trigger, its ``rise_delay`` from the
+      onset to the true airway pressure reaching PEEP + 10 % of IPAP - PEEP, its
+      ``ptp_trigger`` the pressure-time product of the trigger phase, the area of the true airway
+      pressure below PEEP from the onset until it is back at PEEP after the trigger (mbar s).
+    - A second trigger in the same effort is a *double trigger*; a trigger outside every effort
+      an *auto-trigger*.
+    - An effort during which no breath started (triggered or backup) is *ineffective*; it is
+      counted in the breath during which it ends.
+    """
+
+    def __init__(self, peep: float, ipap: float, ts: float) -> None:
+        self.peep = float(peep)
+        self.p_rise = self.peep + RISE_FRACTION * (float(ipap) - self.peep)
+        self.ts = float(ts)
+        self.active = False
+        self.onset_k = 0
+        self.triggers = 0  # triggers in the active effort
+        self.breaths_in = 0  # breaths (any) started in the active effort
+        self.ptp = 0.0
+        self.ptp_open = False  # accumulating: from the onset until back at PEEP after a trigger
+        self.after_trigger = False
+        self.rise_open = False
+        self._new_row()
+
+    def _new_row(self) -> None:
+        self.row = {
+            "trigger_delay": math.nan,
+            "rise_delay": math.nan,
+            "ptp_trigger": math.nan,
+            "ineffective": 0,
+            "auto_trigger": 0,
+            "double_trigger": 0,
+        }
+
+    def _close_effort(self) -> None:
+        if self.breaths_in == 0:
+            self.row["ineffective"] += 1
+        self.active = False
+        if not self.after_trigger:
+            self.ptp_open = False
+
+    def update(self, k: int, p_mus: float, onset: float, p_aw: float, event: int) -> None:
+        """One tick: ``event`` 0 (none), 1 (trigger: this tick starts a breath), 2 (backup breath
+        starts), 3 (cycle)."""
+        if self.active and (onset > 0.5 or not p_mus > EFFORT_ACTIVE_MBAR) and k > self.onset_k:
+            self._close_effort()
+        if onset > 0.5 and not self.active:
+            self.active = True
+            self.onset_k = k
+            self.triggers = self.breaths_in = 0
+            self.ptp = 0.0
+            self.ptp_open = True
+            self.after_trigger = False
+        if event == 1 or event == 2:
+            self._new_row()  # the breath this tick starts
+            if event == 1:
+                if not self.active:
+                    self.row["auto_trigger"] = 1
+                elif self.triggers:
+                    self.row["double_trigger"] = 1
+                else:
+                    self.row["trigger_delay"] = (k - self.onset_k) * self.ts
+                    self.after_trigger = True
+                    self.rise_open = True
+                if self.active:
+                    self.triggers += 1
+            if self.active:
+                self.breaths_in += 1
+        if self.ptp_open:
+            if p_aw < self.peep:
+                self.ptp += (self.peep - p_aw) * self.ts
+            elif self.after_trigger:
+                self.row["ptp_trigger"] = self.ptp
+                self.ptp_open = self.after_trigger = False
+        if self.rise_open and p_aw >= self.p_rise:
+            self.row["rise_delay"] = (k - self.onset_k) * self.ts
+            self.rise_open = False
+
+    def breath_row(self) -> dict[str, float]:
+        """The figures of the breath that just ended (the next breath's row starts empty)."""
+        row = self.row
+        self._new_row()
+        return row
+
+
+def asynchrony_summary(breaths) -> dict[str, float | int | None]:
+    """Run totals of a triggered mode's per-breath metrics (a sequence of breath dicts).
+
+    Returns triggered and backup breaths, ineffective efforts, auto- and double triggers, the
+    asynchrony index (ineffective + auto + double) / (triggered + ineffective) x 100 (%; None
+    when no breath was triggered and no effort was missed), and the trigger delay (median, 95th
+    percentile and maximum, s) and pressure-time product of the trigger phase (median, mbar s)
+    over the synchronous triggers.
+    """
+
+    def col(name: str) -> np.ndarray:
+        return np.array([b.get(name, math.nan) for b in breaths], dtype=float)
+
+    if not len(breaths) or "triggered" not in breaths[0]:
+        return {}
+    triggered = int(np.nansum(col("triggered")))
+    out: dict[str, float | int | None] = {
+        "breaths": len(breaths),
+        "triggered": triggered,
+        "backup": len(breaths) - triggered,
+    }
+    if "ineffective" not in breaths[0]:
+        return out  # no effort truth (hardware): asynchrony cannot be judged
+    ineffective = int(np.nansum(col("ineffective")))
+    auto = int(np.nansum(col("auto_trigger")))
+    double = int(np.nansum(col("double_trigger")))
+    denominator = triggered + ineffective
+    delay = col("trigger_delay")
+    delay = delay[np.isfinite(delay)]
+    ptp = col("ptp_trigger")
+    ptp = ptp[np.isfinite(ptp)]
+    rise = col("rise_delay")
+    rise = rise[np.isfinite(rise)]
+    out.update(
+        ineffective=ineffective,
+        auto_trigger=auto,
+        double_trigger=double,
+        asynchrony_index=(100.0 * (ineffective + auto + double) / denominator)
+        if denominator
+        else None,
+        trigger_delay_median=float(np.median(delay)) if delay.size else None,
+        trigger_delay_p95=float(np.percentile(delay, 95)) if delay.size else None,
+        trigger_delay_max=float(delay.max()) if delay.size else None,
+        rise_delay_median=float(np.median(rise)) if rise.size else None,
+        ptp_trigger_median=float(np.median(ptp)) if ptp.size else None,
+    )
+    return out
+
+
+def asynchrony_from_samples(
+    p_mus: np.ndarray,
+    onset: np.ndarray,
+    triggers: np.ndarray,
+    backups: np.ndarray,
+    ts: float,
+) -> dict[str, float | int]:
+    """The same counts as :class:`AsynchronyTracker`, from whole arrays (a second, independent
+    computation for the tests).
+
+    Parameters
+    ----------
+    p_mus, onset
+        Muscle pressure (mbar) and effort-onset indicator (1 at an onset) per tick, shape (n,).
+    triggers, backups
+        Tick indices at which a triggered and a backup breath start.
+    ts
+        Sample time, s.
+
+    Returns
+    -------
+    dict
+        ``triggered``, ``ineffective``, ``auto_trigger``, ``double_trigger``,
+        ``asynchrony_index`` (%), ``trigger_delays`` (s, array). Efforts still running at the
+        end of the arrays are not judged.
+    """
+    n = p_mus.size
+    onsets = np.flatnonzero(onset > 0.5)
+    inactive = np.flatnonzero(~(p_mus > EFFORT_ACTIVE_MBAR))
+    ends = []
+    for i, o in enumerate(onsets):
+        nxt = onsets[i + 1] if i + 1 < onsets.size else n
+        j = np.searchsorted(inactive, o + 1)
+        end = inactive[j] if j < inactive.size else n
+        ends.append(min(end, nxt))
+    ends = np.array(ends, dtype=int)
+    closed = ends < n
+    starts_all = np.sort(np.concatenate([triggers, backups]))
+    ineffective = 0
+    for o, e, c in zip(onsets, ends, closed, strict=True):
+        if c and not np.any((starts_all >= o) & (starts_all < e)):
+            ineffective += 1
+    auto = double = 0
+    delays = []
+    first_seen = set()
+    for t in np.sort(triggers):
+        inside = np.flatnonzero((onsets <= t) & (t < ends))
+        if not inside.size:
+            auto += 1
+        elif inside[0] in first_seen:
+            double += 1
+        else:
+            first_seen.add(inside[0])
+            delays.append((t - onsets[inside[0]]) * ts)
+    denominator = triggers.size + ineffective
+    return {
+        "triggered": int(triggers.size),
+        "ineffective": ineffective,
+        "auto_trigger": auto,
+        "double_trigger": double,
+        "asynchrony_index": 100.0 * (ineffective + auto + double) / denominator
+        if denominator
+        else math.nan,
+        "trigger_delays": np.array(delays),
+    }

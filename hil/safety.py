@@ -86,6 +86,18 @@ Alarms, their thresholds (:class:`SafetyLimits` defaults) and reactions
     stall, or a blower that ignores commands (detected once the command moves away from what
     the blower holds).
 
+``apnoea`` (warning; triggered modes only: ``hil run --mode pc-ac|psv``)
+    no triggered breath for the apnoea time (``--apnoea-time`` [20 s]) since the last one:
+    the breath logic delivers backup breaths at the backup rate (pressure support falls back to
+    time-cycled breaths) until the patient triggers again, which ends the alarm. Learning is
+    not stopped (backup breaths are real breaths; their error is the patient's).
+
+Spontaneous breathing and the other alarms: a patient's effort draws flow at PEEP and dips
+the airway pressure by a fraction of a millibar to a few millibar; the disconnection check needs
+the reading below a fifth of the command, and the occlusion check the command more than the
+occlusion drop above the reading for 200 ms. ``hil benchmark spontaneous --safety-minutes 30``
+counts the false alarms over 30 simulated minutes per paper patient with 5 and 10 mbar efforts.
+
 Thresholds that follow the rig (:meth:`SafetyLimits.for_rig`, called by
 :func:`hil.session.run_controller`)
 ------------------------------------------------------------------------------------------------
@@ -197,7 +209,7 @@ SAFE_STATE_ALARMS = (
     "occlusion",
     "blower_fault",
 )
-ALARMS = (*SAFE_STATE_ALARMS, "sensor_invalid", "sensor_noisy", "disconnection")
+ALARMS = (*SAFE_STATE_ALARMS, "sensor_invalid", "sensor_noisy", "disconnection", "apnoea")
 
 
 def _describe_bits(bits: int) -> str:
@@ -893,6 +905,55 @@ class BlowerChecks:
         return None
 
 
+class Apnoea:
+    """``apnoea`` (warning; a triggered mode only): no triggered breath for ``samples`` ticks
+    since the last one (or since the first breath). It ends at the next triggered breath.
+    While it lasts the breath logic delivers backup breaths (:class:`hil.ventilation.BreathCycler`:
+    pressure support falls back to time-cycled breaths at the backup rate); learning goes on,
+    since backup breaths are breaths like any other and their error is the patient's.
+
+    State: ``armed`` (the first breath began), ``last`` (tick of the last triggered breath),
+    ``active``."""
+
+    __slots__ = ("active", "armed", "last", "samples", "ts")
+
+    def __init__(self, samples: int, ts: float) -> None:
+        self.samples = samples
+        self.ts = ts
+        self.reset()
+
+    def reset(self) -> None:
+        self.armed = False
+        self.last = 0
+        self.active = False
+
+    def breath(self, k: int, triggered: bool) -> tuple | None:
+        """A breath starts at tick ``k``; the apnoea's end verdict if a trigger ends one."""
+        if not self.armed:
+            self.armed = True
+            self.last = k
+        if not triggered:
+            return None
+        self.last = k
+        if self.active:
+            self.active = False
+            return (END, "apnoea", "the patient triggers again: apnoea over", {})
+        return None
+
+    def update(self, k: int) -> tuple | None:
+        """Tick ``k``: the apnoea's start verdict once no trigger came for ``samples``."""
+        if self.armed and not self.active and self.samples and k - self.last >= self.samples:
+            self.active = True
+            return (
+                START,
+                "apnoea",
+                f"no triggered breath for {(k - self.last) * self.ts:.1f} s "
+                f"(apnoea time {self.samples * self.ts:g} s): backup breaths",
+                {"threshold": self.samples * self.ts},
+            )
+        return None
+
+
 # -- the alarm state machine -----------------------------------------------------------------------
 class AlarmStateMachine:
     """What the detectors' verdicts do: alarm start and end events, the latched safe state,
@@ -1110,6 +1171,9 @@ class SafetyMonitor:
         ``"end"``: :meth:`step` raises the :class:`SafetyFault`.
     controller_name
         Recorded with the events.
+    apnoea_samples
+        A triggered mode's apnoea time, ticks (:class:`Apnoea`; 0: no apnoea alarm, as in the
+        time-cycled mode). The loop reports breath starts with :meth:`breath_started`.
 
     Attributes
     ----------
@@ -1137,6 +1201,7 @@ class SafetyMonitor:
         on_fault: Literal["hold", "end"] = "hold",
         period_samples: int | None = None,
         controller_name: str = "",
+        apnoea_samples: int = 0,
     ) -> None:
         if on_fault not in ("hold", "end"):
             raise ConfigError(f"{on_fault!r}", where="on_fault", accepted="'hold' or 'end'")
@@ -1172,7 +1237,9 @@ class SafetyMonitor:
         self._blower = BlowerChecks(
             lim, self._u_hist, self.ts, self.p_outlet_high, self.p_outlet_hard
         )
+        self._apnoea = Apnoea(int(apnoea_samples), self.ts)
         self.detectors = (
+            self._apnoea,
             self._high,
             self._plausibility,
             self._roughness,
@@ -1221,6 +1288,18 @@ class SafetyMonitor:
     @property
     def learning_held(self) -> str | None:
         return self._alarms.learning_held
+
+    @property
+    def apnoea(self) -> bool:
+        """True while the apnoea alarm is active (a triggered mode)."""
+        return self._apnoea.active
+
+    def breath_started(self, triggered: bool) -> None:
+        """A breath of a triggered mode starts at this tick (call before :meth:`step`):
+        ``triggered`` by the patient, or a backup breath. Feeds the apnoea alarm."""
+        verdict = self._apnoea.breath(self.k, triggered)
+        if verdict is not None:
+            self._alarms.apply(self.k, verdict)
 
     def hold_learning(self, reason: str | None) -> None:
         """Hold the controller's learning (``reason``, e.g. the start-up at PEEP) or release it
@@ -1282,6 +1361,10 @@ class SafetyMonitor:
                     alarms.check_blower_off(k, status)
             return 0.0
 
+        if self._apnoea.armed:
+            verdict = self._apnoea.update(k)
+            if verdict is not None:
+                alarms.apply(k, verdict)
         disconnection = self._disconnection
         if not disconnection.armed and k >= disconnection.startup_timeout:
             alarms.enter_standby(k, disconnection.not_pressurised(k, y), phase=False)

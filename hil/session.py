@@ -19,13 +19,14 @@ from typing import Any, Literal
 from drivers.errors import ConfigError
 from hil.loop import BreathSchedule, RunLog, RunResult, make_tick, run_direct
 from hil.records import RecordSink
+from hil.ventilation import VentilationMode
 from rc.controllers import IntegralController, RepetitiveController
 from rc.design import RCDesign, load_design
 from rc.profile import BreathProfile
 from virtual_bench.plant import PlantFactory, build_plant, make_plant
 from virtual_bench.scenarios import Scenario
 
-CONTROLLERS = ("integral", "rc")
+CONTROLLERS = ("integral", "rc", "triggered-rc")
 DIRECT = "direct"
 # The RC's first learned period at a reduced gain (rc.RepetitiveController, "Soft start"): the
 # full inversion of the start-up's transient error overshot IPAP by 3.6 mbar (iso-15, 0 ms rise).
@@ -65,14 +66,18 @@ def make_controller(
     design: RCDesign | None,
     *,
     u_max: float | None = None,
+    memory_samples: int | None = None,
 ) -> IntegralController | RepetitiveController:
-    """``"integral"``: C(z) = 0.01257/(z - 1); ``"rc"``: the same plus the design's memory loop,
-    its first learned period at :data:`SOFT_START_GAIN`. Commands are limited to [0, ``u_max``]
-    mbar (default: p_max of the scenario's blower)."""
+    """``"integral"``: C(z) = 0.01257/(z - 1); ``"rc"``: the same plus the design's memory loop
+    of the profile's period (the paper's fixed-period RC), its first learned period at
+    :data:`SOFT_START_GAIN`; ``"triggered-rc"``: the memory indexed by the time since each
+    breath's start (:class:`rc.TriggeredRepetitiveController`, ``memory_samples`` long: default
+    the profile's period). Commands are limited to [0, ``u_max``] mbar (default: p_max of the
+    scenario's blower)."""
     u_max = scenario.blower.p_max_mbar if u_max is None else u_max
     if kind == "integral":
         return IntegralController(u_max=u_max)
-    if kind == "rc":
+    if kind in ("rc", "triggered-rc"):
         if design is None:
             raise ValueError("the RC needs a design")
         if abs(design.ts - profile.ts) > 1e-12:
@@ -82,6 +87,21 @@ def make_controller(
                 where="--design",
                 accepted=f"a design identified at Ts = {profile.ts * 1e3:g} ms "
                 "(hil identify + hil design at the run's ts)",
+            )
+        if kind == "triggered-rc":
+            try:
+                from rc import TriggeredRepetitiveController
+            except ImportError:  # pragma: no cover - until rc ships it
+                raise ConfigError(
+                    "the triggered RC is not in this build's rc package",
+                    where="--controller",
+                    accepted="integral, rc",
+                ) from None
+            return TriggeredRepetitiveController(
+                design,
+                memory_samples or profile.period_samples,
+                u_max=u_max,
+                first_period_gain=SOFT_START_GAIN,
             )
         return RepetitiveController(
             design, profile.period_samples, u_max=u_max, first_period_gain=SOFT_START_GAIN
@@ -127,6 +147,11 @@ class RunSpec:
         Time at PEEP before the first breath, with learning held, s (see
         :func:`hil.loop.make_tick`); None: one breath period; 0: the first breath starts from
         ambient, as in the paper. Fault times count from the first breath.
+    ventilation
+        The ventilation mode (:class:`hil.ventilation.VentilationMode`): time-cycled pressure
+        control (default, the sedated patient), or a triggered mode (``pc-ac``, ``psv``), whose
+        breaths the patient starts; a triggered run lasts ``n_breaths`` nominal periods and
+        reports the breaths that complete in it.
     """
 
     scenario: Scenario
@@ -140,6 +165,7 @@ class RunSpec:
     limits: Any = None
     virtual_options: tuple[str, ...] = ()
     startup_s: float | None = None
+    ventilation: VentilationMode = VentilationMode()
 
     def __post_init__(self) -> None:
         if self.startup_s is not None and not 0.0 <= self.startup_s <= 60.0:
@@ -152,6 +178,13 @@ class RunSpec:
             )
         if self.faults is not None and self.faults.fault:
             object.__setattr__(self, "virtual_options", (*self.virtual_options, "--fault/--faults"))
+        if self.ventilation.triggered and self.faults is not None:
+            if any(f.kind == "rate" for f in self.faults.fault):
+                raise ConfigError(
+                    f"a rate change in mode {self.ventilation.mode}: the patient sets the rate",
+                    where="--fault rate",
+                    accepted="rate changes in the time-cycled mode (--mode pc)",
+                )
 
     @property
     def profile(self) -> BreathProfile:
@@ -264,10 +297,16 @@ def run_controller(
     u_max = None
     if config is not None and config.kind != "embedded":
         u_max = config.blower.max_setpoint_mbar  # the rig's blower, not the simulated one
-    controller = make_controller(kind, run.scenario, profile, design, u_max=u_max)
+    mode = run.ventilation
+    memory = mode.backup_samples(run.scenario) if mode.triggered else None
+    controller = make_controller(
+        kind, run.scenario, profile, design, u_max=u_max, memory_samples=memory
+    )
     log = RunLog(kind, profile, sinks=sinks, on_breath=on_breath, keep_samples=keep_samples)
     startup = run.startup_samples
     n = startup + schedule.n_samples
+    if mode.triggered:
+        n += 1  # the tick that starts the next breath ends the last one
     # Thresholds that follow the plant: derived from the scenario a virtual rig simulates (a
     # hardware or standalone rig declares none: the shipped plant's), the run's or the rig
     # file's [safety] values winning.
@@ -292,11 +331,16 @@ def run_controller(
             sensor_status=sensor_status,
             emit=log.event,
             on_fault=on_fault,
-            period_samples=profile.period_samples,
+            # a triggered breath has no fixed phase: hand a reconnection over at once
+            period_samples=None if mode.triggered else profile.period_samples,
             controller_name=kind,
+            apnoea_samples=round(mode.apnoea_s / profile.ts) if mode.triggered else 0,
         )
 
-    def tick_for(monitor):
+    def tick_for(monitor, outlet_pressure=None):
+        breaths = None
+        if mode.triggered:
+            breaths = spontaneous_breaths(run, profile, outlet_pressure)
         return make_tick(
             monitor or controller,
             controller,
@@ -304,12 +348,15 @@ def run_controller(
             schedule,
             reference_shift=run.reference_shift,
             startup_samples=startup,
+            breaths=breaths,
         )
 
     if config is None:
         plant = run.build_plant()
         monitor = monitor_for(*plant_status_sources(plant))
-        return run_direct(plant, tick_for(monitor), log, n, seed=run.seed, monitor=monitor)
+        # the direct loop's blower status is the plant's outlet pressure
+        tick = tick_for(monitor, lambda: plant.truth().p_out)
+        return run_direct(plant, tick, log, n, seed=run.seed, monitor=monitor)
 
     from hil.rig import open_rig
     from hil.rig_loop import run_rig_loop
@@ -318,4 +365,44 @@ def run_controller(
     plant = run.build_plant() if config.kind == "embedded" else None
     with open_rig(config, plant=plant) as rig:
         monitor = monitor_for(rig.blower.status, lambda: rig.sample_status)
-        return run_rig_loop(rig, tick_for(monitor), log, n, seed=run.seed, monitor=monitor)
+
+        def outlet_pressure() -> float:
+            status = rig.blower.status()
+            return status.outlet_pressure if status is not None else float("nan")
+
+        tick = tick_for(monitor, outlet_pressure)
+        return run_rig_loop(rig, tick, log, n, seed=run.seed, monitor=monitor)
+
+
+def spontaneous_breaths(run: RunSpec, profile: BreathProfile, outlet_pressure):
+    """The triggered mode's part of the control step (:class:`hil.loop.SpontaneousBreaths`):
+    the breath logic, the hose-flow estimate from ``outlet_pressure()`` (the blower status's
+    outlet pressure, mbar) and the measured pressure, and the asynchrony bookkeeping."""
+    from hil.loop import SpontaneousBreaths
+    from hil.metrics import AsynchronyTracker
+    from hil.ventilation import BreathCycler
+
+    mode = run.ventilation
+    cycler = BreathCycler(mode, run.scenario, profile)
+    hose_flow = None
+    if mode.flow_trigger_lpm > 0 or mode.mode == "psv":
+        try:
+            from hil.flow_estimate import FlowEstimator
+        except ImportError:  # pragma: no cover - until hil.flow_estimate lands
+            raise ConfigError(
+                "no flow estimate in this build (hil.flow_estimate)",
+                where="--trigger-flow",
+                accepted="--trigger-flow 0 with a pressure trigger, in mode pc-ac",
+            ) from None
+        estimator = FlowEstimator.for_scenario(run.scenario)
+        step_estimate = estimator.step
+
+        def hose_flow(y: float) -> float:
+            return step_estimate(outlet_pressure(), y)
+
+    return SpontaneousBreaths(
+        cycler,
+        hose_flow,
+        AsynchronyTracker(profile.peep, profile.ipap, profile.ts),
+        profile.period_samples,
+    )

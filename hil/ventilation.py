@@ -1,0 +1,326 @@
+"""Ventilation modes: when a breath starts (trigger, backup) and when its inspiration ends (cycle).
+
+Three modes, chosen once per run (:class:`VentilationMode`, ``hil run --mode``):
+
+``pc`` (default)
+    Time-cycled pressure control of a sedated patient, the paper's: a breath every period
+    N = 60/rate / Ts samples, the target profile repeated. Nothing here runs: the loop keeps its
+    fixed schedule (:func:`hil.loop.make_tick`), so every figure is what it always was.
+``pc-ac``
+    Assist/control pressure control: a breath starts when the patient triggers it (below) or,
+    when no trigger came within the backup period, as a mandatory (backup) breath; inspiration
+    lasts Ti of the scenario (time-cycled), the target is the scenario's profile restarted at the
+    breath's start and indexed by the time since it, PEEP after its end.
+``psv``
+    Pressure support: triggered as ``pc-ac``, the target rises to IPAP (PEEP + support) and holds
+    until the estimated patient flow falls below ``cycle_percent`` of its peak in this breath
+    (the expiratory trigger), or the maximum inspiratory time passes; then it falls to PEEP over
+    the fall time. No trigger within the backup period is a backup breath (time-cycled, as
+    ``pc-ac``), and after an apnoea alarm every breath is one until the patient triggers again.
+
+Triggering, from what the bench measures (a pilot-line pressure sensor and the blower's status;
+no flow sensor), in the expiratory phase only, after the lockout (refractory time) that follows
+the cycle:
+
+- pressure: the measured airway pressure falls more than ``pressure_trigger_mbar`` below PEEP;
+- flow: the estimated patient flow exceeds ``flow_trigger_lpm`` (L/min) for
+  ``trigger_samples`` consecutive samples. The patient flow is the hose flow that
+  :class:`hil.flow_estimate.FlowEstimator` estimates from the outlet pressure, the hose model and
+  the measured pressure, minus the leak, which :class:`LeakEstimate` learns from the volume
+  balance of each breath (what goes into the circuit and does not stay in the lung left through
+  the leak).
+
+Which trigger is the default, and why: flow, at 1 L/min. In an open circuit with a blower that
+holds PEEP, an effort draws flow at almost constant pressure: on ``pediatric`` (R = 50 mbar s/L)
+a 1 mbar muscle pressure draws 0.02 L/s (1.2 L/min) while the airway pressure falls by about
+0.02 mbar, as much as the sensor's noise. The pressure trigger is off by default (0); it is the
+one a bench without a blower status has.
+
+Times are counted in samples of the run's Ts (2 ms); the event codes of :meth:`BreathCycler.update`
+are what the loop records (:data:`EVENT_KINDS`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from drivers.errors import ConfigError
+
+MODES = ("pc", "pc-ac", "psv")
+SEDATED = "pc"
+# Default backup rate: this fraction of the scenario's rate. An effort rate of that mean with a
+# 15 % coefficient of variation outlasts the backup period (1.5 periods) at 3.3 sigma.
+BACKUP_RATE_FRACTION = 2.0 / 3.0
+# Default maximum inspiratory time of pressure support: this many times the scenario's Ti.
+MAX_TI_FACTOR = 1.5
+
+# Event codes of BreathCycler.update (0: nothing happened this tick).
+NONE, TRIGGER, BACKUP, CYCLE = 0, 1, 2, 3
+EVENT_KINDS = {TRIGGER: "trigger", BACKUP: "backup_breath", CYCLE: "cycle"}
+
+
+@dataclass(frozen=True)
+class VentilationMode:
+    """The ventilation mode and its trigger and cycle settings.
+
+    Attributes
+    ----------
+    mode
+        ``"pc"`` (time-cycled, sedated; default), ``"pc-ac"`` or ``"psv"`` (module docstring).
+    pressure_trigger_mbar
+        Pressure trigger sensitivity: a breath when the measured pressure falls this far below
+        PEEP, mbar; 0 (default) turns it off.
+    flow_trigger_lpm
+        Flow trigger: a breath when the estimated patient flow exceeds this, L/min (default 1);
+        0 turns it off. At least one trigger must be on in ``pc-ac`` and ``psv``.
+    trigger_samples
+        Consecutive samples the flow must exceed the threshold (default 3 = 6 ms): one noisy
+        sample of the estimate is no effort.
+    lockout_s
+        Refractory time after the cycle (end of inspiration) during which no trigger is
+        accepted, s (default 0.3): the expiratory flow transient is no effort.
+    backup_rate_per_min
+        Backup (mandatory) rate, breaths/min: a breath starts when none was triggered within
+        60/rate s of the last start. None: 2/3 of the scenario's rate.
+    cycle_percent
+        Pressure support's expiratory trigger: inspiration ends when the patient flow falls
+        below this percentage of its peak in the breath (default 25 %).
+    max_inspiratory_s
+        Pressure support's longest inspiration, s. None: 1.5 times the scenario's Ti.
+    apnoea_s
+        Apnoea alarm after this long without a triggered breath, s (default 20); 0 turns it
+        off. Pressure support then delivers backup breaths until the patient triggers again.
+    """
+
+    mode: str = SEDATED
+    pressure_trigger_mbar: float = 0.0
+    flow_trigger_lpm: float = 1.0
+    trigger_samples: int = 3
+    lockout_s: float = 0.3
+    backup_rate_per_min: float | None = None
+    cycle_percent: float = 25.0
+    max_inspiratory_s: float | None = None
+    apnoea_s: float = 20.0
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ConfigError(f"{self.mode!r}", where="--mode", accepted=", ".join(MODES))
+
+        def check(name: str, value, lo: float, hi: float, unit: str, flag: str) -> None:
+            if value is None:
+                return
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ConfigError(f"{value!r} is not a number", where=flag)
+            if not (math.isfinite(value) and lo <= value <= hi):
+                raise ConfigError(f"{value!r} {unit}", where=flag, accepted=f"{lo:g} to {hi:g}")
+
+        check("pressure", self.pressure_trigger_mbar, 0, 20, "mbar", "--trigger-pressure")
+        check("flow", self.flow_trigger_lpm, 0, 60, "L/min", "--trigger-flow")
+        check("samples", self.trigger_samples, 1, 100, "samples", "trigger_samples")
+        check("lockout", self.lockout_s, 0, 5, "s", "--trigger-lockout")
+        check("backup", self.backup_rate_per_min, 1, 150, "1/min", "--backup-rate")
+        check("cycle", self.cycle_percent, 1, 90, "%", "--cycle-percent")
+        check("max ti", self.max_inspiratory_s, 0.1, 10, "s", "--max-inspiratory-time")
+        check("apnoea", self.apnoea_s, 0, 120, "s", "--apnoea-time")
+        if not isinstance(self.trigger_samples, int):
+            raise ConfigError(f"{self.trigger_samples!r}", where="trigger_samples", accepted="an integer")
+        if self.triggered and not (self.pressure_trigger_mbar > 0 or self.flow_trigger_lpm > 0):
+            raise ConfigError(
+                "both triggers are off",
+                where="--trigger-pressure/--trigger-flow",
+                accepted=f"a pressure or flow trigger above 0 in mode {self.mode}",
+            )
+
+    @property
+    def triggered(self) -> bool:
+        """True for the modes whose breaths the patient starts (``pc-ac``, ``psv``)."""
+        return self.mode != SEDATED
+
+    def backup_samples(self, scenario) -> int:
+        """The backup period, samples of the scenario's Ts."""
+        rate = self.backup_rate_per_min
+        if rate is None:
+            rate = BACKUP_RATE_FRACTION * scenario.ventilation.rate_per_min
+        return round(60.0 / rate / scenario.ts)
+
+    def max_inspiratory_samples(self, scenario) -> int:
+        ti = self.max_inspiratory_s
+        if ti is None:
+            ti = MAX_TI_FACTOR * scenario.ventilation.inspiratory_time_s
+        return round(ti / scenario.ts)
+
+
+class LeakEstimate:
+    """The leak of the circuit as an orifice, ``Q_leak = k p / sqrt(|p| + p_laminar)``, with
+    ``k`` learned from the volume balance of each breath.
+
+    Over a breath from one start to the next, the lung's volume returns to about where it was,
+    so the volume through the hose left through the leak: ``k = sum Q_hose / sum g(p)`` with
+    ``g(p) = p / sqrt(|p| + p_laminar)`` at the measured pressure. The start-up at PEEP gives the
+    first estimate (flow through the hose at PEEP is then all leak). Each breath's estimate is
+    blended into the running one with weight ``alpha``.
+
+    Parameters
+    ----------
+    p_laminar
+        Orifice shape parameter, mbar (0.5: the exhalation port's; the bench knows its port).
+    alpha
+        Weight of the newest breath's estimate (0.3).
+    """
+
+    __slots__ = ("_sum_g", "_sum_q", "alpha", "k", "p_laminar")
+
+    def __init__(self, p_laminar: float = 0.5, alpha: float = 0.3) -> None:
+        self.p_laminar = p_laminar
+        self.alpha = alpha
+        self.k = math.nan
+        self._sum_q = self._sum_g = 0.0
+
+    def g(self, p: float) -> float:
+        return p / math.sqrt((p if p >= 0.0 else -p) + self.p_laminar)
+
+    def add(self, q_hose: float, p: float) -> None:
+        """One sample's hose flow (L/s) and measured pressure (mbar)."""
+        if q_hose == q_hose:
+            self._sum_q += q_hose
+            self._sum_g += self.g(p)
+
+    def close(self) -> None:
+        """A balance period ends (a breath start, the end of the start-up): update ``k``."""
+        if self._sum_g > 0.0:
+            k = max(0.0, self._sum_q / self._sum_g)
+            self.k = k if self.k != self.k else (1.0 - self.alpha) * self.k + self.alpha * k
+        self._sum_q = self._sum_g = 0.0
+
+    def flow(self, p: float) -> float:
+        """Estimated leak flow at ``p`` mbar, L/s (0 before the first estimate)."""
+        k = self.k
+        return 0.0 if k != k else k * self.g(p)
+
+
+class BreathCycler:
+    """The online breath logic of a triggered mode: one :meth:`update` per tick of a breath.
+
+    Parameters
+    ----------
+    mode
+        The settings.
+    scenario
+        Rate, Ti, PEEP and IPAP (the backup and maximum inspiratory times follow from it).
+    profile
+        The target profile (:class:`rc.profile.BreathProfile`) of a time-cycled breath.
+
+    Attributes
+    ----------
+    phase
+        Samples since the current breath began (0 at its first tick).
+    target
+        Target airway pressure of this tick, mbar.
+    inspiring
+        True until the cycle.
+    cycle_phase
+        Phase at which the current breath's inspiration ended (-1 while inspiring).
+    q_patient
+        This tick's estimated patient flow, L/s (NaN without a flow estimate).
+    apnoea
+        Set by the loop from the safety monitor: pressure support delivers backup breaths.
+    kind
+        How the current breath began: ``TRIGGER`` or ``BACKUP`` (the first breath is a backup).
+    """
+
+    def __init__(self, mode: VentilationMode, scenario, profile) -> None:
+        self.mode = mode
+        self.psv = mode.mode == "psv"
+        self.peep, self.ipap = float(profile.peep), float(profile.ipap)
+        self.span = self.ipap - self.peep
+        self.profile = profile.samples().tolist()
+        self.n_profile = len(self.profile)
+        self.n_i = profile.inspiratory_samples
+        self.n_r = profile.rise_samples
+        self.n_f = profile.fall_samples
+        self.backup = mode.backup_samples(scenario)
+        self.max_ti = mode.max_inspiratory_samples(scenario)
+        self.lockout = round(mode.lockout_s / profile.ts)
+        self.p_trigger = self.peep - mode.pressure_trigger_mbar if mode.pressure_trigger_mbar else -math.inf
+        self.q_trigger = mode.flow_trigger_lpm / 60.0 if mode.flow_trigger_lpm else math.inf
+        self.trigger_samples = mode.trigger_samples
+        self.cycle_fraction = mode.cycle_percent / 100.0
+        self.leak = LeakEstimate()
+        self.apnoea = False
+        self.q_patient = math.nan
+        self.start_breath(BACKUP)
+
+    def start_breath(self, kind: int) -> None:
+        """Sample 0 of a new breath is this tick."""
+        self.kind = kind
+        self.phase = 0
+        self.inspiring = True
+        self.cycle_phase = -1
+        self.flow_count = 0
+        self.peak_q = 0.0
+        self.psv_breath = self.psv and kind == TRIGGER and not self.apnoea
+        self.level = self.peep  # PSV: target at the cycle, from which it falls
+        self.target = self.profile[0]
+
+    def _psv_target(self, phase: int) -> float:
+        if self.inspiring:
+            if phase >= self.n_r:
+                return self.ipap
+            return self.peep + self.span * phase / self.n_r
+        after = phase - self.cycle_phase
+        if after >= self.n_f:
+            return self.peep
+        return self.level - (self.level - self.peep) * after / self.n_f
+
+    def observe_startup(self, y: float, q_hose: float) -> None:
+        """A tick of the start-up at PEEP: its flow is leak (after the lung filled)."""
+        self.leak.add(q_hose, y)
+
+    def end_startup(self) -> None:
+        self.leak.close()
+
+    def update(self, y: float, q_hose: float) -> int:
+        """Advance one tick: the measured pressure ``y`` (mbar) and estimated hose flow ``q_hose``
+        (L/s, NaN if unknown). Returns the event of this tick (:data:`NONE`, :data:`TRIGGER` or
+        :data:`BACKUP`: this tick is sample 0 of a new breath; :data:`CYCLE`: inspiration ended
+        at this tick); :attr:`target` is this tick's target."""
+        phase = self.phase + 1
+        q = q_hose - self.leak.flow(y)
+        self.q_patient = q
+        event = NONE
+        if self.inspiring:
+            if self.psv_breath:
+                if q > self.peak_q:
+                    self.peak_q = q
+                if phase >= self.max_ti or (
+                    phase > self.n_r and q < self.cycle_fraction * self.peak_q
+                ):
+                    self.level = self._psv_target(phase - 1)
+                    self.inspiring = False
+                    self.cycle_phase = phase
+                    event = CYCLE
+            elif phase >= self.n_i:
+                self.inspiring = False
+                self.cycle_phase = phase
+                event = CYCLE
+        elif phase - self.cycle_phase >= self.lockout:
+            if q > self.q_trigger:
+                self.flow_count += 1
+            else:
+                self.flow_count = 0
+            if self.flow_count >= self.trigger_samples or y < self.p_trigger:
+                event = TRIGGER
+            elif phase >= self.backup:
+                event = BACKUP
+        if event == TRIGGER or event == BACKUP:
+            self.leak.close()
+            self.start_breath(event)
+        else:
+            self.phase = phase
+            if self.psv_breath:
+                self.target = self._psv_target(phase)
+            else:
+                self.target = self.profile[phase] if phase < self.n_profile else self.peep
+        self.leak.add(q_hose, y)
+        return event
