@@ -622,11 +622,15 @@ def _triggered_tick(monitor, controller, log, breaths, peep, shift, startup_samp
         q = cycler.q_patient
         q_text = "" if q != q else f", estimated patient flow {60.0 * q:.2f} L/min"
         if code == CYCLE:
-            message = f"breath {breath + 1}: inspiration ends after {cycler.phase * ts:.3f} s{q_text}"
+            message = (
+                f"breath {breath + 1}: inspiration ends after {cycler.phase * ts:.3f} s{q_text}"
+            )
         elif code == TRIGGER:
             message = f"breath {breath + 1} triggered: measured {y:.2f} mbar{q_text}"
         else:
-            message = f"breath {breath + 1}: backup breath (no trigger in {cycler.backup * ts:.2f} s)"
+            message = (
+                f"breath {breath + 1}: backup breath (no trigger in {cycler.backup * ts:.2f} s)"
+            )
         log.event(
             RunEvent(
                 k * ts,

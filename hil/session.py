@@ -19,7 +19,7 @@ from typing import Any, Literal
 from drivers.errors import ConfigError
 from hil.loop import BreathSchedule, RunLog, RunResult, make_tick, run_direct
 from hil.records import RecordSink
-from hil.ventilation import VentilationMode
+from hil.ventilation import SEDATED_MODE, VentilationMode
 from rc.controllers import IntegralController, RepetitiveController
 from rc.design import RCDesign, load_design
 from rc.profile import BreathProfile
@@ -165,7 +165,7 @@ class RunSpec:
     limits: Any = None
     virtual_options: tuple[str, ...] = ()
     startup_s: float | None = None
-    ventilation: VentilationMode = VentilationMode()
+    ventilation: VentilationMode = SEDATED_MODE
 
     def __post_init__(self) -> None:
         if self.startup_s is not None and not 0.0 <= self.startup_s <= 60.0:

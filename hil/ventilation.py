@@ -124,7 +124,9 @@ class VentilationMode:
         check("max ti", self.max_inspiratory_s, 0.1, 10, "s", "--max-inspiratory-time")
         check("apnoea", self.apnoea_s, 0, 120, "s", "--apnoea-time")
         if not isinstance(self.trigger_samples, int):
-            raise ConfigError(f"{self.trigger_samples!r}", where="trigger_samples", accepted="an integer")
+            raise ConfigError(
+                f"{self.trigger_samples!r}", where="trigger_samples", accepted="an integer"
+            )
         if self.triggered and not (self.pressure_trigger_mbar > 0 or self.flow_trigger_lpm > 0):
             raise ConfigError(
                 "both triggers are off",
@@ -149,6 +151,9 @@ class VentilationMode:
         if ti is None:
             ti = MAX_TI_FACTOR * scenario.ventilation.inspiratory_time_s
         return round(ti / scenario.ts)
+
+
+SEDATED_MODE = VentilationMode()
 
 
 class LeakEstimate:
@@ -242,7 +247,8 @@ class BreathCycler:
         self.backup = mode.backup_samples(scenario)
         self.max_ti = mode.max_inspiratory_samples(scenario)
         self.lockout = round(mode.lockout_s / profile.ts)
-        self.p_trigger = self.peep - mode.pressure_trigger_mbar if mode.pressure_trigger_mbar else -math.inf
+        p_trigger = mode.pressure_trigger_mbar
+        self.p_trigger = self.peep - p_trigger if p_trigger else -math.inf
         self.q_trigger = mode.flow_trigger_lpm / 60.0 if mode.flow_trigger_lpm else math.inf
         self.trigger_samples = mode.trigger_samples
         self.cycle_fraction = mode.cycle_percent / 100.0
