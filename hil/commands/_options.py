@@ -67,6 +67,83 @@ def add_plant_options(parser: argparse.ArgumentParser, default_scenario: str | N
     )
 
 
+def add_ventilation_options(parser: argparse.ArgumentParser) -> None:
+    """``--mode`` and the trigger and cycle settings (:class:`hil.ventilation.VentilationMode`)."""
+    from hil.ventilation import MODES
+
+    group = parser.add_argument_group("ventilation mode (spontaneous breathing)")
+    group.add_argument(
+        "--mode",
+        choices=MODES,
+        default="pc",
+        help="pc: time-cycled pressure control, sedated (default); pc-ac: assist/control, "
+        "breaths triggered by the patient or at the backup rate, time-cycled; psv: pressure "
+        "support, triggered, cycled off on flow",
+    )
+    group.add_argument(
+        "--trigger-flow",
+        type=float,
+        metavar="L/MIN",
+        help="flow trigger: estimated patient flow above this (default 1; 0: off)",
+    )
+    group.add_argument(
+        "--trigger-pressure",
+        type=float,
+        metavar="MBAR",
+        help="pressure trigger: measured pressure this far below PEEP (default 0: off)",
+    )
+    group.add_argument(
+        "--trigger-lockout",
+        type=float,
+        metavar="S",
+        help="no trigger for this long after the cycle, s (default 0.3)",
+    )
+    group.add_argument(
+        "--backup-rate",
+        type=float,
+        metavar="PER_MIN",
+        help="backup (mandatory) rate, breaths/min (default 2/3 of the scenario's rate)",
+    )
+    group.add_argument(
+        "--cycle-percent",
+        type=float,
+        metavar="PCT",
+        help="psv: end inspiration when the flow falls below this %% of its peak (default 25)",
+    )
+    group.add_argument(
+        "--max-inspiratory-time",
+        type=float,
+        metavar="S",
+        help="psv: longest inspiration, s (default 1.5 x the scenario's Ti)",
+    )
+    group.add_argument(
+        "--apnoea-time",
+        type=float,
+        metavar="S",
+        help="apnoea alarm after this long without a triggered breath, s (default 20; 0: off)",
+    )
+
+
+def resolve_ventilation(args: argparse.Namespace):
+    """The :class:`hil.ventilation.VentilationMode` of the options given (the rest defaults)."""
+    from hil.ventilation import VentilationMode
+
+    given = {
+        field: getattr(args, option)
+        for field, option in (
+            ("flow_trigger_lpm", "trigger_flow"),
+            ("pressure_trigger_mbar", "trigger_pressure"),
+            ("lockout_s", "trigger_lockout"),
+            ("backup_rate_per_min", "backup_rate"),
+            ("cycle_percent", "cycle_percent"),
+            ("max_inspiratory_s", "max_inspiratory_time"),
+            ("apnoea_s", "apnoea_time"),
+        )
+        if getattr(args, option, None) is not None
+    }
+    return VentilationMode(mode=getattr(args, "mode", "pc"), **given)
+
+
 def add_fault_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("fault injection (virtual rig)")
     group.add_argument(

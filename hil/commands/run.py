@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -13,6 +14,7 @@ from hil.commands._options import (
     add_fault_options,
     add_plant_options,
     add_record_options,
+    add_ventilation_options,
     close_sinks,
     open_sinks,
 )
@@ -33,9 +35,11 @@ def register(subparsers) -> None:
     add_plant_options(parser, DEFAULT_SCENARIO)
     parser.add_argument(
         "--controller",
-        choices=("both", "rc", "integral"),
+        choices=("both", "rc", "integral", "triggered-rc", "all"),
         default="both",
-        help="which controller(s) to run (default both)",
+        help="which controller(s) to run: both (integral and the fixed-period RC, default), "
+        "rc, integral, triggered-rc (the RC's memory indexed by the time since each breath's "
+        "start), all (the three)",
     )
     parser.add_argument(
         "--breaths",
@@ -76,6 +80,7 @@ def register(subparsers) -> None:
         "period; 0: the first breath starts from ambient, as in the paper)",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object, no table")
+    add_ventilation_options(parser)
     add_fault_options(parser)
     add_record_options(parser)
     # None: not given, so the faults file, then the rig file, then the default decides
@@ -89,6 +94,7 @@ def build_run_spec(args: argparse.Namespace):
         resolve_fault_schedule,
         resolve_plant_factory,
         resolve_scenario,
+        resolve_ventilation,
     )
     from hil.session import DIRECT, RunSpec
 
@@ -143,6 +149,7 @@ def build_run_spec(args: argparse.Namespace):
         faults=faults,
         virtual_options=virtual_options,
         startup_s=args.startup,
+        ventilation=resolve_ventilation(args),
     )
     spec.rig_config()  # refuses options the rig cannot honour
     spec.breath_schedule()  # and impossible rate changes
@@ -170,9 +177,13 @@ def run_command(args: argparse.Namespace) -> int:
 
     spec = build_run_spec(args)
     scenario, profile, n_breaths = spec.scenario, spec.profile, spec.n_breaths
-    controllers = ("integral", "rc") if args.controller == "both" else (args.controller,)
+    controllers = {
+        "both": ("integral", "rc"),
+        "all": ("integral", "rc", "triggered-rc"),
+    }.get(args.controller, (args.controller,))
     design_path = Path(args.design) if args.design else default_design_path()
-    design = load_run_design(design_path) if "rc" in controllers else None
+    needs_design = any(k != "integral" for k in controllers)
+    design = load_run_design(design_path) if needs_design else None
     for kind in controllers:  # a design of another Ts is refused before anything is recorded
         make_controller(kind, scenario, profile, design)
     faults = args.fault_options + ([args.faults] if args.faults else [])
@@ -202,6 +213,7 @@ def run_command(args: argparse.Namespace) -> int:
             "rig": args.rig,
             "faults": faults,
             "pilot_line_delay_samples": args.pilot_line_delay,
+            "ventilation": dataclasses.asdict(spec.ventilation),
             "design_file": str(design_path) if design else None,
             "versions": software_versions(),
         }
@@ -250,7 +262,12 @@ def run_command(args: argparse.Namespace) -> int:
         "speed_vs_real_time": {k: r.speed_vs_real_time for k, r in results.items()},
         "per_breath": {k: list(r.breaths) for k, r in results.items()},
         "recording": _recording_path(sinks),
+        "mode": spec.ventilation.mode,
     }
+    if spec.ventilation.triggered:
+        from hil.metrics import asynchrony_summary
+
+        summary["spontaneous"] = {k: asynchrony_summary(r.breaths) for k, r in results.items()}
     rc_breaths = results["rc"].metric("e2_sensor") if "rc" in results else None
     if rc_breaths is not None and rc_breaths.size and error is None:
         summary["rc_converged_breath"] = convergence_breath(rc_breaths)
@@ -298,15 +315,29 @@ def _print_table(console, results, summary, profile) -> None:
         title_justify="left",
     )
     kinds = list(results)
-    short = {"integral": "I", "rc": "RC"}
+    short = {"integral": "I", "rc": "RC", "triggered-rc": "TRC"}
+    spontaneous = "spontaneous" in summary
+    # a triggered mode's breaths differ in length: the aligned error (hil.metrics.aligned_error)
+    key = "e2_aligned_{}" if spontaneous else "e2_{}"
+    if spontaneous:
+        table.title = (
+            f"{summary['scenario']}, mode {summary['mode']}: aligned error 2-norm per breath, "
+            f"mbar (rise time {1000 * profile.rise_time_s:g} ms); tidal volume, mL; how the "
+            "breath started (T: triggered, with the delay from the effort's onset; B: backup; "
+            "A: auto-trigger; D: double trigger; +n: ineffective efforts)"
+        )
+    ratio = len(kinds) == 2 and kinds[0] == "integral"
     table.add_column("breath", justify="right")
     for where in ("sensor", "patient"):
         for kind in kinds:
             table.add_column(f"{short[kind]} @{where}", justify="right")
-        if len(kinds) == 2:
-            table.add_column(f"I/RC @{where}", justify="right")
+        if ratio:
+            table.add_column(f"I/{short[kinds[1]]} @{where}", justify="right")
     for kind in kinds:
         table.add_column(f"{short[kind]} Vt", justify="right")
+    if spontaneous:
+        for kind in kinds:
+            table.add_column(f"{short[kind]} start", justify="right")
     n = max((len(r.breaths) for r in results.values()), default=0)
     # A long run shows its first and last breaths (every breath is in --json and the record).
     shown = list(range(n)) if n <= TABLE_MAX_ROWS else [*range(10), -1, *range(n - 10, n)]
@@ -318,14 +349,18 @@ def _print_table(console, results, summary, profile) -> None:
         metrics = {kind: results[kind].breaths[b] for kind in kinds if have[kind]}
         row = [str(b + 1)]
         for where in ("sensor", "patient"):
-            values = [metrics[k][f"e2_{where}"] if have[k] else None for k in kinds]
+            values = [metrics[k][key.format(where)] if have[k] else None for k in kinds]
             row += ["-" if v is None else f"{v:.2f}" for v in values]
-            if len(kinds) == 2:
+            if ratio:
                 both = None not in values and values[1] != 0
                 row.append(f"{values[0] / values[1]:.1f}" if both else "-")
         row += [f"{metrics[k]['tidal_volume']:.0f}" if have[k] else "-" for k in kinds]
+        if spontaneous:
+            row += [_breath_start(metrics[k]) if have[k] else "-" for k in kinds]
         table.add_row(*row)
     console.print(table)
+    if spontaneous:
+        _print_spontaneous(console, summary["spontaneous"], short)
     if "ratio_final" in summary:
         console.print(
             "final breath: integral / RC error 2-norm at the sensor = "
@@ -342,3 +377,61 @@ def _print_table(console, results, summary, profile) -> None:
                 console.print(f"{kind} t={e.t:.3f} s {e.severity} {e.kind}: {e.message}")
     if summary["recording"]:
         console.print(f"recorded to {summary['recording']}  (hil view / hil report)")
+
+
+def _breath_start(m: dict) -> str:
+    """How a breath of a triggered mode started, in a few characters (see the table's title)."""
+    if not m.get("triggered"):
+        text = "B"
+    elif m.get("auto_trigger"):
+        text = "A"
+    elif m.get("double_trigger"):
+        text = "D"
+    else:
+        delay = m.get("trigger_delay", math.nan)
+        text = "T" if delay != delay else f"T {1000 * delay:.0f}ms"
+    if m.get("ineffective"):
+        text += f" +{m['ineffective']}"
+    return text
+
+
+def _print_spontaneous(console, per_kind: dict, short: dict) -> None:
+    from rich.table import Table
+
+    table = Table(title="Triggering and asynchrony over the run", title_justify="left")
+    for col in (
+        "controller",
+        "breaths",
+        "triggered",
+        "backup",
+        "ineffective",
+        "auto",
+        "double",
+        "asynchrony %",
+        "trigger delay ms (median / p95 / max)",
+        "rise delay ms",
+        "PTP trigger mbar s",
+    ):
+        table.add_column(col, justify="right")
+
+    def ms(value) -> str:
+        return "-" if value is None else f"{1000 * value:.0f}"
+
+    for kind, a in per_kind.items():
+        if not a:
+            continue
+        table.add_row(
+            short.get(kind, kind),
+            str(a["breaths"]),
+            str(a["triggered"]),
+            str(a["backup"]),
+            *(
+                str(a[name]) if name in a else "-"
+                for name in ("ineffective", "auto_trigger", "double_trigger")
+            ),
+            "-" if a.get("asynchrony_index") is None else f"{a['asynchrony_index']:.1f}",
+            " / ".join(ms(a.get(f"trigger_delay_{q}")) for q in ("median", "p95", "max")),
+            ms(a.get("rise_delay_median")),
+            "-" if a.get("ptp_trigger_median") is None else f"{a['ptp_trigger_median']:.3f}",
+        )
+    console.print(table)
