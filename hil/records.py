@@ -33,6 +33,8 @@ SAMPLE_CHANNELS: tuple[str, ...] = (
     "volume",  # lung volume above rest, L
     "q_leak",  # leak flow, L/s
     "p_out",  # blower outlet pressure, mbar
+    "p_mus",  # patient's inspiratory muscle pressure, mbar (0 sedated)
+    "effort_onset",  # 1.0 at the sample a patient effort starts, else 0.0
 )
 CHANNEL_INDEX = {name: i for i, name in enumerate(SAMPLE_CHANNELS)}
 

@@ -65,10 +65,12 @@ from collections.abc import Callable
 import numpy as np
 
 from drivers.errors import ConfigError
+from virtual_bench.effort import EffortEvent, EffortGenerator
 from virtual_bench.protocol import Plant, PlantTruth
 from virtual_bench.scenarios import Scenario
 
 NOISE_BLOCK = 4096  # noise samples drawn from the Generator at a time
+EFFORT_BLOCK = 4096  # Pmus samples computed at a time
 NEWTON_TOL_MBAR = 1e-9  # Y-piece pressure step below which Newton has converged
 NEWTON_MAX_ITER = 12  # then bisection takes over (never needed on the shipped scenarios)
 
@@ -112,6 +114,10 @@ class SimulatedPlant:
         "_d_blower",
         "_d_hose",
         "_d_sensor",
+        "_effort",
+        "_effort_i",
+        "_effort_onset",
+        "_effort_onset_block",
         "_g2",
         "_i_noise",
         "_k",
@@ -124,6 +130,8 @@ class SimulatedPlant:
         "_p_aw_prev",
         "_p_laminar",
         "_p_max",
+        "_p_mus",
+        "_p_mus_block",
         "_p_out",
         "_p_stage1",
         "_q1",
@@ -202,6 +210,10 @@ class SimulatedPlant:
         self._sigma = float(sensor.noise_sigma_mbar)
         self._quant = float(sensor.quantisation_mbar)
         self._offset = float(sensor.offset_mbar)
+        # Patient effort (issue 11): none at all for a sedated patient, so its plant is today's.
+        self._effort = EffortGenerator(scenario.effort, ts) if scenario.effort.enabled else None
+        self._effort_i = 0
+        self._p_mus_block = self._effort_onset_block = None
         self.reset(seed)
 
     # -- Plant protocol --------------------------------------------------------------------
@@ -231,6 +243,11 @@ class SimulatedPlant:
         self._x1 = self._x2 = self._q1 = self._q2 = 0.0
         self._y_filtered = 0.0
         self._bisections = 0
+        self._p_mus = self._effort_onset = 0.0
+        if self._effort is not None:
+            self._effort.reset(seed)
+            self._effort_i = EFFORT_BLOCK
+            self._effort_step()  # sample 0 (every effort starts from 0 mbar)
         return self._measure(0.0)
 
     def step(self, command: float) -> float:
@@ -283,6 +300,11 @@ class SimulatedPlant:
         s1 = self._x1 + a1 * self._q1
         a2 = self._a2
         s2 = self._x2 + a2 * self._q2
+        # Patient effort: P_aw + P_mus = R Q + V/C, so Pmus lowers both lung branches' sources
+        # in the node solve (src = s - Pmus); the trapezoidal states below advance from s.
+        pmus = self._effort_step() if self._effort is not None else 0.0
+        src1 = s1 - pmus
+        src2 = s2 - pmus
         g2 = self._g2
         rh1 = self._rh1
         rh2 = self._rh2
@@ -304,7 +326,7 @@ class SimulatedPlant:
             ad = d if d >= 0.0 else -d
             q_hose = 2.0 * d / (rh1 + sqrt(rh1sq + 4.0 * rh2 * ad))
             dq_hose = 1.0 / (rh1 + 2.0 * rh2 * (q_hose if q_hose >= 0.0 else -q_hose))
-            d = p - s1
+            d = p - src1
             ad = d if d >= 0.0 else -d
             q1 = 2.0 * d / (r1 + sqrt(r1sq + 4.0 * r2 * ad))
             dq1 = 1.0 / (r1 + 2.0 * r2 * (q1 if q1 >= 0.0 else -q1))
@@ -316,7 +338,7 @@ class SimulatedPlant:
             else:
                 q_leak = kl * p
                 dq_leak = kl
-            residual = q_hose - q_leak - q1 - g2 * (p - s2)
+            residual = q_hose - q_leak - q1 - g2 * (p - src2)
             delta = residual / (dq_hose + dq_leak + dq1 + g2)
             p += delta
             if -NEWTON_TOL_MBAR < delta < NEWTON_TOL_MBAR:
@@ -326,8 +348,8 @@ class SimulatedPlant:
                 converged = True
                 break
         if not converged:
-            p, q1, q_leak = self._solve_node_bisect(p_src, s1, s2)
-        q2 = g2 * (p - s2)
+            p, q1, q_leak = self._solve_node_bisect(p_src, src1, src2)
+        q2 = g2 * (p - src2)
         self._p_aw = p
         self._q1 = q1
         self._q2 = q2
@@ -350,12 +372,26 @@ class SimulatedPlant:
         volume = c1 * self._x1 + c2 * self._x2
         return PlantTruth(
             p_aw=self._p_aw,
-            p_lung=volume / (c1 + c2),
+            # alveolar pressure: the elastic recoil V/C less the muscle's pull
+            p_lung=volume / (c1 + c2) - self._p_mus,
             q_patient=self._q1 + self._q2,
             volume=volume,
             q_leak=self._q_leak,
             p_out=self._p_out,
+            p_mus=self._p_mus,
+            effort_onset=self._effort_onset,
         )
+
+    def efforts(self) -> list[EffortEvent]:
+        """Every patient effort started up to the sample last returned, in onset order
+        (:class:`virtual_bench.effort.EffortEvent`: onset sample since the reset, onset time,
+        peak Pmus, double or not); empty without effort."""
+        return [] if self._effort is None else self._effort.efforts(self._k)
+
+    def missed_efforts(self) -> list[int]:
+        """Samples of the effort slots the patient skipped (missed breaths) up to the sample
+        last returned; empty without effort."""
+        return [] if self._effort is None else self._effort.missed(self._k)
 
     # -- internals -------------------------------------------------------------------------
 
@@ -363,6 +399,17 @@ class SimulatedPlant:
     def bisections(self) -> int:
         """Samples since reset at which Newton did not converge and bisection solved the node."""
         return self._bisections
+
+    def _effort_step(self) -> float:
+        """Pmus of the next sample, mbar (and its onset flag), from the effort's block."""
+        i = self._effort_i
+        if i == EFFORT_BLOCK:
+            self._p_mus_block, self._effort_onset_block = self._effort.block(EFFORT_BLOCK)
+            i = 0
+        self._effort_i = i + 1
+        self._effort_onset = self._effort_onset_block[i]
+        pmus = self._p_mus = self._p_mus_block[i]
+        return pmus
 
     def _refill_noise(self) -> None:
         # Python floats, so the per-step arithmetic never touches numpy scalars.

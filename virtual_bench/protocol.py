@@ -26,6 +26,20 @@ class PlantTruth(NamedTuple):
         Leak flow to ambient, L/s.
     p_out
         Blower outlet pressure, mbar.
+    p_mus
+        Patient's inspiratory muscle pressure Pmus >= 0, mbar (0 for a sedated patient). With
+        it the lung obeys ``p_aw + p_mus = R q_patient + volume / C`` and ``p_lung`` is the
+        alveolar pressure ``volume / C - p_mus``.
+    effort_onset
+        1.0 at the sample where a patient effort starts (its Pmus still 0), else 0.0.
+        :func:`virtual_bench.effort.efforts_from_truth` turns the two channels back into the
+        list of efforts.
+
+    The last two fields default to 0.0, so a model written for the first six keeps working
+    and says what it is, a lung without effort (``PlantTruth(0, 0, 0, 0, 0, 0)`` is the
+    sedated plant at rest). Where there is no ground truth at all (hardware) every field is
+    NaN (:data:`hil.loop.NAN_TRUTH`), and recordings made before these two fields existed read
+    back NaN for them.
     """
 
     p_aw: float
@@ -34,6 +48,8 @@ class PlantTruth(NamedTuple):
     volume: float
     q_leak: float
     p_out: float
+    p_mus: float = 0.0
+    effort_onset: float = 0.0
 
 
 @runtime_checkable

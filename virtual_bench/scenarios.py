@@ -443,6 +443,114 @@ class SensorModel:
         _check_range("sensor.offset_mbar", self.offset_mbar, -5, 5, unit="mbar")
 
 
+EFFORT_SHAPES = ("half-sine", "exponential", "linear")
+INTERVAL_DISTRIBUTIONS = ("lognormal", "gamma")
+EFFORT_AMPLITUDE_MAX_MBAR = 15.0
+
+
+@dataclass(frozen=True)
+class Effort:
+    """Spontaneous breathing: ASL 5000-style parametric inspiratory muscle pressure Pmus(t).
+
+    Pmus >= 0 (mbar) enters the lung's equation of motion ``P_aw + P_mus = R Q + V/C`` (both
+    compartments see it: it is the pleural pressure swing). Each effort is
+    ``a * shape(t - onset)`` (the profile of :func:`virtual_bench.effort.effort_shape`: a rise
+    from 0 to 1 over ``rise_s``, a hold at 1 for ``hold_s``, a release to 0 over
+    ``release_s``); overlapping efforts combine by their maximum. The onsets follow a renewal
+    process of mean interval 60/rate with breath-to-breath variability; a slot may be missed,
+    and an effort may be followed by a second (double) one. The draws come from their own
+    random stream (:mod:`virtual_bench.effort`), so turning effort on changes no noise sample.
+    ``amplitude_mbar = 0`` (the default) is no effort at all: the plant is exactly the sedated one.
+
+    Attributes
+    ----------
+    amplitude_mbar
+        Mean peak muscle pressure a, mbar; 0 <= a <= 15 (0 = sedated, no effort).
+    rate_per_min
+        Spontaneous rate, 1/min: the mean interval between effort slots is 60/rate s;
+        1 <= rate <= 150.
+    rate_cv
+        Coefficient of variation of the intervals between slots (breath-to-breath
+        variability); 0 <= cv <= 0.5. With the lognormal law the instantaneous rate 60/interval
+        has the same CV.
+    interval_distribution
+        ``"lognormal"`` or ``"gamma"``: the law of the intervals (mean 60/rate, CV ``rate_cv``).
+    amplitude_cv
+        Coefficient of variation of each effort's peak (lognormal, mean ``amplitude_mbar``);
+        0 <= cv <= 0.5.
+    rise_s, hold_s, release_s
+        Durations of the rise (0.02 to 3 s), hold at peak (0 to 3 s) and release (0.02 to 3 s).
+        Their sum must be shorter than the mean interval 60/rate.
+    rise_shape, release_shape
+        ``"half-sine"`` (raised cosine: ``(1 - cos(pi t/T))/2`` up, ``(1 + cos(pi t/T))/2``
+        down), ``"exponential"`` (three time constants over the segment, normalised to reach
+        the peak, and 0, at its end) or ``"linear"``.
+    p_missed
+        Probability that a slot has no effort (a missed breath); 0 <= p <= 0.5.
+    p_double
+        Probability that an effort is followed by a second one ``double_delay_s`` after its
+        onset (breath stacking); 0 <= p <= 0.5.
+    double_delay_s
+        Onset of a double effort after its first effort's onset, s; 0.02 <= d <= 10.
+    first_onset_s
+        Time of the first slot after the plant's reset, s; 0 <= t <= 3600.
+    """
+
+    amplitude_mbar: float = 0.0
+    rate_per_min: float = 15.0
+    rate_cv: float = 0.0
+    interval_distribution: str = "lognormal"
+    amplitude_cv: float = 0.0
+    rise_s: float = 0.3
+    hold_s: float = 0.1
+    release_s: float = 0.3
+    rise_shape: str = "half-sine"
+    release_shape: str = "exponential"
+    p_missed: float = 0.0
+    p_double: float = 0.0
+    double_delay_s: float = 0.8
+    first_onset_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        _check_range(
+            "effort.amplitude_mbar", self.amplitude_mbar, 0, EFFORT_AMPLITUDE_MAX_MBAR, unit="mbar"
+        )
+        _check_range("effort.rate_per_min", self.rate_per_min, 1, 150, unit="1/min")
+        _check_range("effort.rate_cv", self.rate_cv, 0, 0.5)
+        _check_range("effort.amplitude_cv", self.amplitude_cv, 0, 0.5)
+        _check_range("effort.rise_s", self.rise_s, 0.02, 3, unit="s")
+        _check_range("effort.hold_s", self.hold_s, 0, 3, unit="s")
+        _check_range("effort.release_s", self.release_s, 0.02, 3, unit="s")
+        _check_range("effort.p_missed", self.p_missed, 0, 0.5)
+        _check_range("effort.p_double", self.p_double, 0, 0.5)
+        _check_range("effort.double_delay_s", self.double_delay_s, 0.02, 10, unit="s")
+        _check_range("effort.first_onset_s", self.first_onset_s, 0, 3600, unit="s")
+        for where, value, accepted in (
+            ("effort.interval_distribution", self.interval_distribution, INTERVAL_DISTRIBUTIONS),
+            ("effort.rise_shape", self.rise_shape, EFFORT_SHAPES),
+            ("effort.release_shape", self.release_shape, EFFORT_SHAPES),
+        ):
+            if value not in accepted:
+                raise ConfigError(f"unknown {value!r}", where=where, accepted=", ".join(accepted))
+        if not self.duration_s < 60.0 / self.rate_per_min:
+            raise ConfigError(
+                f"an effort of {self.duration_s:g} s (rise + hold + release) does not fit in the "
+                f"mean interval 60/rate = {60.0 / self.rate_per_min:g} s",
+                where="effort.rate_per_min",
+                accepted=f"rate < {60.0 / self.duration_s:g} 1/min, or shorter rise/hold/release",
+            )
+
+    @property
+    def enabled(self) -> bool:
+        """True when there is any effort (amplitude above 0)."""
+        return self.amplitude_mbar > 0.0
+
+    @property
+    def duration_s(self) -> float:
+        """Length of one effort, rise + hold + release, s."""
+        return self.rise_s + self.hold_s + self.release_s
+
+
 @dataclass(frozen=True)
 class Scenario:
     """One complete simulated set-up.
@@ -453,6 +561,8 @@ class Scenario:
         Scenario name (a named scenario with its variants, or a custom name).
     patient, ventilation, hose, leak, blower, sensor
         The parts, see their classes.
+    effort
+        The patient's spontaneous breathing (:class:`Effort`; the default is none, sedated).
     ts
         Sample time, s; 1e-4 <= ts <= 0.1 (default 2 ms). The breath has
         ``samples_per_breath = round(60/rate / ts)`` samples (at least 4 each in Ti and Te), and
@@ -467,6 +577,7 @@ class Scenario:
     blower: BlowerModel = field(default_factory=BlowerModel)
     sensor: SensorModel = field(default_factory=SensorModel)
     ts: float = DEFAULT_TS
+    effort: Effort = field(default_factory=Effort)
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -540,6 +651,7 @@ _PART_CLASSES: dict[str, type] = {
     "leak": Leak,
     "blower": BlowerModel,
     "sensor": SensorModel,
+    "effort": Effort,
 }
 
 

@@ -11,7 +11,8 @@ Topic                          One message per ...
 ``/<controller>/blower``       sample: t, command (mbar, after saturation), saturated
 ``/<controller>/timing``       sample: t, latency_s (tick latency past its deadline)
 ``/<controller>/truth``        sample, only where the ground truth exists (virtual rig): p_aw,
-                               p_lung, q_patient, volume, q_leak, p_out
+                               p_lung, q_patient, volume, q_leak, p_out, p_mus,
+                               effort_onset
 ``/<controller>/breath``       breath: the metrics of :func:`hil.metrics.breath_metrics`
 ``/events``                    event: t, kind, severity, message, controller, detail
 ``/log``                       event again, as ``foxglove.Log`` so Foxglove's Log panel lists it

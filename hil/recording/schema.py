@@ -33,7 +33,17 @@ PRESSURE_FIELDS = (
 )
 BLOWER_FIELDS = ("t", "command", "saturated")
 TIMING_FIELDS = ("t", "latency_s")
-TRUTH_FIELDS = ("t", "p_aw", "p_lung", "q_patient", "volume", "q_leak", "p_out")
+TRUTH_FIELDS = (
+    "t",
+    "p_aw",
+    "p_lung",
+    "q_patient",
+    "volume",
+    "q_leak",
+    "p_out",
+    "p_mus",
+    "effort_onset",
+)
 SAMPLE_TOPICS = {
     "pressure": PRESSURE_FIELDS,
     "blower": BLOWER_FIELDS,
@@ -58,6 +68,8 @@ _DESCRIPTIONS = {
     "volume": "lung volume above rest, L",
     "q_leak": "leak flow, L/s",
     "p_out": "blower outlet pressure, mbar",
+    "p_mus": "patient's inspiratory muscle pressure (Pmus >= 0), mbar; 0 for a sedated patient",
+    "effort_onset": "1 at the sample a patient effort starts, else 0",
 }
 
 
@@ -163,6 +175,11 @@ def sample_templates(significant_digits: int | None) -> dict[str, str]:
 
 
 _ROWS = {topic: [CHANNEL_INDEX[name] for name in fields] for topic, fields in SAMPLE_TOPICS.items()}
+# Rows of the truth topic that hold the physical state (not t, not the effort channels): a sample
+# with none of them finite has no ground truth, and gets no truth message.
+_TRUTH_STATE = [
+    i for i, name in enumerate(TRUTH_FIELDS) if name not in ("t", "p_mus", "effort_onset")
+]
 
 
 def topic(controller: str, kind: str) -> str:
@@ -224,8 +241,8 @@ def encode_sample_messages(
         if all_finite[i]:
             payload = template % tuple(c[i] for c in cols)
         else:
-            if truth and not finite[1:, i].any():
-                continue  # no ground truth for this sample (hardware)
+            if truth and not finite[_TRUTH_STATE, i].any():
+                continue  # no ground truth for this sample (hardware); effort flags alone are none
             if not finite[0, i]:
                 continue  # no time, no message
             msg = {}
