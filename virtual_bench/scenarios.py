@@ -15,6 +15,16 @@ Named scenarios (:func:`scenario_names`)
     (1 cmH2O = 0.980665 mbar; C [L/mbar] = C [mL/cmH2O] / 1000 / 0.980665), with PEEP and PIP as
     the ventilator's PEEP and IPAP, Te = 60/rate - Ti. ISO gives no leak: these use the paper's
     hose and leak like the three paper patients.
+``adult-effort-5``, ``adult-effort-10``, ``pediatric-effort-5``, ... ``baby-effort-10``
+    The paper patients breathing spontaneously (issue 11; :func:`effort_scenario_names`, not in
+    :func:`scenario_names`, which lists the sedated ones): shipped scenario files
+    ``virtual_bench/data/<name>.toml`` with ``base`` the paper patient and an ``[effort]`` table:
+    efforts of 5 or 10 mbar at a spontaneous rate 20 % above the patient's set (backup) rate
+    (adult 18, pediatric 24, baby 36 /min), 15 % CV of the intervals, 10 % CV of the peaks,
+    rise / hold / release 0.5 / 0.1 / 0.4 s (adult), 0.35 / 0.05 / 0.3 s (pediatric),
+    0.25 / 0.05 / 0.2 s (baby), no missed or double efforts. Variants apply as to any name
+    (``adult-effort-10+long-hose``), and ``--set effort.KEY=VALUE`` changes any value; the
+    same efforts on any other scenario: ``--set effort.amplitude_mbar=10`` and so on.
 
 All named scenarios share the default :class:`Hose`, :class:`Leak`, :class:`BlowerModel` and
 :class:`SensorModel` (the paper used one hose-filter-leak configuration for all patients) and a
@@ -61,6 +71,11 @@ A TOML file (any name given to :func:`get_scenario` that ends in ``.toml`` or is
     [leak]                       # any of hose, leak, blower, sensor: keys override the defaults
     k = 0.0
 
+    [effort]                     # spontaneous breathing (see Effort); absent = sedated
+    amplitude_mbar = 10          # 0..15 mbar
+    rate_per_min = 18
+    rate_cv = 0.15
+
 Unknown keys (at any level) are errors naming the key and the file. Single values are changed
 with :func:`with_overrides` (``{"patient.resistance": 20}``), e.g. from ``--set KEY=VALUE`` on the
 command line (:func:`parse_overrides`).
@@ -76,6 +91,7 @@ import csv
 import dataclasses
 import functools
 import math
+import tomllib
 import types
 import typing
 from collections.abc import Iterable, Mapping
@@ -738,13 +754,42 @@ def _named_scenarios() -> dict[str, Scenario]:
 
 
 def scenario_names() -> tuple[str, ...]:
-    """Names of the shipped scenarios: adult, pediatric, baby, iso-1 ... iso-21 (in that order)."""
+    """Names of the shipped scenarios: adult, pediatric, baby, iso-1 ... iso-21 (in that order).
+
+    The sedated patients: the spontaneously breathing ones are :func:`effort_scenario_names`.
+    """
     return tuple(_named_scenarios())
+
+
+EFFORT_SCENARIO_PATIENTS = ("adult", "pediatric", "baby")
+EFFORT_SCENARIO_AMPLITUDES = (5, 10)
+
+
+@functools.cache
+def _effort_scenarios() -> dict[str, Scenario]:
+    """The shipped scenario files ``<patient>-effort-<mbar>.toml`` (base + ``[effort]``)."""
+    out = {}
+    for patient in EFFORT_SCENARIO_PATIENTS:
+        for amplitude in EFFORT_SCENARIO_AMPLITUDES:
+            name = f"{patient}-effort-{amplitude}"
+            text = resources.files("virtual_bench.data").joinpath(f"{name}.toml").read_text("utf-8")
+            out[name] = scenario_from_mapping(
+                tomllib.loads(text), where=f"virtual_bench/data/{name}.toml", default_name=name
+            )
+            out[name] = dataclasses.replace(out[name], name=name)
+    return out
+
+
+def effort_scenario_names() -> tuple[str, ...]:
+    """Names of the shipped spontaneously breathing patients (issue 11): ``adult-effort-5``,
+    ``adult-effort-10``, ``pediatric-effort-5`` ... ``baby-effort-10``; each is the paper
+    patient of that name with efforts of 5 or 10 mbar (see the files in ``virtual_bench/data``)."""
+    return tuple(_effort_scenarios())
 
 
 def _accepted_names() -> str:
     return (
-        ", ".join(scenario_names())
+        ", ".join((*scenario_names(), *effort_scenario_names()))
         + "; optionally followed by +variant (one hose, one leak) from: "
         + ", ".join(variant_names())
         + "; or a .toml file"
@@ -762,6 +807,8 @@ def named_scenario(name: str) -> Scenario:
     """
     base_name, *variants = name.strip().split("+")
     named = _named_scenarios()
+    if base_name not in named and base_name in effort_scenario_names():
+        named = _effort_scenarios()
     if base_name not in named:
         raise ConfigError(
             f"unknown scenario {base_name!r}", where="scenario", accepted=_accepted_names()
@@ -922,8 +969,8 @@ def with_overrides(scenario: Scenario, overrides: Mapping[str, Any]) -> Scenario
     """A copy of ``scenario`` with single values replaced, e.g. ``{"patient.resistance": 20}``.
 
     Keys are ``part.field`` (``patient``, ``ventilation``, ``hose``, ``leak``, ``blower``,
-    ``sensor``) or ``ts`` / ``name``; values may be strings (from the command line), converted to
-    the field's type. The result is validated as a whole.
+    ``sensor``, ``effort``) or ``ts`` / ``name``; values may be strings (from the command
+    line), converted to the field's type. The result is validated as a whole.
 
     Raises
     ------
