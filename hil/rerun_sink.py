@@ -70,6 +70,13 @@ _PALETTES = {
 _OTHER_PALETTE = ((60, 180, 90), (150, 230, 160), (30, 120, 60))
 _TARGET_COLOR = (170, 170, 170)
 _LEVELS = {"info": "INFO", "warning": "WARN", "fault": "ERROR"}
+# Events that are markers on the pressure plot too (triggered modes): colour and marker shape.
+_MARKERS = {
+    "trigger": ((40, 170, 60), "up"),
+    "backup_breath": ((150, 60, 200), "diamond"),
+    "cycle": ((90, 90, 90), "down"),
+    "apnoea": ((220, 30, 30), "cross"),
+}
 
 
 def blueprint():
@@ -160,6 +167,7 @@ class RerunLogger:
         # Beside a real-time loop: give the GIL back between entities (each is ~50 us of work).
         self._yield_gil = yield_gil
         self._truth: dict[str, bool] = {}
+        self._marker_styles: set[str] = set()  # marker entities styled so far
 
     def _static(self, entity: str, archetype) -> None:
         self.rec.log(entity, archetype, static=True)
@@ -263,6 +271,24 @@ class RerunLogger:
                 f"{who}{event.kind}: {event.message}", level=_LEVELS.get(event.severity, "INFO")
             ),
         )
+        if event.kind in _MARKERS:
+            # a marker on the pressure plot, at the measured pressure of the event's tick
+            entity = f"pressure/{event.controller or 'run'}/{event.kind}"
+            if entity not in self._marker_styles:
+                self._marker_styles.add(entity)
+                color, shape = _MARKERS[event.kind]
+                self._static(
+                    entity,
+                    rr.SeriesPoints(
+                        names=[f"{event.controller} {event.kind}"],
+                        colors=[color],
+                        markers=[shape],
+                        marker_sizes=[5.0],
+                    ),
+                )
+            value = event.detail.get("measured")
+            value = float(value) if isinstance(value, int | float) else 0.0
+            self.rec.log(entity, rr.Scalars([value]))
         self.rec.reset_time()
 
 

@@ -23,12 +23,20 @@ no flow sensor), in the expiratory phase only, after the lockout (refractory tim
 the cycle:
 
 - pressure: the measured airway pressure falls more than ``pressure_trigger_mbar`` below PEEP;
-- flow: the estimated patient flow exceeds ``flow_trigger_lpm`` (L/min) for
-  ``trigger_samples`` consecutive samples. The patient flow is the hose flow that
+- flow: the *effort flow* exceeds ``flow_trigger_lpm`` (L/min) for ``trigger_samples``
+  consecutive samples. The patient flow q is the hose flow that
   :class:`hil.flow_estimate.FlowEstimator` estimates from the outlet pressure, the hose model and
   the measured pressure, minus the leak, which :class:`LeakEstimate` learns from the volume
   balance of each breath (what goes into the circuit and does not stay in the lung left through
-  the leak).
+  the leak), low-passed over ``flow_filter_s``. The effort flow is q minus what a passive lung
+  would exhale: with the airway at PEEP a passive lung obeys ``R q = -(V - V_rest)/C``, i.e. q is
+  linear in the volume V (here the integral of q since the breath's start), ``q = a V + b``; an
+  effort adds Pmus/R to it. ``a`` and ``b`` are fitted by least squares on the samples of the
+  lockout after the fall (the patient is passive then), and the effort flow is
+  ``q - (a V + b)``, about Pmus/R. A plain threshold on q misses the start of an effort while
+  the lung still empties: on ``pediatric-effort-5`` (R C = 0.5 s) the flow is still -3.4 L/min
+  when the next effort begins, and a +1 L/min threshold triggered 218 ms (median) after the
+  onset; on the effort flow, see ``hil benchmark spontaneous``.
 
 Which trigger is the default, and why: flow, at 1 L/min. In an open circuit with a blower that
 holds PEEP, an effort draws flow at almost constant pressure: on ``pediatric`` (R = 50 mbar s/L)
@@ -45,6 +53,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from drivers.errors import ConfigError
 
 MODES = ("pc", "pc-ac", "psv")
@@ -54,6 +64,13 @@ SEDATED = "pc"
 BACKUP_RATE_FRACTION = 2.0 / 3.0
 # Default maximum inspiratory time of pressure support: this many times the scenario's Ti.
 MAX_TI_FACTOR = 1.5
+
+# The lung fit of the flow trigger: samples in chunks of CHUNK_S; the chunks within
+# EFFORT_GUARD_S before a trigger are left out (the effort that triggered had begun); each
+# breath's evidence weighs LUNG_FORGET times the one before.
+CHUNK_S = 0.05
+EFFORT_GUARD_S = 0.4
+LUNG_FORGET = 0.7
 
 # Event codes of BreathCycler.update (0: nothing happened this tick).
 NONE, TRIGGER, BACKUP, CYCLE = 0, 1, 2, 3
@@ -77,6 +94,10 @@ class VentilationMode:
     trigger_samples
         Consecutive samples the flow must exceed the threshold (default 3 = 6 ms): one noisy
         sample of the estimate is no effort.
+    flow_filter_s
+        Time constant of the first-order low-pass on the estimated patient flow, s (default
+        0.02): the estimate carries the sensor's noise divided by the hose resistance (0.02 mbar
+        over 1 mbar s/L: 1.2 L/min per sample); 20 ms takes it to about a quarter.
     lockout_s
         Refractory time after the cycle (end of inspiration) during which no trigger is
         accepted, s (default 0.3): the expiratory flow transient is no effort.
@@ -97,6 +118,7 @@ class VentilationMode:
     pressure_trigger_mbar: float = 0.0
     flow_trigger_lpm: float = 1.0
     trigger_samples: int = 3
+    flow_filter_s: float = 0.02
     lockout_s: float = 0.3
     backup_rate_per_min: float | None = None
     cycle_percent: float = 25.0
@@ -119,6 +141,7 @@ class VentilationMode:
         check("flow", self.flow_trigger_lpm, 0, 60, "L/min", "--trigger-flow")
         check("samples", self.trigger_samples, 1, 100, "samples", "trigger_samples")
         check("lockout", self.lockout_s, 0, 5, "s", "--trigger-lockout")
+        check("filter", self.flow_filter_s, 0, 1, "s", "flow_filter_s")
         check("backup", self.backup_rate_per_min, 1, 150, "1/min", "--backup-rate")
         check("cycle", self.cycle_percent, 1, 90, "%", "--cycle-percent")
         check("max ti", self.max_inspiratory_s, 0.1, 10, "s", "--max-inspiratory-time")
@@ -252,7 +275,19 @@ class BreathCycler:
         self.q_trigger = mode.flow_trigger_lpm / 60.0 if mode.flow_trigger_lpm else math.inf
         self.trigger_samples = mode.trigger_samples
         self.cycle_fraction = mode.cycle_percent / 100.0
+        tau = mode.flow_filter_s
+        self.alpha = 1.0 - math.exp(-profile.ts / tau) if tau > 0 else 1.0
+        self.ts = profile.ts
+        # the passive fit's window: from the end of the fall + 50 ms to the end of the lockout
+        self.fit_from = self.n_f + round(0.02 / profile.ts)
         self.leak = LeakEstimate()
+        self.q_filtered = 0.0
+        self.a = self.b = self.c = 0.0  # the passive expiration q = a V + c y + b
+        self.lung: tuple[float, float] | None = None  # (a, c) pooled over the breaths
+        self.lung_m = np.zeros((2, 2))
+        self.lung_r = np.zeros(2)
+        self.chunk_samples = max(1, round(CHUNK_S / profile.ts))
+        self.guard_chunks = math.ceil(EFFORT_GUARD_S / CHUNK_S)
         self.apnoea = False
         self.q_patient = math.nan
         self.start_breath(BACKUP)
@@ -268,6 +303,14 @@ class BreathCycler:
         self.psv_breath = self.psv and kind == TRIGGER and not self.apnoea
         self.level = self.peep  # PSV: target at the cycle, from which it falls
         self.target = self.profile[0]
+        self.volume = 0.0  # integral of the patient flow since the start, L
+        # this breath's passive window (the lockout): samples, sums of (V, y) and of q
+        self.win_n = 0
+        self.win_x = np.zeros(2)
+        self.win_q = 0.0
+        self.chunks: list = []
+        self.chunk = [0, np.zeros(2), 0.0, np.zeros((2, 2)), np.zeros(2)]
+        self.effort_q = math.nan
 
     def _psv_target(self, phase: int) -> float:
         if self.inspiring:
@@ -278,6 +321,49 @@ class BreathCycler:
         if after >= self.n_f:
             return self.peep
         return self.level - (self.level - self.peep) * after / self.n_f
+
+    def _fit_intercept(self) -> None:
+        """End of the lockout: this breath's ``b`` from its passive samples, with the lung's
+        ``a`` and ``c`` of the breaths before (no estimate yet: the effort flow is q itself)."""
+        n, sx, sq = self.win_n, self.win_x, self.win_q
+        self.effort_q = 0.0  # the window's mean residual, by construction
+        if self.lung is None or n == 0:
+            self.a = self.b = self.c = 0.0
+            return
+        self.a, self.c = self.lung
+        self.b = (sq - self.a * sx[0] - self.c * sx[1]) / n
+
+    def _chunk_end(self) -> None:
+        """Close a chunk of the expiration's samples (kept for the lung fit, see
+        :meth:`_fit_lung`)."""
+        if self.chunk[0]:
+            self.chunks.append(self.chunk)
+        self.chunk = [0, np.zeros(2), 0.0, np.zeros((2, 2)), np.zeros(2)]
+
+    def _fit_lung(self) -> None:
+        """A breath ends: its expiration's samples, but for the last :data:`EFFORT_GUARD_S`
+        before the trigger (the effort that triggered had begun), join the pooled fixed-effects
+        least squares of ``q - mean = a (V - mean) + c (y - mean)`` over the last breaths
+        (forgetting factor :data:`LUNG_FORGET`). ``a = -1/(R C)``, ``c = 1/R``: a result
+        that is no lung's (R outside 0.5 to 500 mbar s/L, R C outside 10 ms to 10 s) is not
+        used."""
+        keep = self.chunks[: max(0, len(self.chunks) - self.guard_chunks)]
+        self.chunks = []
+        n = sum(c[0] for c in keep)
+        if n < 20:
+            return
+        sx = sum(c[1] for c in keep)
+        sq = sum(c[2] for c in keep)
+        sxx = sum(c[3] for c in keep)
+        sxq = sum(c[4] for c in keep)
+        self.lung_m = LUNG_FORGET * self.lung_m + (sxx - np.outer(sx, sx) / n)
+        self.lung_r = LUNG_FORGET * self.lung_r + (sxq - sx * sq / n)
+        try:
+            a, c = (float(v) for v in np.linalg.solve(self.lung_m, self.lung_r))
+        except np.linalg.LinAlgError:
+            return
+        if 0.002 < c < 2.0 and a < 0.0 and 0.01 < -1.0 / a < 10.0:
+            self.lung = (a, c)
 
     def observe_startup(self, y: float, q_hose: float) -> None:
         """A tick of the start-up at PEEP: its flow is leak (after the lung filled)."""
@@ -292,8 +378,11 @@ class BreathCycler:
         :data:`BACKUP`: this tick is sample 0 of a new breath; :data:`CYCLE`: inspiration ended
         at this tick); :attr:`target` is this tick's target."""
         phase = self.phase + 1
-        q = q_hose - self.leak.flow(y)
-        self.q_patient = q
+        q_raw = q_hose - self.leak.flow(y)
+        if q_raw == q_raw:
+            self.q_filtered += self.alpha * (q_raw - self.q_filtered)
+            self.volume += q_raw * self.ts
+        q = self.q_patient = self.q_filtered if q_raw == q_raw else q_raw
         event = NONE
         if self.inspiring:
             if self.psv_breath:
@@ -310,8 +399,24 @@ class BreathCycler:
                 self.inspiring = False
                 self.cycle_phase = phase
                 event = CYCLE
-        elif phase - self.cycle_phase >= self.lockout:
-            if q > self.q_trigger:
+        elif phase - self.cycle_phase < self.lockout:
+            if phase - self.cycle_phase >= self.fit_from and q_raw == q_raw:
+                self.win_n += 1
+                self.win_x += (self.volume, y)
+                self.win_q += q_raw
+            if phase - self.cycle_phase == self.lockout - 1:
+                self._fit_intercept()
+        else:
+            if q_raw == q_raw:
+                # the residual of the passive model, low-passed like the flow (the model and
+                # the flow must be filtered alike, or the lag of a fast expiration is an effort)
+                residual = q_raw - (self.a * self.volume + self.c * y + self.b)
+                if self.lung is None:
+                    self.effort_q = q
+                else:
+                    self.effort_q += self.alpha * (residual - self.effort_q)
+            effort_q = self.effort_q
+            if effort_q > self.q_trigger:
                 self.flow_count += 1
             else:
                 self.flow_count = 0
@@ -319,7 +424,19 @@ class BreathCycler:
                 event = TRIGGER
             elif phase >= self.backup:
                 event = BACKUP
+        if not self.inspiring and phase - self.cycle_phase >= self.fit_from and q_raw == q_raw:
+            x = np.array((self.volume, y))
+            chunk = self.chunk
+            chunk[0] += 1
+            chunk[1] += x
+            chunk[2] += q_raw
+            chunk[3] += np.outer(x, x)
+            chunk[4] += x * q_raw
+            if chunk[0] == self.chunk_samples:
+                self._chunk_end()
         if event == TRIGGER or event == BACKUP:
+            self._chunk_end()
+            self._fit_lung()
             self.leak.close()
             self.start_breath(event)
         else:
