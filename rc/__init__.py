@@ -60,6 +60,7 @@ from rc.frf import FRF, Multisine, estimate_frf, mean_frf, multisine
 from rc.profile import DEFAULT_RISE_TIME_S, BreathProfile
 from rc.qfilter import QFilter, design_q
 from rc.stability import StabilityMargin, auto_cutoff, condition_values, stability_margin
+from rc.triggered import TriggeredRepetitiveController
 from rc.zpetc import LearningFilter, split_zeros, zero_damping, zpetc
 
 __version__ = "0.1.0"
@@ -84,6 +85,7 @@ __all__ = [
     "RCParameterError",
     "RepetitiveController",
     "StabilityMargin",
+    "TriggeredRepetitiveController",
     "auto_cutoff",
     "band_errors",
     "condition_values",

@@ -153,6 +153,59 @@ class IntegralController:
         return u
 
 
+def _configure_memory_loop(
+    ctl,
+    design,
+    gain: float | None,
+    u_min: float,
+    u_max: float,
+    initial_command: float,
+    windup_band: float,
+    first_period_gain: float,
+) -> None:
+    """Validate and set what every memory-loop controller shares (:class:`RepetitiveController`,
+    :class:`rc.triggered.TriggeredRepetitiveController`): gains, limits, the windup band, and
+    ``L_c`` (normalised direct-form-II-transposed coefficients as python floats, for a fast
+    scalar IIR) and ``Q_c`` from ``design``. A bad value raises
+    :class:`~rc.errors.RCParameterError` naming the parameter."""
+    ctl.first_period_gain = finite_number("first_period_gain", first_period_gain)
+    if not 0.0 < ctl.first_period_gain <= 1.0:
+        raise RCParameterError("first_period_gain", first_period_gain, "0 < gain <= 1")
+    if gain is None:  # the gain the FRFs were measured with, so L inverts the right loop
+        gain = getattr(design, "integral_gain", INTEGRAL_GAIN)
+    ctl.gain = finite_number("gain", gain)
+    if ctl.gain <= 0:
+        raise RCParameterError("gain", gain, "a finite number > 0")
+    ctl.u_min, ctl.u_max = _limits(u_min, u_max)
+    ctl.initial_command = min(
+        max(finite_number("initial_command", initial_command), ctl.u_min), ctl.u_max
+    )
+    ctl.windup_band = finite_number("windup_band", windup_band)
+    if ctl.windup_band < 0:
+        raise RCParameterError("windup_band", windup_band, "a number of mbar >= 0")
+    ctl._state_min = ctl.u_min - ctl.windup_band
+    ctl._state_max = ctl.u_max + ctl.windup_band
+    b = np.asarray(design.learning_b, dtype=float)
+    a = np.asarray(design.learning_a, dtype=float)
+    if a.ndim != 1 or b.ndim != 1 or a.size < 1 or b.size < 1 or a[0] == 0.0:
+        raise RCParameterError("learning_a", a.tolist(), "1-D coefficients with a[0] != 0")
+    q = np.asarray(design.q_taps, dtype=float)
+    if q.ndim != 1 or q.size % 2 != 1:
+        raise RCParameterError(
+            "q_taps", f"{q.size} taps", "an odd number of FIR taps (order 2 p_q)"
+        )
+    ctl.preview = integer("preview", design.preview, minimum=0)
+    ctl.p_q = (q.size - 1) // 2
+    # Normalised direct-form-II-transposed coefficients as python floats (fast scalar IIR).
+    ctl._b = [float(v) / float(a[0]) for v in b]
+    ctl._a = [float(v) / float(a[0]) for v in a]
+    n_state = max(len(ctl._b), len(ctl._a)) - 1
+    ctl._b += [0.0] * (n_state + 1 - len(ctl._b))
+    ctl._a += [0.0] * (n_state + 1 - len(ctl._a))
+    ctl._n_state = n_state
+    ctl._q_rev = np.ascontiguousarray(q[::-1])
+
+
 class RepetitiveController:
     """Integral feedback plus the add-on memory loop ``R = L z^-N Q (1 - z^-N Q)^-1``.
 
@@ -228,42 +281,9 @@ class RepetitiveController:
         windup_band: float = DEFAULT_WINDUP_BAND,
         first_period_gain: float = DEFAULT_FIRST_PERIOD_GAIN,
     ):
-        self.first_period_gain = finite_number("first_period_gain", first_period_gain)
-        if not 0.0 < self.first_period_gain <= 1.0:
-            raise RCParameterError("first_period_gain", first_period_gain, "0 < gain <= 1")
-        if gain is None:  # the gain the FRFs were measured with, so L inverts the right loop
-            gain = getattr(design, "integral_gain", INTEGRAL_GAIN)
-        self.gain = finite_number("gain", gain)
-        if self.gain <= 0:
-            raise RCParameterError("gain", gain, "a finite number > 0")
-        self.u_min, self.u_max = _limits(u_min, u_max)
-        self.initial_command = min(
-            max(finite_number("initial_command", initial_command), self.u_min), self.u_max
+        _configure_memory_loop(
+            self, design, gain, u_min, u_max, initial_command, windup_band, first_period_gain
         )
-        self.windup_band = finite_number("windup_band", windup_band)
-        if self.windup_band < 0:
-            raise RCParameterError("windup_band", windup_band, "a number of mbar >= 0")
-        self._state_min = self.u_min - self.windup_band
-        self._state_max = self.u_max + self.windup_band
-        b = np.asarray(design.learning_b, dtype=float)
-        a = np.asarray(design.learning_a, dtype=float)
-        if a.ndim != 1 or b.ndim != 1 or a.size < 1 or b.size < 1 or a[0] == 0.0:
-            raise RCParameterError("learning_a", a.tolist(), "1-D coefficients with a[0] != 0")
-        q = np.asarray(design.q_taps, dtype=float)
-        if q.ndim != 1 or q.size % 2 != 1:
-            raise RCParameterError(
-                "q_taps", f"{q.size} taps", "an odd number of FIR taps (order 2 p_q)"
-            )
-        self.preview = integer("preview", design.preview, minimum=0)
-        self.p_q = (q.size - 1) // 2
-        # Normalised direct-form-II-transposed coefficients as python floats (fast scalar IIR).
-        self._b = [float(v) / float(a[0]) for v in b]
-        self._a = [float(v) / float(a[0]) for v in a]
-        n_state = max(len(self._b), len(self._a)) - 1
-        self._b += [0.0] * (n_state + 1 - len(self._b))
-        self._a += [0.0] * (n_state + 1 - len(self._a))
-        self._n_state = n_state
-        self._q_rev = np.ascontiguousarray(q[::-1])
         self._w_len = self.preview + 1
         self._clamp_len = self.preview + 2
         self._learning_enabled = True

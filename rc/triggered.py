@@ -1,0 +1,398 @@
+"""The triggered repetitive controller: a memory indexed by the time since the breath's start.
+
+A breathing patient triggers breaths at varying intervals, so the memory of
+:class:`rc.controllers.RepetitiveController` (one period of N samples, a ring) lines up with the
+wrong samples. :class:`TriggeredRepetitiveController` keeps the same integral loop, the same
+learning filter ``L = z^P L_c`` and robustness filter ``Q = z^p_q Q_c`` from the paper's design,
+but learns trial by trial (iterative learning control) on the time-since-trigger axis
+``tau = 0, 1, ..., M - 1`` (M = ``memory_samples``), each breath from that breath's own error.
+
+Timing (Ts = 2 ms) as in :mod:`rc.controllers`: at tick ``k`` the loop holds ``r[k]`` and
+``y[k]``, :meth:`~TriggeredRepetitiveController.step` returns ``u[k]``. At the tick a breath
+starts (a trigger or a backup breath) the loop calls
+:meth:`~TriggeredRepetitiveController.start_breath` before that tick's ``step``.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+
+from rc._checks import integer
+from rc.controllers import (
+    DEFAULT_FIRST_PERIOD_GAIN,
+    DEFAULT_U_MAX,
+    DEFAULT_WINDUP_BAND,
+    _configure_memory_loop,
+)
+from rc.errors import RCParameterError
+
+
+class TriggeredRepetitiveController:
+    """Integral feedback plus a memory loop learned per breath on the time since its start.
+
+    Parameters
+    ----------
+    design
+        As for :class:`~rc.controllers.RepetitiveController`: ``learning_b``, ``learning_a``
+        (``L_c``), ``preview`` (P, ``L = z^P L_c``), ``q_taps`` (``Q_c``, ``2 p_q + 1`` taps),
+        optionally ``integral_gain``: an :class:`rc.design.RCDesign`.
+    memory_samples
+        M, the longest breath the memory learns, samples of Ts (e.g. the backup period, or 1.5
+        times the expected breath). ``M >= P + p_q``.
+    gain, u_min, u_max, initial_command, windup_band, first_period_gain
+        As for :class:`~rc.controllers.RepetitiveController` (integral gain per sample; command
+        limits, mbar; ``u[-1]``, mbar; how far the integrator state may leave the limits, mbar;
+        the learning gain of the first M learned samples after :meth:`reset` or a cleared
+        :meth:`set_period`).
+    min_trial_samples
+        A breath shorter than this is not learned from (a double trigger): default
+        ``max(P + p_q + 1, M // 4)`` samples; at most M.
+
+    Notes
+    -----
+    **What is computed.** Write ``T_j`` for the tick breath j started, ``n_j`` for its length,
+    and ``s[i] = w[i] + (L e)[i]`` for the memory's input (the output plus the learned
+    correction, ``(L e)[i] = (L_c e)[i + P]``: known at tick ``i + P``), as in the fixed RC,
+    on the real-time axis: the learning filter runs continuously, unreset at a trigger. In
+    breath ``j + 1``, at ``tau = k - T_{j+1} < M``::
+
+        w[k] = sum_m qc[m] s[T_j + tau + p_q - m]      (= Q s of breath j at tau)   if tau < V_j
+        w[k] = W(tau)                                   (kept: the last output there) otherwise
+
+    and ``w = 0`` for ``tau >= M`` (beyond the memory: the integral loop alone). ``W(tau)`` is the
+    last output given at ``tau``. The positions breath j learned are
+    ``tau < V_j = n_j - P - p_q``: Q's window then holds ``s`` of breath j only up to samples
+    whose ``L e`` used breath j's own errors (``tau + p_q + P < n_j``). That is the ILC update
+    ``W_{j+1} = Q (W_j + L e_j)`` on the breath's own data, applied where the breath covers it,
+    ``W_{j+1} = W_j`` elsewhere:
+
+    - a breath shorter than the memory learns its first ``n_j - P - p_q`` samples and keeps
+      the rest of the memory from before; one longer than the memory learns all of it (and
+      the tail beyond M gets no correction);
+    - a breath shorter than ``min_trial_samples`` (a double trigger) is not learned at all:
+      the next breath replays the memory as it was, sample for sample;
+    - a breath of exactly M samples (the memory length is the backup period and this was a
+      backup breath, or every breath of a regular patient) is learned over all M samples
+      across its end, as the fixed RC does: its last ``P + p_q`` samples use the first errors
+      of the next breath, since the next breath started where every such breath ends. With
+      every breath M samples long this *is* ``RepetitiveController(design, M)``, tick for
+      tick (the same floating-point operations; tested to be identical).
+
+    Why keep rather than learn the edge, and why this left edge: ``s`` carries sensor noise
+    amplified by ``L`` (about 100 mbar rms with the shipped design and 0.02 mbar of noise)
+    that only Q's convolution over a *contiguous* stretch of ``s`` removes (w: 0.16 mbar rms).
+    A Q window over spliced ``s`` (learned samples next to kept or zero ones) passes it: 2 mbar
+    rms, up to 15 mbar, in w. So every Q window here is over ``s`` contiguous in real time (at
+    the left edge, the samples before the trigger; the learning filter is not reset), and a
+    position not learned keeps its last *output* (Q-smoothed already) instead of a spliced
+    ``s``. Zero-padding e before ``L`` at the edge instead (freeze style) gives the step
+    response of ``L`` (``|L|`` 67 at 23 Hz) on the error at the edge.
+
+    **Stability and convergence for varying lengths.** Let ``W*`` be the memory that
+    removes the part of the error that repeats on the time-since-trigger axis,
+    ``W* = Q (W* + L e*)``. On a position learned by breath j the deviation
+    ``D = W - W*`` evolves as ``D_{j+1} = Q (1 - L T) D_j`` (the lifted error map of the
+    design, T the closed integral loop), on a kept one ``D_{j+1} = D_j``. In the frequency
+    domain ``|Q (1 - T L)| <= gamma < 1`` (the design's stability condition, ``gamma`` its
+    margin, 0.178 for the shipped design): on the positions every breath covers,
+    ``tau < n_min - P - p_q``, the deviation contracts by ``gamma`` per breath whatever the
+    lengths (up to the trial-edge terms Q and L reach across, ``P + p_q`` samples, and the
+    plant's state at the trigger, which varies with the previous breath: part of the floor).
+    Positions covered only by longer breaths are updated only on those breaths: they contract
+    by ``gamma`` per covering breath, slower per breath but still to the same floor. Kept
+    positions never grow (factor 1), so no length sequence makes the memory diverge; beyond M,
+    and before a breath's first learned output, the integral loop alone acts, whose stability
+    does not depend on the memory. ``tests/test_rc_triggered.py`` checks it numerically: the
+    lifted map's norm (an independent matrix computation) against ``gamma``, and the
+    breath-by-breath contraction of a simulated run with 15 % length variability.
+    The soft start (``first_period_gain`` g) learns the first M samples with ``g L``: stable
+    for any ``0 < g <= 1`` where ``|Q| <= 1``, as for the fixed RC. :meth:`freeze` stops every
+    new error from entering (``s = w``: a frozen memory is smoothed by Q once per breath on
+    the learned positions, kept elsewhere); beyond the windup band a sample is replayed from
+    the previous breath's ``s`` at the same position (as the fixed RC does), or, where that
+    breath did not reach, not learned.
+
+    The floor is set by what does not repeat on the time-since-trigger axis: the plant's
+    state at the trigger (the previous breath's length), the patient's effort, noise, and the
+    first ``d`` samples after each trigger, which no command after the trigger can reach (the
+    fixed RC anticipates them because its next breath always comes at N).
+
+    No allocation per step: preallocated buffers, python floats for the IIR, one ``np.dot``;
+    :meth:`start_breath` does ``O(M)`` work (rotating three breath buffers).
+    """
+
+    def __init__(
+        self,
+        design,
+        memory_samples: int,
+        gain: float | None = None,
+        u_min: float = 0.0,
+        u_max: float = DEFAULT_U_MAX,
+        initial_command: float = 0.0,
+        windup_band: float = DEFAULT_WINDUP_BAND,
+        first_period_gain: float = DEFAULT_FIRST_PERIOD_GAIN,
+        min_trial_samples: int | None = None,
+    ):
+        _configure_memory_loop(
+            self, design, gain, u_min, u_max, initial_command, windup_band, first_period_gain
+        )
+        self._w_len = self.preview + 1
+        self._clamp_len = self.preview + 2
+        self._rt_len = self.preview + self.p_q + 1  # real-time s, for a new breath's prefix
+        self._min_trial_arg = min_trial_samples
+        self._allocate(integer("memory_samples", memory_samples, minimum=1))
+        self.reset()
+
+    # -- configuration ---------------------------------------------------------------------------
+    def _check_memory(self, m: int) -> None:
+        if self.preview + self.p_q > m or self.p_q + 1 > m:
+            raise RCParameterError(
+                "memory_samples",
+                m,
+                f"M >= preview + p_q = {self.preview} + {self.p_q} = {self.preview + self.p_q}"
+                f" (and M > p_q)",
+                "the memory is too short for the preview of L plus the forward shift of Q",
+            )
+
+    def _allocate(self, m: int) -> None:
+        self._check_memory(m)
+        if self._min_trial_arg is None:
+            min_trial = max(self.preview + self.p_q + 1, m // 4)
+        else:
+            min_trial = integer("min_trial_samples", self._min_trial_arg, minimum=1)
+            if min_trial > m:
+                raise RCParameterError(
+                    "min_trial_samples", min_trial, f"1 to memory_samples = {m} samples"
+                )
+        self.min_trial_samples = min_trial
+        self.period_samples = m
+        width = m + 2 * self.p_q  # positions -p_q .. M + p_q - 1 of one breath's s
+        self._bufs = [np.zeros(width) for _ in range(3)]
+        self._wmem = np.zeros(m)
+
+    @property
+    def memory_samples(self) -> int:
+        """M, samples of Ts the memory holds (same as ``period_samples``)."""
+        return self.period_samples
+
+    @property
+    def period(self) -> int:
+        return self.period_samples
+
+    @property
+    def sample_in_breath(self) -> int:
+        """Ticks since the current breath started (the next step's ``tau``)."""
+        return self._k - self._t_cur
+
+    @property
+    def frozen(self) -> bool:
+        return not self._learning_enabled
+
+    def reset(self) -> None:
+        """Initial state: command ``initial_command``, memory and filter states zero, learning,
+        a breath starting at the next step (as if the one before were M samples of zeros)."""
+        m = self.period_samples
+        self._u = self.initial_command
+        self._ec_prev = 0.0
+        self._state = [0.0] * self._n_state
+        for buf in self._bufs:
+            buf[:] = 0.0
+        self._wmem[:] = 0.0
+        self._s_rt = [0.0] * self._rt_len
+        self._w_hist = [0.0] * self._w_len
+        self._clamp_hist = [False] * self._clamp_len
+        self._k = 0
+        # Three breaths' s, oldest first: the one before the previous (its s at the same tau is
+        # what a clamped sample replays), the previous (what this breath's memory plays), this.
+        self._buf_pp, self._buf_prev, self._buf_cur = self._bufs
+        self._t_pp, self._t_prev, self._t_cur = -2 * m, -m, 0
+        self._n_pp = self._n_prev = m
+        self._learned_below = m
+        self._learning_enabled = True
+        self._soft_left = m
+        self.breaths_started = 0
+        self.breaths_learned = 0
+        self.saturated = False
+        self.rc_output = 0.0
+        self.learning = True
+
+    def freeze(self) -> None:
+        """Stop learning: no new error enters the memory; it keeps its output (see Notes)."""
+        self._learning_enabled = False
+
+    def resume(self) -> None:
+        """Learn from new errors again."""
+        self._learning_enabled = True
+
+    def start_breath(self) -> None:
+        """A new breath starts at the next :meth:`step` (a trigger or a backup breath).
+
+        Ends the breath in progress (its length: the steps since the last start), decides which
+        positions it taught (Notes) and starts the time since the breath's start at 0. A call
+        with no step since the last start does nothing.
+        """
+        k = self._k
+        n = k - self._t_cur
+        if n <= 0:
+            return
+        m, p_q, preview = self.period_samples, self.p_q, self.preview
+        new = self._buf_pp
+        self._buf_pp, self._t_pp, self._n_pp = self._buf_prev, self._t_prev, self._n_prev
+        self._buf_prev, self._t_prev, self._n_prev = self._buf_cur, k - n, n
+        self._buf_cur, self._t_cur = new, k
+        # The new breath's s before its start (Q's left edge): contiguous real-time s. Those
+        # already written (i < k - P) come from the real-time ring, the last P as they come.
+        new[:] = 0.0
+        s_rt, rt_len = self._s_rt, self._rt_len
+        for i in range(max(k - p_q, -preview), k - preview):
+            new[i - k + p_q] = s_rt[i % rt_len]
+        if n == m:
+            learned = m  # learned across its end, as the fixed RC (Notes)
+        elif n < self.min_trial_samples:
+            learned = 0
+        else:
+            learned = min(max(n - preview - p_q, 0), m)
+        self._learned_below = learned
+        self.breaths_started += 1
+        self.breaths_learned += learned > 0
+
+    def set_period(self, period_samples: int, policy: Literal["clear", "keep"] = "clear") -> None:
+        """A new memory length M (the backup rate or the expected breath changed).
+
+        Parameters
+        ----------
+        period_samples
+            New M, samples; ``preview + p_q <= M`` else :class:`~rc.errors.RCParameterError`.
+        policy
+            ``"clear"`` (default): keep the integrator and the learning filter's state, empty
+            the memory (the integral loop alone acts until it relearns; the first M learned
+            samples at ``first_period_gain`` again). ``"keep"``: keep what was learned at each
+            time since the breath's start, ``tau < min(old M, new M)``; the rest is empty. The
+            memory is indexed by time, not by phase, so the inspiration, which does not
+            stretch with the rate, keeps its correction.
+
+        Notes
+        -----
+        Reallocates the memory (this is not a per-step operation).
+        """
+        m_new = integer("memory_samples", period_samples, minimum=1)
+        if policy not in ("clear", "keep"):
+            raise RCParameterError("policy", policy, "'clear' or 'keep'")
+        self._check_memory(m_new)
+        if self._min_trial_arg is not None and self._min_trial_arg > m_new:
+            raise RCParameterError(
+                "min_trial_samples", self._min_trial_arg, f"1 to memory_samples = {m_new} samples"
+            )
+        m_old = self.period_samples
+        old = (self._buf_pp, self._buf_prev, self._buf_cur)
+        wmem_old = self._wmem
+        self._allocate(m_new)
+        self._buf_pp, self._buf_prev, self._buf_cur = self._bufs
+        if policy == "clear":
+            self._soft_left = m_new
+            self._learned_below = 0
+            return
+        keep = min(m_old, m_new) + 2 * self.p_q
+        for new, was in zip(self._bufs, old, strict=True):
+            new[:keep] = was[:keep]
+        self._wmem[: min(m_old, m_new)] = wmem_old[: min(m_old, m_new)]
+        self._learned_below = min(self._learned_below, m_new)
+
+    # -- the control step ------------------------------------------------------------------------
+    def step(self, target: float, measured: float) -> float:
+        """One control tick: return the blower command ``u[k]``, mbar, clamped to the limits."""
+        e = target - measured
+        # Integral feedback; its state may leave the command limits by the windup band.
+        v = self._u + self.gain * self._ec_prev
+        if v > self._state_max:
+            v = self._state_max
+            clamped = True  # beyond the band: the memory must not learn from this command
+        elif v < self._state_min:
+            v = self._state_min
+            clamped = True
+        else:
+            clamped = False
+        self._u = v
+        u = self.u_max if v > self.u_max else (self.u_min if v < self.u_min else v)
+        self.saturated = u != v
+
+        # x[k] = (L_c e)[k], direct form II transposed (the same operations as the fixed RC's
+        # step, kept inline: a call per tick costs more than the filter); frozen: zero error.
+        if not self._learning_enabled:
+            e_learn = 0.0
+        elif self._soft_left:  # the first M learned samples: a fraction of the error
+            self._soft_left -= 1
+            e_learn = self.first_period_gain * e
+        else:
+            e_learn = e
+        b, a, z = self._b, self._a, self._state
+        x = b[0] * e_learn + (z[0] if self._n_state else 0.0)
+        for j in range(self._n_state - 1):
+            z[j] = b[j + 1] * e_learn + z[j + 1] - a[j + 1] * x
+        if self._n_state:
+            z[-1] = b[-1] * e_learn - a[-1] * x
+
+        k = self._k
+        preview, p_q = self.preview, self.p_q
+        clamp_hist = self._clamp_hist
+        clamp_hist[k % self._clamp_len] = clamped
+        i = k - preview
+        # s[i]'s correction reaches the blower through u[i+1]: learn only if that command's
+        # integrator state was inside the band (known here when P >= 1).
+        gate = clamp_hist[(i + 1) % self._clamp_len] if preview >= 1 else clamped
+        learn = self._learning_enabled and not gate
+        tau = k - self._t_cur
+        m = self.period_samples
+        if preview == 0:
+            w = self._output(tau, m)  # s[k] needs w[k]; w needs s up to k - 1 only
+            self._w_hist[0] = w
+        if gate:
+            s_i = self._replay(i)
+        else:
+            s_i = self._w_hist[i % self._w_len] + x
+        self._s_rt[i % self._rt_len] = s_i
+        # s[i] into every breath buffer whose positions -p_q .. M + p_q - 1 hold it.
+        width = m + 2 * p_q
+        j = i - self._t_cur + p_q
+        if 0 <= j < width:
+            self._buf_cur[j] = s_i
+        j = i - self._t_prev + p_q
+        if 0 <= j < width:
+            self._buf_prev[j] = s_i
+        j = i - self._t_pp + p_q
+        if 0 <= j < width:
+            self._buf_pp[j] = s_i
+        if preview != 0:
+            w = self._output(tau, m)
+            self._w_hist[k % self._w_len] = w
+        self._ec_prev = e + w
+        self._k = k + 1
+        self.rc_output = w
+        self.learning = learn
+        return u
+
+    def _output(self, tau: int, m: int) -> float:
+        """w at ``tau`` of this breath: Q s of the previous breath where it learned, else kept."""
+        if tau >= m:
+            return 0.0
+        if tau < self._learned_below:
+            w = float(np.dot(self._q_rev, self._buf_prev[tau : tau + 2 * self.p_q + 1]))
+        else:
+            w = float(self._wmem[tau])
+        self._wmem[tau] = w
+        return w
+
+    def _replay(self, i: int) -> float:
+        """s[i] learning nothing from a clamped command: the breath before's s at the same
+        time since its start (the fixed RC's ``s[i - N]``), else ``w[i]``."""
+        if i >= self._t_cur:
+            tau, buf, n_before = i - self._t_cur, self._buf_prev, self._n_prev
+        elif i >= self._t_prev:
+            tau, buf, n_before = i - self._t_prev, self._buf_pp, self._n_pp
+        else:
+            return self._w_hist[i % self._w_len]
+        if tau < n_before and tau < self.period_samples + self.p_q:
+            return float(buf[tau + self.p_q])
+        return self._w_hist[i % self._w_len]
