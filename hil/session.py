@@ -354,8 +354,11 @@ def run_controller(
     if config is None:
         plant = run.build_plant()
         monitor = monitor_for(*plant_status_sources(plant))
-        # the direct loop's blower status is the plant's outlet pressure
-        tick = tick_for(monitor, lambda: plant.truth().p_out)
+        # the direct loop's blower status: the plant's outlet pressure at the status frame's
+        # resolution (what the rig's status reports)
+        from hil.flow_estimate import STATUS_RESOLUTION_MBAR as res
+
+        tick = tick_for(monitor, lambda: round(plant.truth().p_out / res) * res)
         return run_direct(plant, tick, log, n, seed=run.seed, monitor=monitor)
 
     from hil.rig import open_rig
@@ -394,7 +397,8 @@ def spontaneous_breaths(run: RunSpec, profile: BreathProfile, outlet_pressure):
                 where="--trigger-flow",
                 accepted="--trigger-flow 0 with a pressure trigger, in mode pc-ac",
             ) from None
-        estimator = FlowEstimator.for_scenario(run.scenario)
+        # the hose flow: the leak is the breath logic's to learn (hil.ventilation.LeakEstimate)
+        estimator = FlowEstimator.from_scenario(run.scenario, subtract_leak=False)
         step_estimate = estimator.step
 
         def hose_flow(y: float) -> float:

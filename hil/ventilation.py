@@ -69,6 +69,8 @@ MAX_TI_FACTOR = 1.5
 # EFFORT_GUARD_S before a trigger are left out (the effort that triggered had begun); each
 # breath's evidence weighs LUNG_FORGET times the one before.
 CHUNK_S = 0.05
+FIT_FROM_S = 0.15
+INTERCEPT_S = 0.1
 EFFORT_GUARD_S = 0.4
 LUNG_FORGET = 0.7
 
@@ -89,7 +91,7 @@ class VentilationMode:
         Pressure trigger sensitivity: a breath when the measured pressure falls this far below
         PEEP, mbar; 0 (default) turns it off.
     flow_trigger_lpm
-        Flow trigger: a breath when the estimated patient flow exceeds this, L/min (default 1);
+        Flow trigger: a breath when the estimated patient flow exceeds this, L/min (default 2);
         0 turns it off. At least one trigger must be on in ``pc-ac`` and ``psv``.
     trigger_samples
         Consecutive samples the flow must exceed the threshold (default 3 = 6 ms): one noisy
@@ -116,7 +118,7 @@ class VentilationMode:
 
     mode: str = SEDATED
     pressure_trigger_mbar: float = 0.0
-    flow_trigger_lpm: float = 1.0
+    flow_trigger_lpm: float = 2.0
     trigger_samples: int = 3
     flow_filter_s: float = 0.02
     lockout_s: float = 0.3
@@ -279,7 +281,10 @@ class BreathCycler:
         self.alpha = 1.0 - math.exp(-profile.ts / tau) if tau > 0 else 1.0
         self.ts = profile.ts
         # the passive fit's window: from the end of the fall + 50 ms to the end of the lockout
-        self.fit_from = self.n_f + round(0.02 / profile.ts)
+        # the lung fit from FIT_FROM_S after the cycle (the fall's transient left out), each
+        # breath's intercept over the last INTERCEPT_S of the lockout
+        self.fit_from = max(self.n_f, round(FIT_FROM_S / profile.ts))
+        self.intercept_from = max(self.fit_from, self.lockout - round(INTERCEPT_S / profile.ts))
         self.leak = LeakEstimate()
         self.q_filtered = 0.0
         self.a = self.b = self.c = 0.0  # the passive expiration q = a V + c y + b
@@ -400,7 +405,7 @@ class BreathCycler:
                 self.cycle_phase = phase
                 event = CYCLE
         elif phase - self.cycle_phase < self.lockout:
-            if phase - self.cycle_phase >= self.fit_from and q_raw == q_raw:
+            if phase - self.cycle_phase >= self.intercept_from and q_raw == q_raw:
                 self.win_n += 1
                 self.win_x += (self.volume, y)
                 self.win_q += q_raw

@@ -84,7 +84,7 @@ def add_ventilation_options(parser: argparse.ArgumentParser) -> None:
         "--trigger-flow",
         type=float,
         metavar="L/MIN",
-        help="flow trigger: estimated patient flow above this (default 1; 0: off)",
+        help="flow trigger: the effort flow (estimated patient flow beyond a passive expiration) above this, L/min (default 2; 0: off)",
     )
     group.add_argument(
         "--trigger-pressure",

@@ -30,6 +30,11 @@ BENCHMARKS = (
         "hil.benchmarks.design",
         "identification + design over K seeds on the shipped plant and variants",
     ),
+    (
+        "spontaneous",
+        "hil.benchmarks.spontaneous",
+        "integral, fixed-period RC and triggered RC on breathing patients",
+    ),
 )
 # Kept for callers that iterate the modules.
 BENCHMARK_MODULES = tuple(module for _, module, _ in BENCHMARKS)

@@ -1,0 +1,397 @@
+"""``hil benchmark spontaneous``: the three controllers on spontaneously breathing patients.
+
+The paper's three patients (``adult``, ``pediatric``, ``baby``) with efforts of 5 and 10 mbar and a
+15 % coefficient of variation of the effort rate (the shipped ``<patient>-effort-<A>`` scenarios),
+ventilated in assist/control pressure control (``hil run --mode pc-ac``: triggered by the
+patient, time-cycled, the paper's target profile restarted at each breath's start). The
+integral controller, the paper's fixed-period RC and the triggered RC
+(:class:`rc.TriggeredRepetitiveController`) run on the same patients and seeds.
+
+Reported per case (patient x effort x seed), per controller: the aligned error at the sensor and
+at the patient (:func:`hil.metrics.aligned_error`; "b30": the mean over breaths 26-30, one
+breath alone varies with its effort), the ratios integral / triggered RC and fixed RC /
+triggered RC, the asynchrony index and the trigger delay (median, from the effort's onset),
+and any safety fault (a run that faults is reported as such). The floor that the non-repeating
+part of the effort sets is given two ways: (1) *decomposition*: the integral loop's aligned error
+of breaths 10-30 split into its mean over the breaths (on the time-since-start axis: what repeats)
+and the rest; a controller that removed exactly the repeating part would leave the rest, whose
+aligned norm (median over the breaths) is the floor; (2) *zero variability*: the triggered RC on
+the same patient with the rate and amplitude variability set to 0 (every effort alike), which
+shows how much of its error the variability causes.
+
+``--safety-minutes M``: each patient with 5 and 10 mbar efforts, integral and triggered RC, M
+simulated minutes each: the alarms raised (a disconnection or occlusion here is a false alarm).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import time
+
+import numpy as np
+
+PATIENTS = ("adult", "pediatric", "baby")
+AMPLITUDES = (5, 10)
+CONTROLLERS = ("integral", "rc", "triggered-rc")
+N_PERIODS = 34  # nominal periods per run: 38 to 46 breaths at the shipped effort rates
+B30 = (26, 30)  # breaths (from 1) whose mean is the "breath 30" figure
+FLOOR_BREATHS = (10, 30)
+# Flow trigger sensitivity per patient, L/min: 2 on the R = 50 mbar s/L patients; the adult's
+# flows are ten times larger (R = 5) and so is the model error of the effort flow (1 to 2
+# L/min of a 60 L/min expiration): at 2 L/min half its breaths were auto-triggers, at 5 none.
+TRIGGER_LPM = {"adult": 5.0, "pediatric": 2.0, "baby": 2.0}
+TARGET_VS_INTEGRAL = 3.0
+TARGET_VS_RC = 2.0
+TARGET_DELAY_S = 0.1
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "spontaneous",
+        help="integral, fixed-period RC and triggered RC on breathing patients",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    from hil.commands._options import seed_value
+
+    parser.add_argument("--design", metavar="FILE", help="design file (default: the shipped one)")
+    parser.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 per case (default 3)")
+    parser.add_argument("--seed0", type=seed_value, default=0, help="first seed (default 0)")
+    parser.add_argument(
+        "--patients", default=",".join(PATIENTS), help="comma-separated (default all three)"
+    )
+    parser.add_argument(
+        "--safety-minutes",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="also run M simulated minutes per patient and effort and count the alarms",
+    )
+    parser.add_argument("--no-floor", action="store_true", help="skip the zero-variability runs")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.set_defaults(handler=spontaneous_command)
+
+
+def _mode(patient: str):
+    from hil.ventilation import VentilationMode
+
+    return VentilationMode(mode="pc-ac", flow_trigger_lpm=TRIGGER_LPM[patient])
+
+
+def _run(scenario, patient, kind, design, seed, n_periods, keep=False):
+    """One controller's run; (result, fault message or None)."""
+    from drivers.errors import SafetyFault
+    from hil.session import RunSpec, run_controller
+
+    spec = RunSpec(scenario, n_periods, seed, ventilation=_mode(patient))
+    try:
+        return run_controller(spec, kind, design, keep_samples=keep), None
+    except SafetyFault as exc:
+        return exc.run_result, str(exc)
+
+
+def _b30(values: np.ndarray) -> float | None:
+    lo, hi = B30
+    part = values[lo - 1 : hi]
+    return float(np.mean(part)) if part.size == hi - lo + 1 else None
+
+
+def decomposition_floor(result, n_nominal: int) -> dict[str, float | None]:
+    """The floor of the non-repeating part, from one run's samples (module docstring, (1)).
+
+    Breaths ``FLOOR_BREATHS`` of ``result`` (kept samples), each on its own time-since-start
+    axis: the repeating part is the mean error over the breaths at each time since the start
+    (over the breaths that reach it), the floor each breath's aligned norm of its error minus
+    that mean; returned: the median over the breaths, at the sensor and at the patient, mbar.
+    """
+    from hil.metrics import aligned_error
+
+    starts = result.breath_starts
+    lo, hi = FLOOR_BREATHS
+    if len(starts) < hi + 1:
+        return {"sensor": None, "patient": None}
+    out = {}
+    for where, channel in (("sensor", "measured"), ("patient", "p_aw")):
+        target, y = result.channel("target"), result.channel(channel)
+        errors = [
+            target[starts[b] : starts[b + 1]] - y[starts[b] : starts[b + 1]]
+            for b in range(lo - 1, hi)
+        ]
+        longest = max(e.size for e in errors)
+        padded = np.full((len(errors), longest), np.nan)
+        for i, e in enumerate(errors):
+            padded[i, : e.size] = e
+        mean = np.nanmean(padded, axis=0)
+        left = [aligned_error(e - mean[: e.size], n_nominal) for e in errors]
+        out[where] = float(np.median(left))
+    return out
+
+
+def run_case(patient: str, amplitude: int, seed: int, design, *, floor: bool = True) -> dict:
+    from hil.metrics import asynchrony_summary
+    from virtual_bench.scenarios import get_scenario, with_overrides
+
+    name = f"{patient}-effort-{amplitude}"
+    scenario = get_scenario(name)
+    n_nominal = scenario.samples_per_breath
+    case: dict = {"scenario": name, "patient": patient, "amplitude_mbar": amplitude, "seed": seed}
+    for kind in CONTROLLERS:
+        result, fault = _run(
+            scenario, patient, kind, design, seed, N_PERIODS, keep=kind == "integral"
+        )
+        e_s = result.metric("e2_aligned_sensor") if len(result.breaths) else np.empty(0)
+        e_p = result.metric("e2_aligned_patient") if len(result.breaths) else np.empty(0)
+        summary = asynchrony_summary(result.breaths)
+        case[kind] = {
+            "fault": fault,
+            "breaths": len(result.breaths),
+            "e2_aligned_sensor": e_s.tolist(),
+            "e2_aligned_patient": e_p.tolist(),
+            "b30_sensor": _b30(e_s),
+            "b30_patient": _b30(e_p),
+            "asynchrony_index": summary.get("asynchrony_index"),
+            "trigger_delay_median": summary.get("trigger_delay_median"),
+            "trigger_delay_p95": summary.get("trigger_delay_p95"),
+            "ineffective": summary.get("ineffective"),
+            "auto_trigger": summary.get("auto_trigger"),
+            "double_trigger": summary.get("double_trigger"),
+            "backup": summary.get("backup"),
+            "ptp_trigger_median": summary.get("ptp_trigger_median"),
+            "alarms": sorted({e.kind for e in result.events if e.severity != "info"}),
+        }
+        if kind == "integral":
+            case["floor_decomposition"] = decomposition_floor(result, n_nominal)
+    if floor:
+        still = with_overrides(scenario, {"effort.rate_cv": 0.0, "effort.amplitude_cv": 0.0})
+        result, fault = _run(still, patient, "triggered-rc", design, seed, N_PERIODS)
+        e_s = result.metric("e2_aligned_sensor") if len(result.breaths) else np.empty(0)
+        e_p = result.metric("e2_aligned_patient") if len(result.breaths) else np.empty(0)
+        case["floor_zero_variability"] = {
+            "fault": fault,
+            "b30_sensor": _b30(e_s),
+            "b30_patient": _b30(e_p),
+        }
+    trc, i, rc = case["triggered-rc"], case["integral"], case["rc"]
+
+    def ratio(a, b):
+        return a / b if a is not None and b else None
+
+    case["ratio_integral_trc"] = ratio(i["b30_sensor"], trc["b30_sensor"])
+    case["ratio_rc_trc"] = ratio(rc["b30_sensor"], trc["b30_sensor"])
+    case["ratio_integral_trc_patient"] = ratio(i["b30_patient"], trc["b30_patient"])
+    return case
+
+
+def safety_case(patient: str, amplitude: int, kind: str, design, minutes: float, seed: int) -> dict:
+    from hil.metrics import asynchrony_summary
+    from virtual_bench.scenarios import get_scenario
+
+    scenario = get_scenario(f"{patient}-effort-{amplitude}")
+    periods = max(1, round(minutes * 60.0 / scenario.ventilation.period_s))
+    started = time.perf_counter()
+    result, fault = _run(scenario, patient, kind, design, seed, periods)
+    alarms = [
+        {"kind": e.kind, "t": e.t, "message": e.message}
+        for e in result.events
+        if e.severity != "info"
+    ]
+    summary = asynchrony_summary(result.breaths)
+    return {
+        "scenario": scenario.name,
+        "controller": kind,
+        "minutes": result.n_samples * result.ts / 60.0,
+        "breaths": len(result.breaths),
+        "fault": fault,
+        "alarms": alarms,
+        "false_disconnection": sum(a["kind"] == "disconnection" for a in alarms),
+        "false_occlusion": sum(a["kind"] == "occlusion" for a in alarms),
+        "apnoea": sum(a["kind"] == "apnoea" for a in alarms),
+        "asynchrony_index": summary.get("asynchrony_index"),
+        "speed_vs_real_time": (result.n_samples * result.ts) / (time.perf_counter() - started),
+    }
+
+
+def _targets(cases: list[dict]) -> dict:
+    ok = [c for c in cases if not any(c[k]["fault"] for k in CONTROLLERS if k != "rc")]
+
+    def all_of(test) -> bool:
+        return bool(ok) and all(test(c) for c in ok)
+
+    return {
+        "no_fault_integral_or_triggered_rc": len(ok) == len(cases),
+        "triggered_rc_3x_below_integral_b30": all_of(
+            lambda c: (c["ratio_integral_trc"] or 0) >= TARGET_VS_INTEGRAL
+        ),
+        "triggered_rc_2x_below_fixed_rc_b30": all_of(
+            lambda c: c["rc"]["fault"] is not None or (c["ratio_rc_trc"] or 0) >= TARGET_VS_RC
+        ),
+        "asynchrony_no_worse_than_integral": all_of(
+            lambda c: (
+                (c["triggered-rc"]["asynchrony_index"] or 0)
+                <= (c["integral"]["asynchrony_index"] or 0) + 1e-9
+            )
+        ),
+        "trigger_delay_median_at_most_100ms": all_of(
+            lambda c: (c["triggered-rc"]["trigger_delay_median"] or math.inf) <= TARGET_DELAY_S
+        ),
+    }
+
+
+def spontaneous_command(args: argparse.Namespace) -> int:
+    from drivers.errors import ConfigError
+    from hil.progress import progress_bar
+    from hil.records import json_safe
+    from hil.session import load_run_design
+
+    patients = tuple(p.strip() for p in args.patients.split(",") if p.strip())
+    unknown = [p for p in patients if p not in PATIENTS]
+    if unknown or not patients:
+        raise ConfigError(
+            f"{unknown or args.patients!r}", where="--patients", accepted=", ".join(PATIENTS)
+        )
+    if not 1 <= args.seeds <= 100:
+        raise ConfigError(f"{args.seeds}", where="--seeds", accepted="1 to 100")
+    if not 0 <= args.safety_minutes <= 600:
+        raise ConfigError(f"{args.safety_minutes}", where="--safety-minutes", accepted="0 to 600")
+    design = load_run_design(args.design)
+    seeds = [args.seed0 + i for i in range(args.seeds)]
+    started = time.perf_counter()
+    cases, safety = [], []
+    total = len(patients) * len(AMPLITUDES) * (len(seeds) + (2 if args.safety_minutes else 0))
+    with progress_bar(total=total, description="spontaneous", quiet=args.json) as bar:
+        for patient in patients:
+            for amplitude in AMPLITUDES:
+                for seed in seeds:
+                    cases.append(
+                        run_case(patient, amplitude, seed, design, floor=not args.no_floor)
+                    )
+                    bar.advance(1)
+                if args.safety_minutes:
+                    for kind in ("integral", "triggered-rc"):
+                        safety.append(
+                            safety_case(
+                                patient, amplitude, kind, design, args.safety_minutes, seeds[0]
+                            )
+                        )
+                        bar.advance(1)
+    out = {
+        "design": args.design or "shipped default",
+        "mode": dataclasses.asdict(_mode("pediatric")) | {"flow_trigger_lpm": TRIGGER_LPM},
+        "b30": f"mean of breaths {B30[0]}-{B30[1]}",
+        "error_definition": "aligned error: RMS over the breath of (target restarted at the "
+        "breath's start - pressure) x sqrt(N nominal), mbar; at the sensor and at the patient",
+        "seconds": time.perf_counter() - started,
+        "targets": _targets(cases),
+        "cases": cases,
+        "safety": safety,
+    }
+    if args.json:
+        print(json.dumps(json_safe(out), allow_nan=False))
+    else:
+        _print(out)
+    return 0
+
+
+def _fmt(value, digits: int = 1) -> str:
+    return "-" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
+
+
+def _print(out: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    if not console.is_terminal:
+        console = Console(width=200)
+    table = Table(
+        title="Spontaneous breathing, assist/control PC: aligned error at the sensor, mean of "
+        f"breaths {B30[0]}-{B30[1]}, mbar [at the patient]; asynchrony index %; trigger "
+        "delay median ms",
+        title_justify="left",
+    )
+    for col in (
+        "scenario",
+        "seed",
+        "I b30",
+        "RC b30",
+        "TRC b30",
+        "I/TRC",
+        "RC/TRC",
+        "floor (decomp.)",
+        "TRC b30, CV 0",
+        "AI I / RC / TRC",
+        "delay I / TRC",
+        "faults",
+    ):
+        table.add_column(col, justify="right")
+    for c in out["cases"]:
+        i, rc, trc = c["integral"], c["rc"], c["triggered-rc"]
+        fz = c.get("floor_zero_variability", {})
+        fd = c["floor_decomposition"]
+        table.add_row(
+            c["scenario"],
+            str(c["seed"]),
+            f"{_fmt(i['b30_sensor'])} [{_fmt(i['b30_patient'])}]",
+            "fault" if rc["fault"] else f"{_fmt(rc['b30_sensor'])} [{_fmt(rc['b30_patient'])}]",
+            f"{_fmt(trc['b30_sensor'])} [{_fmt(trc['b30_patient'])}]",
+            _fmt(c["ratio_integral_trc"], 2),
+            "-" if rc["fault"] else _fmt(c["ratio_rc_trc"], 2),
+            f"{_fmt(fd['sensor'])} [{_fmt(fd['patient'])}]",
+            f"{_fmt(fz.get('b30_sensor'))} [{_fmt(fz.get('b30_patient'))}]" if fz else "-",
+            " / ".join(_fmt(x["asynchrony_index"]) for x in (i, rc, trc)),
+            " / ".join(
+                _fmt(
+                    None if x["trigger_delay_median"] is None else 1000 * x["trigger_delay_median"],
+                    0,
+                )
+                for x in (i, trc)
+            ),
+            ", ".join(
+                f"{k}: {x['fault'].split(':')[0]}"
+                for k, x in (("RC", rc), ("I", i), ("TRC", trc))
+                if x["fault"]
+            )
+            or "-",
+        )
+    console.print(table)
+    if out["safety"]:
+        table = Table(
+            title="Long runs: alarms (a disconnection or occlusion is false)", title_justify="left"
+        )
+        for col in (
+            "scenario",
+            "controller",
+            "minutes",
+            "breaths",
+            "disconnection",
+            "occlusion",
+            "apnoea",
+            "other alarms",
+            "AI %",
+            "x real time",
+        ):
+            table.add_column(col, justify="right")
+        for s in out["safety"]:
+            other = sorted(
+                {a["kind"] for a in s["alarms"]} - {"disconnection", "occlusion", "apnoea"}
+            )
+            table.add_row(
+                s["scenario"],
+                s["controller"],
+                _fmt(s["minutes"]),
+                str(s["breaths"]),
+                str(s["false_disconnection"]),
+                str(s["false_occlusion"]),
+                str(s["apnoea"]),
+                ", ".join(other) or "-",
+                _fmt(s["asynchrony_index"]),
+                _fmt(s["speed_vs_real_time"], 0),
+            )
+        console.print(table)
+    console.print(
+        "targets: " + ", ".join(f"{k} {'PASS' if v else 'FAIL'}" for k, v in out["targets"].items())
+    )
+    console.print(f"{out['seconds']:.0f} s")
