@@ -84,7 +84,8 @@ def add_ventilation_options(parser: argparse.ArgumentParser) -> None:
         "--trigger-flow",
         type=float,
         metavar="L/MIN",
-        help="flow trigger: the effort flow (estimated patient flow beyond a passive expiration) above this, L/min (default 2; 0: off)",
+        help="flow trigger: the effort flow (the estimated patient flow beyond a passive "
+        "expiration) above this, L/min (default 2; 0: off)",
     )
     group.add_argument(
         "--trigger-pressure",

@@ -1,0 +1,310 @@
+"""Spontaneous breathing on the run path: triggers, cycling, backup breaths, apnoea, metrics.
+
+What a user relies on: a sedated run is exactly what it was; triggers fire on efforts and not
+without them; pressure support cycles at the set percentage of peak flow; a backup breath comes
+when the backup period passes; the apnoea alarm; the asynchrony metrics, checked on a
+constructed example two independent ways.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+
+import numpy as np
+import pytest
+
+from drivers.errors import ConfigError
+from hil.metrics import (
+    AsynchronyTracker,
+    aligned_error,
+    asynchrony_from_samples,
+    asynchrony_summary,
+)
+from hil.safety import SafetyMonitor
+from hil.session import RunSpec, load_run_design, profile_for, run_controller
+from hil.ventilation import BACKUP, CYCLE, NONE, TRIGGER, BreathCycler, VentilationMode
+from rc.controllers import IntegralController
+from virtual_bench.scenarios import get_scenario
+
+TS = 0.002
+
+# sha256 (first 16 hex digits) of the first 16 sample channels of 3 breaths, computed with
+# main's code before spontaneous breathing existed (PYTHONPATH=<main> python ...): the sedated
+# run must not change by one bit.
+GOLDEN = {
+    ("pediatric", "integral"): "929d46595e6646c8",
+    ("pediatric", "rc"): "02ee3c5fa6954367",
+    ("adult", "integral"): "deacdff9f513c887",
+    ("adult", "rc"): "c79bf4bbbc569b77",
+}
+
+
+@pytest.fixture(scope="module")
+def design():
+    return load_run_design(None)
+
+
+@pytest.mark.parametrize(("name", "kind"), sorted(GOLDEN))
+def test_sedated_run_bit_identical_to_main(name, kind, design):
+    result = run_controller(RunSpec(get_scenario(name), 3), kind, design)
+    digest = hashlib.sha256(np.ascontiguousarray(result.data[:16]).tobytes()).hexdigest()
+    assert digest[:16] == GOLDEN[(name, kind)]
+    assert "triggered" not in result.breaths[0]  # the sedated breath table is unchanged
+
+
+@pytest.mark.parametrize("kind", ["integral", "rc", "triggered-rc"])
+def test_assist_control_without_effort_at_the_set_rate_is_the_sedated_run(kind, design):
+    """pc-ac, no effort, backup rate = the set rate, a pressure trigger that never fires: every
+    breath is a backup breath at the period, so each breath's error is the sedated run's (the
+    triggered RC is the fixed RC when every breath is N long)."""
+    scenario = get_scenario("pediatric")
+    sedated = run_controller(RunSpec(scenario, 5), "rc" if kind != "integral" else kind, design)
+    mode = VentilationMode(
+        mode="pc-ac", flow_trigger_lpm=0, pressure_trigger_mbar=3.0, backup_rate_per_min=20
+    )
+    ac = run_controller(RunSpec(scenario, 5, ventilation=mode), kind, design)
+    assert len(ac.breaths) == 5
+    np.testing.assert_array_equal(ac.metric("e2_sensor"), sedated.metric("e2_sensor"))
+    np.testing.assert_array_equal(ac.metric("e2_aligned_sensor"), sedated.metric("e2_sensor"))
+    assert ac.metric("triggered").sum() == 0
+    # a backup breath starts each of breaths 2..5 and the tick that ends breath 5
+    assert [e.kind for e in ac.events].count("backup_breath") == 5
+
+
+def test_triggers_fire_on_efforts_and_not_without(design):
+    mode = VentilationMode(mode="pc-ac", flow_trigger_lpm=2.0)
+    quiet = run_controller(
+        RunSpec(get_scenario("pediatric"), 12, ventilation=mode), "integral", None
+    )
+    assert quiet.metric("triggered").sum() == 0  # no effort, no trigger (auto-trigger free)
+    breathing = run_controller(
+        RunSpec(get_scenario("pediatric-effort-10"), 12, ventilation=mode), "integral", None
+    )
+    onsets = int(np.sum(breathing.channel("effort_onset") > 0.5))
+    summary = asynchrony_summary(breathing.breaths)
+    assert summary["triggered"] >= 0.8 * onsets > 5
+    assert summary["auto_trigger"] == 0 and summary["double_trigger"] == 0
+    # every trigger event lies inside an effort and follows its onset by less than 0.3 s
+    for delay in breathing.metric("trigger_delay"):
+        assert math.isnan(delay) or 0.0 < delay < 0.3
+
+
+def _cycler(mode: VentilationMode, scenario_name: str = "pediatric") -> BreathCycler:
+    scenario = get_scenario(scenario_name)
+    return BreathCycler(mode, scenario, profile_for(scenario))
+
+
+def test_psv_cycles_at_the_set_percentage_of_peak_flow():
+    """A constructed inspiratory flow (a rise to 1 L/s, then an exponential decay): the cycle
+    is the first sample after the rise whose patient flow is below 30 % of the peak."""
+    mode = VentilationMode(mode="psv", cycle_percent=30.0, flow_filter_s=0.0, apnoea_s=0)
+    cycler = _cycler(mode)
+    cycler.leak.k = 0.0  # no leak: the patient flow is the hose flow given
+    cycler.start_breath(TRIGGER)
+    assert cycler.psv_breath
+    k = np.arange(1, 2000)
+    flow = np.where(k < 40, k / 40.0, np.exp(-(k - 40) * TS / 0.2))
+    cycled = None
+    for i, q in enumerate(flow):
+        if cycler.update(10.0, float(q)) == CYCLE:
+            cycled = i
+            break
+    expected = int(np.flatnonzero((k > cycler.n_r) & (flow < 0.3 * flow.max()))[0])
+    assert cycled == expected
+    assert flow[cycled] < 0.3 <= flow[cycled - 1]
+    # then the target falls from IPAP to PEEP over the fall time
+    assert cycler.target == pytest.approx(cycler.ipap)
+    for _ in range(cycler.n_f):
+        cycler.update(5.0, 0.0)
+    assert cycler.target == cycler.peep
+
+
+def test_psv_cycles_at_the_maximum_inspiratory_time():
+    mode = VentilationMode(mode="psv", max_inspiratory_s=0.8, flow_filter_s=0.0, apnoea_s=0)
+    cycler = _cycler(mode)
+    cycler.leak.k = 0.0
+    cycler.start_breath(TRIGGER)
+    events = [cycler.update(30.0, 0.5) for _ in range(600)]  # the flow never falls
+    assert events.index(CYCLE) + 1 == round(0.8 / TS)
+
+
+def test_backup_breath_timing_and_lockout():
+    mode = VentilationMode(mode="pc-ac", backup_rate_per_min=12.0, lockout_s=0.3)
+    cycler = _cycler(mode)
+    cycler.leak.k = 0.0
+    cycler.start_breath(BACKUP)
+    events = [cycler.update(5.0, 0.0) for _ in range(5000)]
+    starts = [i + 1 for i, e in enumerate(events) if e in (TRIGGER, BACKUP)]
+    assert starts[:2] == [5000 // 2, 5000]  # 60 / 12 = 5 s = 2500 samples, no trigger
+    assert all(events[s - 1] == BACKUP for s in starts)
+    # a strong flow during the lockout is no trigger; after it, it is
+    cycler.start_breath(BACKUP)
+    n_i = cycler.n_i
+    codes = [cycler.update(5.0, 0.0) for _ in range(n_i)]
+    assert codes[-1] == CYCLE
+    codes = [cycler.update(5.0, 1.0) for _ in range(cycler.lockout - 1)]
+    assert set(codes) == {NONE}
+    codes = [cycler.update(5.0, 1.0) for _ in range(50)]
+    assert TRIGGER in codes
+
+
+def test_run_backup_breaths_come_at_the_backup_period():
+    mode = VentilationMode(mode="pc-ac", backup_rate_per_min=15.0)
+    result = run_controller(
+        RunSpec(get_scenario("pediatric"), 8, ventilation=mode), "integral", None
+    )
+    lengths = np.diff(result.breath_starts)
+    assert len(lengths) >= 5 and np.all(lengths == round(4.0 / TS))
+    np.testing.assert_allclose(result.metric("length_s"), 4.0)
+
+
+def test_apnoea_alarm_and_recovery_in_the_monitor():
+    controller = IntegralController()
+    monitor = SafetyMonitor(controller, peep=5.0, ipap=20.0, apnoea_samples=100)
+    monitor.breath_started(True)
+    for _ in range(100):  # ticks 0..99: less than 100 samples since the breath at tick 0
+        monitor.step(5.0, 5.0)
+    assert not monitor.apnoea
+    monitor.step(5.0, 5.0)  # tick 100
+    assert monitor.apnoea and "apnoea" in monitor.active
+    start = [e for e in monitor.events if e.kind == "apnoea"]
+    assert start[0].detail["state"] == "start" and start[0].t == pytest.approx(100 * TS)
+    monitor.breath_started(False)  # a backup breath does not end it
+    assert monitor.apnoea
+    monitor.breath_started(True)
+    assert not monitor.apnoea
+    assert [e.detail["state"] for e in monitor.events if e.kind == "apnoea"] == ["start", "end"]
+
+
+def test_psv_apnoea_falls_back_to_backup_breaths():
+    """Pressure support on a patient who does not breathe: after the apnoea time the alarm
+    starts and the breaths are backup breaths at the backup rate."""
+    mode = VentilationMode(mode="psv", apnoea_s=6.0, backup_rate_per_min=15.0)
+    result = run_controller(
+        RunSpec(get_scenario("pediatric"), 12, ventilation=mode), "integral", None
+    )
+    apnoea = [e for e in result.events if e.kind == "apnoea"]
+    assert apnoea and apnoea[0].severity == "warning"
+    first_breath_t = result.breath_starts[0] * TS
+    assert apnoea[0].t == pytest.approx(first_breath_t + 6.0, abs=TS)
+    assert result.metric("triggered").sum() == 0
+    np.testing.assert_allclose(result.metric("length_s"), 4.0)
+
+
+def _constructed_example():
+    """Ticks 0..n-1: five efforts (trapezoids of Pmus), triggers and backups chosen so that
+    there is one synchronous trigger (delay 40 ticks), one double trigger, one auto-trigger,
+    one ineffective effort, and one effort answered by a backup breath."""
+    n = 3000
+    p_mus = np.zeros(n)
+    onset = np.zeros(n)
+    efforts = [(100, 300), (700, 900), (1300, 1500), (1900, 2100), (2500, 2700)]
+    for a, b in efforts:
+        onset[a] = 1.0
+        p_mus[a + 1 : b] = 3.0
+    triggers = np.array([140, 760, 790, 1150])  # 140 synchronous, 760 sync, 790 double, 1150 auto
+    backups = np.array([1950])  # during the fourth effort
+    # the third (1300-1500) and fifth (2500-2700) efforts get nothing: ineffective
+    return n, p_mus, onset, triggers, backups
+
+
+def test_asynchrony_counts_two_ways_on_a_constructed_example():
+    n, p_mus, onset, triggers, backups = _constructed_example()
+    offline = asynchrony_from_samples(p_mus, onset, triggers, backups, TS)
+    expected = {"triggered": 4, "ineffective": 2, "auto_trigger": 1, "double_trigger": 1}
+    assert {k: offline[k] for k in expected} == expected
+    assert offline["asynchrony_index"] == pytest.approx(100.0 * 4 / 6)
+    np.testing.assert_allclose(offline["trigger_delays"], [40 * TS, 60 * TS])
+
+    # the online tracker, tick by tick, with a breath ending before each breath start
+    peep = 5.0
+    p_aw = np.full(n, peep)
+    p_aw[100:140] = peep - 0.5  # the trigger phase of the first effort: 40 ticks 0.5 below
+    tracker = AsynchronyTracker(peep, 20.0, TS)
+    starts = set(triggers.tolist()) | set(backups.tolist())
+    rows = []
+    for k in range(n):
+        if k in starts:
+            rows.append(tracker.breath_row())
+        event = 1 if k in set(triggers.tolist()) else 2 if k in set(backups.tolist()) else 0
+        tracker.update(k, p_mus[k], onset[k], p_aw[k], event)
+    rows.append(tracker.breath_row())
+    rows = rows[1:]  # the row before the first breath holds nothing
+    breaths = [
+        dict(row, triggered=int(s in set(triggers.tolist())))
+        for row, s in zip(rows, sorted(starts), strict=True)
+    ]
+    online = asynchrony_summary(breaths)
+    assert {k: online[k] for k in expected} == expected
+    assert online["asynchrony_index"] == pytest.approx(offline["asynchrony_index"])
+    assert online["trigger_delay_median"] == pytest.approx(np.median(offline["trigger_delays"]))
+    # PTP of the first trigger phase: 40 ticks x 0.5 mbar x 2 ms
+    assert breaths[0]["ptp_trigger"] == pytest.approx(40 * 0.5 * TS)
+
+
+def test_aligned_error_is_the_e2_of_a_nominal_breath():
+    e = np.linspace(-1.0, 2.0, 1500)
+    assert aligned_error(e, 1500) == pytest.approx(np.sqrt(np.sum(e**2)))
+    # a breath of half the length with the same mean square error scores the same
+    assert aligned_error(e[::2], 1500) == pytest.approx(np.sqrt(np.mean(e[::2] ** 2) * 1500))
+
+
+def test_ventilation_settings_refused_by_name():
+    with pytest.raises(ConfigError, match="--trigger-flow"):
+        VentilationMode(mode="pc-ac", flow_trigger_lpm=-1)
+    with pytest.raises(ConfigError, match="--mode"):
+        VentilationMode(mode="cpap")
+    with pytest.raises(ConfigError, match="both triggers are off"):
+        VentilationMode(mode="psv", flow_trigger_lpm=0, pressure_trigger_mbar=0)
+
+
+def test_no_false_alarm_with_efforts_short(design):
+    """Two simulated minutes per patient with 10 mbar efforts, the integral and triggered RC:
+    no disconnection, occlusion or other alarm (``hil benchmark spontaneous
+    --safety-minutes 30`` runs 30 minutes)."""
+    from hil.benchmarks.spontaneous import TRIGGER_LPM
+
+    for patient in ("adult", "pediatric", "baby"):
+        scenario = get_scenario(f"{patient}-effort-10")
+        periods = round(120.0 / scenario.ventilation.period_s)
+        mode = VentilationMode(mode="pc-ac", flow_trigger_lpm=TRIGGER_LPM[patient])
+        for kind in ("integral", "triggered-rc"):
+            result = run_controller(
+                RunSpec(scenario, periods, ventilation=mode), kind, design, keep_samples=False
+            )
+            alarms = [e.kind for e in result.events if e.severity != "info"]
+            assert alarms == [], (patient, kind, alarms)
+
+
+def test_hil_run_json_reports_the_spontaneous_metrics(capsys):
+    from hil.cli import main
+
+    code = main(
+        [
+            "run",
+            "--rig",
+            "direct",
+            "--scenario",
+            "baby-effort-10",
+            "--mode",
+            "pc-ac",
+            "--controller",
+            "integral",
+            "--breaths",
+            "6",
+            "--no-record",
+            "--json",
+        ]
+    )
+    assert code == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["mode"] == "pc-ac"
+    summary = out["spontaneous"]["integral"]
+    assert summary["triggered"] >= 3 and "asynchrony_index" in summary
+    breath = out["per_breath"]["integral"][1]
+    for key in ("e2_aligned_sensor", "e2_aligned_patient", "trigger_delay", "ptp_trigger"):
+        assert key in breath
+    kinds = {e["kind"] for e in out["events"]["integral"]}
+    assert {"trigger", "cycle"} <= kinds
