@@ -34,11 +34,15 @@ the cycle:
   effort adds Pmus/R to it. ``a`` and ``b`` are fitted by least squares on the samples of the
   lockout after the fall (the patient is passive then), and the effort flow is
   ``q - (a V + b)``, about Pmus/R. A plain threshold on q misses the start of an effort while
-  the lung still empties: on ``pediatric-effort-5`` (R C = 0.5 s) the flow is still -3.4 L/min
-  when the next effort begins, and a +1 L/min threshold triggered 218 ms (median) after the
-  onset; on the effort flow, see ``hil benchmark spontaneous``.
+  the lung still empties: on ``pediatric-effort-5`` (R C = 0.5 s) the flow is still -3 to -7
+  L/min when the next effort begins, and a +1 L/min threshold on q triggered about 0.22 s
+  (median) after the onset, where the effort flow at 2 L/min triggers after 0.17 s (the
+  half-sine rise of the effort reaches the 1.7 mbar that 2 L/min takes at R = 50 after about
+  0.12 s; the estimate's 12 ms lag, the 20 ms filter and the 6 ms persistence add the rest).
 
-Which trigger is the default, and why: flow, at 1 L/min. In an open circuit with a blower that
+Which trigger is the default, and why: flow, at 2 L/min (``hil benchmark spontaneous`` sets 5
+L/min on ``adult``, whose expiratory flows are ten times larger: at 2 L/min the model error of the
+effort flow made half its breaths auto-triggers, at 5 none). In an open circuit with a blower that
 holds PEEP, an effort draws flow at almost constant pressure: on ``pediatric`` (R = 50 mbar s/L)
 a 1 mbar muscle pressure draws 0.02 L/s (1.2 L/min) while the airway pressure falls by about
 0.02 mbar, as much as the sensor's noise. The pressure trigger is off by default (0); it is the
