@@ -251,6 +251,13 @@ def test_aligned_error_is_the_e2_of_a_nominal_breath():
     assert aligned_error(e[::2], 1500) == pytest.approx(np.sqrt(np.mean(e[::2] ** 2) * 1500))
 
 
+def test_cli_modes_are_the_ventilation_modes():
+    from hil.commands._options import VENTILATION_MODES
+    from hil.ventilation import MODES
+
+    assert VENTILATION_MODES == MODES
+
+
 def test_ventilation_settings_refused_by_name():
     with pytest.raises(ConfigError, match="--trigger-flow"):
         VentilationMode(mode="pc-ac", flow_trigger_lpm=-1)

@@ -67,14 +67,17 @@ def add_plant_options(parser: argparse.ArgumentParser, default_scenario: str | N
     )
 
 
+# hil.ventilation.MODES, spelled here so that `--help` imports no numerics (a test checks they
+# are the same)
+VENTILATION_MODES = ("pc", "pc-ac", "psv")
+
+
 def add_ventilation_options(parser: argparse.ArgumentParser) -> None:
     """``--mode`` and the trigger and cycle settings (:class:`hil.ventilation.VentilationMode`)."""
-    from hil.ventilation import MODES
-
     group = parser.add_argument_group("ventilation mode (spontaneous breathing)")
     group.add_argument(
         "--mode",
-        choices=MODES,
+        choices=VENTILATION_MODES,
         default="pc",
         help="pc: time-cycled pressure control, sedated (default); pc-ac: assist/control, "
         "breaths triggered by the patient or at the backup rate, time-cycled; psv: pressure "
