@@ -73,7 +73,7 @@ MAX_TI_FACTOR = 1.5
 # EFFORT_GUARD_S before a trigger are left out (the effort that triggered had begun); each
 # breath's evidence weighs LUNG_FORGET times the one before.
 CHUNK_S = 0.05
-FIT_FROM_S = 0.15
+FIT_FROM_S = 0.25
 INTERCEPT_S = 0.1
 EFFORT_GUARD_S = 0.4
 LUNG_FORGET = 0.7
@@ -100,13 +100,21 @@ class VentilationMode:
     trigger_samples
         Consecutive samples the flow must exceed the threshold (default 3 = 6 ms): one noisy
         sample of the estimate is no effort.
+    flow_trigger_fraction
+        The flow trigger's threshold grows by this fraction of the expiratory flow's magnitude
+        (default 0.05): the passive-lung model's error grows with the flow (about 5 % of it on
+        the shipped patients, from the hose model and the estimate's lag), so early in a fast
+        expiration a fixed threshold is crossed by the model error alone (auto-triggers).
     flow_filter_s
         Time constant of the first-order low-pass on the estimated patient flow, s (default
         0.02): the estimate carries the sensor's noise divided by the hose resistance (0.02 mbar
         over 1 mbar s/L: 1.2 L/min per sample); 20 ms takes it to about a quarter.
     lockout_s
         Refractory time after the cycle (end of inspiration) during which no trigger is
-        accepted, s (default 0.3): the expiratory flow transient is no effort.
+        accepted, s (default 0.45): the expiratory flow transient is no effort, and the
+        passive-lung fit of the effort flow needs the effort that triggered the breath to have
+        ended (on ``baby-effort-5`` its release lasts 0.2 s into the expiration; with 0.3 s and
+        the fit from 0.15 s, one seed of three ran into a cascade of auto-triggers).
     backup_rate_per_min
         Backup (mandatory) rate, breaths/min: a breath starts when none was triggered within
         60/rate s of the last start. None: 2/3 of the scenario's rate.
@@ -124,8 +132,9 @@ class VentilationMode:
     pressure_trigger_mbar: float = 0.0
     flow_trigger_lpm: float = 2.0
     trigger_samples: int = 3
+    flow_trigger_fraction: float = 0.05
     flow_filter_s: float = 0.02
-    lockout_s: float = 0.3
+    lockout_s: float = 0.45
     backup_rate_per_min: float | None = None
     cycle_percent: float = 25.0
     max_inspiratory_s: float | None = None
@@ -148,6 +157,7 @@ class VentilationMode:
         check("samples", self.trigger_samples, 1, 100, "samples", "trigger_samples")
         check("lockout", self.lockout_s, 0, 5, "s", "--trigger-lockout")
         check("filter", self.flow_filter_s, 0, 1, "s", "flow_filter_s")
+        check("fraction", self.flow_trigger_fraction, 0, 1, "", "flow_trigger_fraction")
         check("backup", self.backup_rate_per_min, 1, 150, "1/min", "--backup-rate")
         check("cycle", self.cycle_percent, 1, 90, "%", "--cycle-percent")
         check("max ti", self.max_inspiratory_s, 0.1, 10, "s", "--max-inspiratory-time")
@@ -280,6 +290,7 @@ class BreathCycler:
         self.p_trigger = self.peep - p_trigger if p_trigger else -math.inf
         self.q_trigger = mode.flow_trigger_lpm / 60.0 if mode.flow_trigger_lpm else math.inf
         self.trigger_samples = mode.trigger_samples
+        self.trigger_fraction = mode.flow_trigger_fraction
         self.cycle_fraction = mode.cycle_percent / 100.0
         tau = mode.flow_filter_s
         self.alpha = 1.0 - math.exp(-profile.ts / tau) if tau > 0 else 1.0
@@ -292,6 +303,7 @@ class BreathCycler:
         self.leak = LeakEstimate()
         self.q_filtered = 0.0
         self.a = self.b = self.c = 0.0  # the passive expiration q = a V + c y + b
+        self.q_window = 0.0  # the mean flow of the lockout's passive window, L/s
         self.lung: tuple[float, float] | None = None  # (a, c) pooled over the breaths
         self.lung_m = np.zeros((2, 2))
         self.lung_r = np.zeros(2)
@@ -336,6 +348,7 @@ class BreathCycler:
         ``a`` and ``c`` of the breaths before (no estimate yet: the effort flow is q itself)."""
         n, sx, sq = self.win_n, self.win_x, self.win_q
         self.effort_q = 0.0  # the window's mean residual, by construction
+        self.q_window = min(0.0, sq / n) if n else 0.0
         if self.lung is None or n == 0:
             self.a = self.b = self.c = 0.0
             return
@@ -419,13 +432,21 @@ class BreathCycler:
             if q_raw == q_raw:
                 # the residual of the passive model, low-passed like the flow (the model and
                 # the flow must be filtered alike, or the lag of a fast expiration is an effort)
-                residual = q_raw - (self.a * self.volume + self.c * y + self.b)
+                # a passive expiration's flow rises from the lockout's towards 0: the model's
+                # prediction is held inside that band (an extrapolation outside it is the
+                # model's error, not the patient's effort)
+                passive = self.a * self.volume + self.c * y + self.b
+                if passive > 0.0:
+                    passive = 0.0
+                elif passive < self.q_window:
+                    passive = self.q_window
+                residual = q_raw - passive
                 if self.lung is None:
                     self.effort_q = q
                 else:
                     self.effort_q += self.alpha * (residual - self.effort_q)
             effort_q = self.effort_q
-            if effort_q > self.q_trigger:
+            if effort_q > self.q_trigger + self.trigger_fraction * (q if q >= 0.0 else -q):
                 self.flow_count += 1
             else:
                 self.flow_count = 0

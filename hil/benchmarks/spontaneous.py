@@ -19,6 +19,12 @@ aligned norm (median over the breaths) is the floor; (2) *zero variability*: the
 the same patient with the rate and amplitude variability set to 0 (every effort alike), which
 shows how much of its error the variability causes.
 
+Rise times (``--rise-times``): the scenarios' 50 ms and 100 ms. A triggered breath's rise cannot
+be anticipated (the breath starts when the patient triggers it), so the loop's 12-sample delay
+and the memory's smoothing by Q at the breath's start leave the first 200 ms of the rise to
+feedback: at 50 ms nearly all of the triggered RC's error is there, and the ratio to the integral
+controller depends on the rise time even more than for sedated breaths.
+
 ``--safety-minutes M``: each patient with 5 and 10 mbar efforts, integral and triggered RC, M
 simulated minutes each: the alarms raised (a disconnection or occlusion here is a false alarm).
 """
@@ -70,6 +76,12 @@ def register(subparsers) -> None:
         metavar="M",
         help="also run M simulated minutes per patient and effort and count the alarms",
     )
+    parser.add_argument(
+        "--rise-times",
+        default="0.05,0.1",
+        metavar="S,S",
+        help="target rise times, s (default 0.05,0.1: the scenarios' 50 ms and 100 ms)",
+    )
     parser.add_argument("--no-floor", action="store_true", help="skip the zero-variability runs")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(handler=spontaneous_command)
@@ -81,12 +93,12 @@ def _mode(patient: str):
     return VentilationMode(mode="pc-ac", flow_trigger_lpm=TRIGGER_LPM[patient])
 
 
-def _run(scenario, patient, kind, design, seed, n_periods, keep=False):
+def _run(scenario, patient, kind, design, seed, n_periods, keep=False, rise_time_s=None):
     """One controller's run; (result, fault message or None)."""
     from drivers.errors import SafetyFault
     from hil.session import RunSpec, run_controller
 
-    spec = RunSpec(scenario, n_periods, seed, ventilation=_mode(patient))
+    spec = RunSpec(scenario, n_periods, seed, rise_time_s, ventilation=_mode(patient))
     try:
         return run_controller(spec, kind, design, keep_samples=keep), None
     except SafetyFault as exc:
@@ -130,17 +142,26 @@ def decomposition_floor(result, n_nominal: int) -> dict[str, float | None]:
     return out
 
 
-def run_case(patient: str, amplitude: int, seed: int, design, *, floor: bool = True) -> dict:
+def run_case(
+    patient: str, amplitude: int, seed: int, design, *, floor: bool = True, rise_time_s=None
+) -> dict:
     from hil.metrics import asynchrony_summary
     from virtual_bench.scenarios import get_scenario, with_overrides
 
     name = f"{patient}-effort-{amplitude}"
     scenario = get_scenario(name)
     n_nominal = scenario.samples_per_breath
-    case: dict = {"scenario": name, "patient": patient, "amplitude_mbar": amplitude, "seed": seed}
+    rise = scenario.ventilation.rise_time_s if rise_time_s is None else rise_time_s
+    case: dict = {
+        "scenario": name,
+        "patient": patient,
+        "amplitude_mbar": amplitude,
+        "seed": seed,
+        "rise_time_s": rise,
+    }
     for kind in CONTROLLERS:
         result, fault = _run(
-            scenario, patient, kind, design, seed, N_PERIODS, keep=kind == "integral"
+            scenario, patient, kind, design, seed, N_PERIODS, kind == "integral", rise
         )
         e_s = result.metric("e2_aligned_sensor") if len(result.breaths) else np.empty(0)
         e_p = result.metric("e2_aligned_patient") if len(result.breaths) else np.empty(0)
@@ -166,7 +187,7 @@ def run_case(patient: str, amplitude: int, seed: int, design, *, floor: bool = T
             case["floor_decomposition"] = decomposition_floor(result, n_nominal)
     if floor:
         still = with_overrides(scenario, {"effort.rate_cv": 0.0, "effort.amplitude_cv": 0.0})
-        result, fault = _run(still, patient, "triggered-rc", design, seed, N_PERIODS)
+        result, fault = _run(still, patient, "triggered-rc", design, seed, N_PERIODS, False, rise)
         e_s = result.metric("e2_aligned_sensor") if len(result.breaths) else np.empty(0)
         e_p = result.metric("e2_aligned_patient") if len(result.breaths) else np.empty(0)
         case["floor_zero_variability"] = {
@@ -256,19 +277,36 @@ def spontaneous_command(args: argparse.Namespace) -> int:
         raise ConfigError(f"{args.seeds}", where="--seeds", accepted="1 to 100")
     if not 0 <= args.safety_minutes <= 600:
         raise ConfigError(f"{args.safety_minutes}", where="--safety-minutes", accepted="0 to 600")
+    try:
+        rises = tuple(float(r) for r in args.rise_times.split(",") if r.strip())
+    except ValueError:
+        rises = ()
+    if not rises or not all(0.0 <= r <= 0.5 for r in rises):
+        raise ConfigError(
+            f"{args.rise_times!r}", where="--rise-times", accepted="comma-separated s, 0 to 0.5"
+        )
     design = load_run_design(args.design)
     seeds = [args.seed0 + i for i in range(args.seeds)]
     started = time.perf_counter()
     cases, safety = [], []
-    total = len(patients) * len(AMPLITUDES) * (len(seeds) + (2 if args.safety_minutes else 0))
+    per_patient = len(seeds) * len(rises) + (2 if args.safety_minutes else 0)
+    total = len(patients) * len(AMPLITUDES) * per_patient
     with progress_bar(total=total, description="spontaneous", quiet=args.json) as bar:
         for patient in patients:
             for amplitude in AMPLITUDES:
-                for seed in seeds:
-                    cases.append(
-                        run_case(patient, amplitude, seed, design, floor=not args.no_floor)
-                    )
-                    bar.advance(1)
+                for rise in rises:
+                    for seed in seeds:
+                        cases.append(
+                            run_case(
+                                patient,
+                                amplitude,
+                                seed,
+                                design,
+                                floor=not args.no_floor,
+                                rise_time_s=rise,
+                            )
+                        )
+                        bar.advance(1)
                 if args.safety_minutes:
                     for kind in ("integral", "triggered-rc"):
                         safety.append(
@@ -284,7 +322,10 @@ def spontaneous_command(args: argparse.Namespace) -> int:
         "error_definition": "aligned error: RMS over the breath of (target restarted at the "
         "breath's start - pressure) x sqrt(N nominal), mbar; at the sensor and at the patient",
         "seconds": time.perf_counter() - started,
-        "targets": _targets(cases),
+        "targets": {
+            f"rise {1000 * r:g} ms": _targets([c for c in cases if c["rise_time_s"] == r])
+            for r in rises
+        },
         "cases": cases,
         "safety": safety,
     }
@@ -314,6 +355,7 @@ def _print(out: dict) -> None:
     )
     for col in (
         "scenario",
+        "rise ms",
         "seed",
         "I b30",
         "RC b30",
@@ -333,6 +375,7 @@ def _print(out: dict) -> None:
         fd = c["floor_decomposition"]
         table.add_row(
             c["scenario"],
+            f"{1000 * c['rise_time_s']:g}",
             str(c["seed"]),
             f"{_fmt(i['b30_sensor'])} [{_fmt(i['b30_patient'])}]",
             "fault" if rc["fault"] else f"{_fmt(rc['b30_sensor'])} [{_fmt(rc['b30_patient'])}]",
@@ -391,7 +434,9 @@ def _print(out: dict) -> None:
                 _fmt(s["speed_vs_real_time"], 0),
             )
         console.print(table)
-    console.print(
-        "targets: " + ", ".join(f"{k} {'PASS' if v else 'FAIL'}" for k, v in out["targets"].items())
-    )
+    for rise, targets in out["targets"].items():
+        console.print(
+            f"targets at {rise}: "
+            + ", ".join(f"{k} {'PASS' if v else 'FAIL'}" for k, v in targets.items())
+        )
     console.print(f"{out['seconds']:.0f} s")

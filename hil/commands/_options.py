@@ -100,7 +100,7 @@ def add_ventilation_options(parser: argparse.ArgumentParser) -> None:
         "--trigger-lockout",
         type=float,
         metavar="S",
-        help="no trigger for this long after the cycle, s (default 0.3)",
+        help="no trigger for this long after the cycle, s (default 0.45)",
     )
     group.add_argument(
         "--backup-rate",
