@@ -315,3 +315,23 @@ def test_hil_run_json_reports_the_spontaneous_metrics(capsys):
         assert key in breath
     kinds = {e["kind"] for e in out["events"]["integral"]}
     assert {"trigger", "cycle"} <= kinds
+
+
+def test_triggers_and_cycles_are_mcap_events_and_rerun_markers(tmp_path):
+    from test_rerun import load_rrd
+
+    from hil.cli import main
+    from hil.recording.reader import read_run
+
+    mcap, rrd = tmp_path / "run.mcap", tmp_path / "run.rrd"
+    argv = ["run", "--rig", "direct", "--scenario", "baby-effort-10", "--mode", "pc-ac"]
+    argv += ["--controller", "integral", "--breaths", "5", "--record", str(mcap)]
+    assert main([*argv, "--rrd", str(rrd), "--json"]) == 0
+    events = [e for e in read_run(mcap).events if e.kind in ("trigger", "cycle")]
+    triggers = [e for e in events if e.kind == "trigger"]
+    assert len(triggers) >= 3 and all(e.controller == "integral" for e in events)
+    entities = load_rrd(rrd)
+    marks = entities["/pressure/integral/trigger"]
+    np.testing.assert_allclose(marks["times"], [e.t for e in triggers])
+    np.testing.assert_allclose(marks["scalars"][:, 0], [e.detail["measured"] for e in triggers])
+    assert "/pressure/integral/cycle" in entities
