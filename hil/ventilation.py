@@ -78,6 +78,9 @@ INTERCEPT_S = 0.1
 EFFORT_GUARD_S = 0.4
 LUNG_FORGET = 0.7
 
+# Pressure support cycles on flow only once the inspiratory flow has peaked above this, L/min.
+PSV_MIN_PEAK_LPM = 3.0
+
 # Event codes of BreathCycler.update (0: nothing happened this tick).
 NONE, TRIGGER, BACKUP, CYCLE = 0, 1, 2, 3
 EVENT_KINDS = {TRIGGER: "trigger", BACKUP: "backup_breath", CYCLE: "cycle"}
@@ -410,8 +413,11 @@ class BreathCycler:
             if self.psv_breath:
                 if q > self.peak_q:
                     self.peak_q = q
+                # the flow must have risen to an inspiratory peak first (at the trigger it can
+                # still be negative, the lung emptying): then it falls below the fraction
+                peaked = self.peak_q > PSV_MIN_PEAK_LPM / 60.0
                 if phase >= self.max_ti or (
-                    phase > self.n_r and q < self.cycle_fraction * self.peak_q
+                    peaked and phase > self.n_r and q < self.cycle_fraction * self.peak_q
                 ):
                     self.level = self._psv_target(phase - 1)
                     self.inspiring = False

@@ -335,3 +335,17 @@ def test_triggers_and_cycles_are_mcap_events_and_rerun_markers(tmp_path):
     np.testing.assert_allclose(marks["times"], [e.t for e in triggers])
     np.testing.assert_allclose(marks["scalars"][:, 0], [e.detail["measured"] for e in triggers])
     assert "/pressure/integral/cycle" in entities
+
+
+def test_psv_does_not_cycle_before_the_inspiratory_flow_peaked():
+    """At the trigger the lung may still be emptying: a negative flow after the rise is no
+    cycle (it was: inspirations of 50 ms on pediatric-effort-5)."""
+    mode = VentilationMode(mode="psv", flow_filter_s=0.0, apnoea_s=0)
+    cycler = _cycler(mode)
+    cycler.leak.k = 0.0
+    cycler.start_breath(TRIGGER)
+    codes = [cycler.update(5.0, -0.03) for _ in range(3 * cycler.n_r)]
+    assert CYCLE not in codes
+    codes = [cycler.update(20.0, 0.5) for _ in range(10)]  # the flow comes, peaks
+    codes += [cycler.update(30.0, 0.1) for _ in range(3)]  # and falls below 25 % of 0.5
+    assert codes.index(CYCLE) == 10
