@@ -349,3 +349,18 @@ def test_psv_does_not_cycle_before_the_inspiratory_flow_peaked():
     codes = [cycler.update(20.0, 0.5) for _ in range(10)]  # the flow comes, peaks
     codes += [cycler.update(30.0, 0.1) for _ in range(3)]  # and falls below 25 % of 0.5
     assert codes.index(CYCLE) == 10
+
+
+def test_causal_floor_of_a_step_and_a_ramp():
+    """The error a controller acting only after the trigger leaves: a step of S mbar seen d
+    samples late is S for d samples (S sqrt(d)); a ramp of n_r samples, by the sum."""
+    from hil.benchmarks.spontaneous import causal_floor
+    from rc.profile import BreathProfile
+
+    step = BreathProfile(5.0, 35.0, 1.0, 2.0, rise_time_s=0.0)
+    assert causal_floor(step, 12) == pytest.approx(30.0 * math.sqrt(12))
+    ramp = BreathProfile(5.0, 35.0, 1.0, 2.0, rise_time_s=0.05)  # 25 samples
+    k = np.arange(200)
+    r = np.minimum(k / 25.0, 1.0) * 30.0
+    late = np.minimum(np.maximum(k - 12, 0) / 25.0, 1.0) * 30.0
+    assert causal_floor(ramp, 12) == pytest.approx(np.sqrt(np.sum((r - late) ** 2)))

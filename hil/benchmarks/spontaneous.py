@@ -17,7 +17,10 @@ of breaths 10-30 split into its mean over the breaths (on the time-since-start a
 and the rest; a controller that removed exactly the repeating part would leave the rest, whose
 aligned norm (median over the breaths) is the floor; (2) *zero variability*: the triggered RC on
 the same patient with the rate and amplitude variability set to 0 (every effort alike), which
-shows how much of its error the variability causes.
+shows how much of its error the variability causes. A third, the *causal floor*: the error of a
+perfect controller that cannot act before the trigger (the pressure the target delayed by the
+loop's 12 samples on the rise, exact elsewhere; :func:`causal_floor`): the part of the error no
+memory indexed by the time since the trigger can remove, whatever the variability.
 
 Rise times (``--rise-times``): the scenarios' 50 ms and 100 ms. A triggered breath's rise cannot
 be anticipated (the breath starts when the patient triggers it), so the loop's 12-sample delay
@@ -142,6 +145,21 @@ def decomposition_floor(result, n_nominal: int) -> dict[str, float | None]:
     return out
 
 
+def causal_floor(profile, delay_samples: int) -> float:
+    """The aligned error (mbar) of a perfect controller that cannot act before the trigger:
+    the pressure is the target ``delay_samples`` late on the rise (nothing after the trigger
+    reaches the sensor sooner), exact elsewhere (the fall comes at a known time since the
+    start, so a memory anticipates it). A lower bound for any causal controller on a
+    triggered breath; the variability of the effort adds to it."""
+    from hil.metrics import aligned_error
+
+    r = profile.samples()
+    n = r.size
+    late = np.concatenate([np.full(delay_samples, profile.peep), r[: n - delay_samples]])
+    rise = np.arange(n) < profile.inspiratory_samples  # the rise and the plateau after it
+    return aligned_error(np.where(rise, r - late, 0.0), n)
+
+
 def run_case(
     patient: str, amplitude: int, seed: int, design, *, floor: bool = True, rise_time_s=None
 ) -> dict:
@@ -158,6 +176,17 @@ def run_case(
         "amplitude_mbar": amplitude,
         "seed": seed,
         "rise_time_s": rise,
+    }
+    from hil.session import profile_for
+
+    profile = profile_for(scenario, rise)
+    case["floor_causal"] = {
+        "sensor": causal_floor(profile, scenario.total_delay_samples),
+        # the airway pressure answers a command after the blower's dead time, the hose and
+        # the loop's sample, before the pilot line
+        "patient": causal_floor(
+            profile, scenario.blower.dead_time_samples + scenario.hose.delay_samples + 1
+        ),
     }
     for kind in CONTROLLERS:
         result, fault = _run(
@@ -363,6 +392,7 @@ def _print(out: dict) -> None:
         "I/TRC",
         "RC/TRC",
         "floor (decomp.)",
+        "causal floor",
         "TRC b30, CV 0",
         "AI I / RC / TRC",
         "delay I / TRC",
@@ -383,6 +413,7 @@ def _print(out: dict) -> None:
             _fmt(c["ratio_integral_trc"], 2),
             "-" if rc["fault"] else _fmt(c["ratio_rc_trc"], 2),
             f"{_fmt(fd['sensor'])} [{_fmt(fd['patient'])}]",
+            f"{_fmt(c['floor_causal']['sensor'])} [{_fmt(c['floor_causal']['patient'])}]",
             f"{_fmt(fz.get('b30_sensor'))} [{_fmt(fz.get('b30_patient'))}]" if fz else "-",
             " / ".join(_fmt(x["asynchrony_index"]) for x in (i, rc, trc)),
             " / ".join(
