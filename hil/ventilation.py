@@ -78,6 +78,13 @@ INTERCEPT_S = 0.1
 EFFORT_GUARD_S = 0.4
 LUNG_FORGET = 0.7
 
+# The flow trigger also needs the filtered flow to have risen by RISE_FRACTION of the threshold
+# over the last RISE_WINDOW_S: late in an expiration the passive model can drift by the
+# threshold under a flat flow (adult-effort-10: 6 auto-triggers in 41 breaths, 0.04 to 2 L/min
+# of true flow), while an effort's flow rises within that window.
+RISE_WINDOW_S = 0.1
+RISE_FRACTION = 0.5
+
 # Pressure support cycles on flow only once the inspiratory flow has peaked above this, L/min.
 PSV_MIN_PEAK_LPM = 3.0
 
@@ -307,6 +314,8 @@ class BreathCycler:
         self.q_filtered = 0.0
         self.a = self.b = self.c = 0.0  # the passive expiration q = a V + c y + b
         self.q_window = 0.0  # the mean flow of the lockout's passive window, L/s
+        self.q_ring = [0.0] * max(1, round(RISE_WINDOW_S / profile.ts))
+        self.q_ring_i = 0
         self.lung: tuple[float, float] | None = None  # (a, c) pooled over the breaths
         self.lung_m = np.zeros((2, 2))
         self.lung_r = np.zeros(2)
@@ -408,6 +417,10 @@ class BreathCycler:
             self.q_filtered += self.alpha * (q_raw - self.q_filtered)
             self.volume += q_raw * self.ts
         q = self.q_patient = self.q_filtered if q_raw == q_raw else q_raw
+        ring, i = self.q_ring, self.q_ring_i
+        q_before = ring[i]  # the filtered flow RISE_WINDOW_S ago
+        ring[i] = q
+        self.q_ring_i = i + 1 if i + 1 < len(ring) else 0
         event = NONE
         if self.inspiring:
             if self.psv_breath:
@@ -452,7 +465,11 @@ class BreathCycler:
                 else:
                     self.effort_q += self.alpha * (residual - self.effort_q)
             effort_q = self.effort_q
-            if effort_q > self.q_trigger + self.trigger_fraction * (q if q >= 0.0 else -q):
+            # an effort makes the flow rise: a model that drifts under a flat flow is none
+            if (
+                effort_q > self.q_trigger + self.trigger_fraction * (q if q >= 0.0 else -q)
+                and q - q_before > RISE_FRACTION * self.q_trigger
+            ):
                 self.flow_count += 1
             else:
                 self.flow_count = 0
