@@ -146,8 +146,16 @@ def test_backup_breath_timing_and_lockout():
     assert codes[-1] == CYCLE
     codes = [cycler.update(5.0, 1.0) for _ in range(cycler.lockout - 1)]
     assert set(codes) == {NONE}
-    codes = [cycler.update(5.0, 1.0) for _ in range(50)]
+    codes = [cycler.update(5.0, 0.0) for _ in range(60)]  # back to no flow
+    assert set(codes) == {NONE}
+    codes = [cycler.update(5.0, min(1.0, i / 20)) for i in range(50)]  # an effort's rise
     assert TRIGGER in codes
+    # a flat flow above the threshold (6 L/min) from before the lockout's end is no effort:
+    # it has not risen within the last 100 ms
+    cycler.start_breath(BACKUP)
+    codes = [cycler.update(5.0, 0.0) for _ in range(cycler.n_i)]
+    codes = [cycler.update(5.0, 0.1) for _ in range(cycler.lockout + 300)]
+    assert TRIGGER not in codes
 
 
 def test_run_backup_breaths_come_at_the_backup_period():
