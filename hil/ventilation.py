@@ -29,11 +29,17 @@ the cycle:
   the measured pressure, minus the leak, which :class:`LeakEstimate` learns from the volume
   balance of each breath (what goes into the circuit and does not stay in the lung left through
   the leak), low-passed over ``flow_filter_s``. The effort flow is q minus what a passive lung
-  would exhale: with the airway at PEEP a passive lung obeys ``R q = -(V - V_rest)/C``, i.e. q is
-  linear in the volume V (here the integral of q since the breath's start), ``q = a V + b``; an
-  effort adds Pmus/R to it. ``a`` and ``b`` are fitted by least squares on the samples of the
-  lockout after the fall (the patient is passive then), and the effort flow is
-  ``q - (a V + b)``, about Pmus/R. A plain threshold on q misses the start of an effort while
+  would exhale: a passive lung obeys ``R q = p_aw - (V - V_rest)/C``, i.e. q is linear in the
+  volume V (here the integral of q since the breath's start) and the measured pressure y,
+  ``q = a V + c y + b`` (``a = -1/(R C)``, ``c = 1/R``); an effort adds Pmus/R to it. ``a`` and
+  ``c`` are the patient's: fitted by least squares, pooled over the last breaths (fixed effects:
+  each breath its own mean), on the expiratory samples from 0.25 s after the cycle to 0.4 s
+  before the next trigger (the patient passive). ``b`` holds the breath's start volume: fitted
+  per breath on the last 0.1 s of the lockout. The effort flow is ``q - (a V + c y + b)``
+  (the prediction held between the lockout's mean flow and 0), low-passed alike, about Pmus/R.
+  The trigger needs it above the threshold plus 5 % of |q|, for ``trigger_samples``, with the
+  flow risen by half the threshold in the last 0.1 s. A plain threshold on q misses the start
+  of an effort while
   the lung still empties: on ``pediatric-effort-5`` (R C = 0.5 s) the flow is still -3 to -7
   L/min when the next effort begins, and a +1 L/min threshold on q triggered about 0.22 s
   (median) after the onset, where the effort flow at 2 L/min triggers after 0.17 s (the
@@ -305,7 +311,6 @@ class BreathCycler:
         tau = mode.flow_filter_s
         self.alpha = 1.0 - math.exp(-profile.ts / tau) if tau > 0 else 1.0
         self.ts = profile.ts
-        # the passive fit's window: from the end of the fall + 50 ms to the end of the lockout
         # the lung fit from FIT_FROM_S after the cycle (the fall's transient left out), each
         # breath's intercept over the last INTERCEPT_S of the lockout
         self.fit_from = max(self.n_f, round(FIT_FROM_S / profile.ts))
@@ -339,10 +344,9 @@ class BreathCycler:
         self.volume = 0.0  # integral of the patient flow since the start, L
         # this breath's passive window (the lockout): samples, sums of (V, y) and of q
         self.win_n = 0
-        self.win_x = np.zeros(2)
-        self.win_q = 0.0
+        self.win_v = self.win_y = self.win_q = 0.0
         self.chunks: list = []
-        self.chunk = [0, np.zeros(2), 0.0, np.zeros((2, 2)), np.zeros(2)]
+        self.chunk = [0.0] * 9  # n, sums of V, y, q, VV, Vy, yy, Vq, yq
         self.effort_q = math.nan
 
     def _psv_target(self, phase: int) -> float:
@@ -358,21 +362,21 @@ class BreathCycler:
     def _fit_intercept(self) -> None:
         """End of the lockout: this breath's ``b`` from its passive samples, with the lung's
         ``a`` and ``c`` of the breaths before (no estimate yet: the effort flow is q itself)."""
-        n, sx, sq = self.win_n, self.win_x, self.win_q
+        n, sv, sy, sq = self.win_n, self.win_v, self.win_y, self.win_q
         self.effort_q = 0.0  # the window's mean residual, by construction
         self.q_window = min(0.0, sq / n) if n else 0.0
         if self.lung is None or n == 0:
             self.a = self.b = self.c = 0.0
             return
         self.a, self.c = self.lung
-        self.b = (sq - self.a * sx[0] - self.c * sx[1]) / n
+        self.b = (sq - self.a * sv - self.c * sy) / n
 
     def _chunk_end(self) -> None:
         """Close a chunk of the expiration's samples (kept for the lung fit, see
         :meth:`_fit_lung`)."""
         if self.chunk[0]:
             self.chunks.append(self.chunk)
-        self.chunk = [0, np.zeros(2), 0.0, np.zeros((2, 2)), np.zeros(2)]
+        self.chunk = [0.0] * 9
 
     def _fit_lung(self) -> None:
         """A breath ends: its expiration's samples, but for the last :data:`EFFORT_GUARD_S`
@@ -383,13 +387,14 @@ class BreathCycler:
         used."""
         keep = self.chunks[: max(0, len(self.chunks) - self.guard_chunks)]
         self.chunks = []
-        n = sum(c[0] for c in keep)
+        if not keep:
+            return
+        n, sv, sy, sq, svv, svy, syy, svq, syq = np.sum(keep, axis=0)
         if n < 20:
             return
-        sx = sum(c[1] for c in keep)
-        sq = sum(c[2] for c in keep)
-        sxx = sum(c[3] for c in keep)
-        sxq = sum(c[4] for c in keep)
+        sx = np.array([sv, sy])
+        sxx = np.array([[svv, svy], [svy, syy]])
+        sxq = np.array([svq, syq])
         self.lung_m = LUNG_FORGET * self.lung_m + (sxx - np.outer(sx, sx) / n)
         self.lung_r = LUNG_FORGET * self.lung_r + (sxq - sx * sq / n)
         try:
@@ -443,7 +448,8 @@ class BreathCycler:
         elif phase - self.cycle_phase < self.lockout:
             if phase - self.cycle_phase >= self.intercept_from and q_raw == q_raw:
                 self.win_n += 1
-                self.win_x += (self.volume, y)
+                self.win_v += self.volume
+                self.win_y += y
                 self.win_q += q_raw
             if phase - self.cycle_phase == self.lockout - 1:
                 self._fit_intercept()
@@ -478,13 +484,17 @@ class BreathCycler:
             elif phase >= self.backup:
                 event = BACKUP
         if not self.inspiring and phase - self.cycle_phase >= self.fit_from and q_raw == q_raw:
-            x = np.array((self.volume, y))
+            v = self.volume
             chunk = self.chunk
-            chunk[0] += 1
-            chunk[1] += x
-            chunk[2] += q_raw
-            chunk[3] += np.outer(x, x)
-            chunk[4] += x * q_raw
+            chunk[0] += 1.0
+            chunk[1] += v
+            chunk[2] += y
+            chunk[3] += q_raw
+            chunk[4] += v * v
+            chunk[5] += v * y
+            chunk[6] += y * y
+            chunk[7] += v * q_raw
+            chunk[8] += y * q_raw
             if chunk[0] == self.chunk_samples:
                 self._chunk_end()
         if event == TRIGGER or event == BACKUP:
