@@ -246,7 +246,7 @@ class AsynchronyTracker:
             self.ptp_open = True
             self.after_trigger = False
         if event == 1 or event == 2:
-            self._new_row()  # the breath this tick starts
+            # this tick starts a breath (its row was started by breath_row when the last ended)
             if event == 1:
                 if not self.active:
                     self.row["auto_trigger"] = 1
