@@ -98,7 +98,7 @@ the reading below a fifth of the command, and the occlusion check the command mo
 occlusion drop above the reading for 200 ms. ``hil benchmark spontaneous --safety-minutes 30``
 counts the false alarms over 30 simulated minutes per paper patient with 5 and 10 mbar efforts
 (assist/control, the integral controller and the triggered RC): none of any kind in the 12 runs
-(6 hours, 10,000 breaths; no disconnection, occlusion, apnoea or other alarm).
+(6 hours, 9,358 breaths; no disconnection, occlusion, apnoea or other alarm).
 
 Thresholds that follow the rig (:meth:`SafetyLimits.for_rig`, called by
 :func:`hil.session.run_controller`)
