@@ -500,6 +500,22 @@ class StandaloneVirtualRig(Rig):
         except (can.CanError, OSError) as exc:
             raise DriverIOError(f"cannot send SimControl: {exc}", where=self.blower.name) from exc
 
+    def _settle(self, limit_s: float) -> None:
+        """Lockstep: wait until the rig has answered the last command of the run before (one
+        status and one sample each), i.e. no status for one status timeout (the longest a
+        lockstep rig may take to answer), at most ``limit_s``, then drop what arrived. Else a
+        slow rig (a guest under emulation) may answer after our reset, and its old status and
+        sample arrive as if they were the new run's."""
+        self.pump()
+        quiet_s = self.config.blower.status_timeout_s
+        deadline = time.monotonic() + limit_s
+        last = time.monotonic()
+        while (now := time.monotonic()) < deadline and now - last < quiet_s:
+            if self.blower.poll():
+                last = now
+            time.sleep(1e-3)
+        self.sensor.flush()
+
     def start(self, seed: int, timeout_s: float) -> tuple[PressureSample, int]:
         """Reset the plant with ``seed`` and read its sample 0 (never any latched faults to
         clear: the reset cleared them). Without SimControl in the DBC, start as hardware does.
@@ -507,6 +523,8 @@ class StandaloneVirtualRig(Rig):
         if self._codec.sim_control_id is None:
             return super().start(seed, timeout_s)
         wait = self._drain()
+        if self.clock == "lockstep":
+            self._settle(wait)
         self.reset_plant(seed)
         self.pump()
         self.blower.wait_status(wait)

@@ -6,7 +6,9 @@
 Each line of a ``candump -L`` log is ``(SECONDS.MICROS) IFACE ID#DATA``. The check decodes every
 frame whose id the DBC knows, verifies each frame's CRC-8/SAE-J1850 byte (bitwise here, independent
 of ``drivers.blower_codec``) and that each message's alive counter steps by one (mod 16) -- both
-counters restart after a SimControl reset, which starts a new segment -- and fails unless at least
+counters restart after a SimControl reset, which starts a new segment (the rig's status frames of
+the old segment may still follow the reset frame on the bus: the rig sent them before it read the
+reset, so its segment starts at its first status with counter 0) -- and fails unless at least
 ``--min-frames`` BlowerCommand and BlowerStatus frames were seen, every one of them decoded cleanly,
 and, for each ``--expect NAME=COUNT``, exactly COUNT frames of NAME were captured (the rig's own
 count of what it received and sent: no frame lost on the bus or by the capture).
@@ -31,6 +33,8 @@ LINE = re.compile(
 )
 REQUIRED = ("BlowerCommand", "BlowerStatus")
 CHECKSUMMED = {"BlowerCommand", "BlowerStatus"}
+# Sent by the rig, which answers a reset with a status of counter 0 once it has read the reset.
+RIG_SENT = {"BlowerStatus"}
 
 
 def crc8_sae_j1850(data: bytes) -> int:
@@ -52,6 +56,7 @@ class MessageStats:
     first_t: float | None = None
     last_t: float | None = None
     last_counter: int | None = None
+    reset_pending: bool = False
     ranges: dict[str, tuple[float, float]] = field(default_factory=dict)
 
 
@@ -130,13 +135,19 @@ def check_capture(lines: list[str], db: cantools.database.Database) -> CaptureRe
             stats.ranges[name] = (min(lo, value), max(hi, value))
         if message.name == "SimControl" and values.get("Action") == 1:
             # A reset restarts the rig's devices and the host's driver: counters start again.
-            for other in report.messages.values():
-                other.last_counter = None
+            for other_name, other in report.messages.items():
+                if other_name in RIG_SENT:
+                    other.reset_pending = True
+                else:
+                    other.last_counter = None
             report.resets += 1
         if message.name in CHECKSUMMED:
             if len(data) != 8 or data[7] != crc8_sae_j1850(data[:7]):
                 stats.checksum_errors += 1
             counter = int(values["AliveCounter"])
+            if stats.reset_pending and counter == 0:
+                stats.reset_pending = False
+                stats.last_counter = None
             if stats.last_counter is not None and counter != (stats.last_counter + 1) % 16:
                 stats.counter_gaps += 1
             stats.last_counter = counter

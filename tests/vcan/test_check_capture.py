@@ -141,6 +141,20 @@ def test_a_simcontrol_reset_restarts_the_counters_and_nothing_else_does(db) -> N
     ]
 
 
+def test_a_rig_status_sent_before_the_rig_read_the_reset_belongs_to_the_old_segment(db) -> None:
+    # CI's vcan guest: the host sent SimControl right after its last command; the slow rig
+    # answered that command (its status, counter 3) after the reset frame was on the bus.
+    first, second = _lockstep_log(db, 20), _lockstep_log(db, 7)
+    late_status = first.pop()  # status 19 (counter 3)
+    reset = _frame_plain(db, "SimControl", {"Action": 1, "Seed": 0}, 2000.0)
+    report = checker.check_capture([*first, reset, late_status, *second], db)
+    assert report.problems(min_frames=27) == []
+    # A late status that does not continue the old segment is still a gap.
+    stale = _lockstep_log(db, 18)[-1]  # status 17 (counter 1) after counter 2: a gap
+    report = checker.check_capture([*first, reset, stale, *second], db)
+    assert report.problems(min_frames=27) == ["BlowerStatus: 1 alive-counter gap(s)"]
+
+
 def test_expected_counts_must_match_exactly(db, tmp_path) -> None:
     report = checker.check_capture(_lockstep_log(db, 30), db)
     assert report.problems(10, {"BlowerCommand": 30, "BlowerStatus": 30}) == []
