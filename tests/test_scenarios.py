@@ -17,12 +17,14 @@ from hil.cli import main as hil_main
 from virtual_bench.scenarios import (
     MBAR_PER_CMH2O,
     BlowerModel,
+    Effort,
     Hose,
     Leak,
     Patient,
     Scenario,
     SensorModel,
     Ventilation,
+    effort_scenario_names,
     get_scenario,
     iso_expected_tidal_volume_l,
     parse_overrides,
@@ -491,3 +493,114 @@ def test_a_scenario_file_that_is_not_utf8_or_a_directory_is_a_config_error(tmp_p
         get_scenario(latin)
     with pytest.raises(ConfigError, match="is a directory"):
         get_scenario(str(folder))
+
+
+# -- the [effort] table (issue 11) -------------------------------------------------------------
+
+
+def test_an_effort_table_in_a_toml_scenario(tmp_path):
+    path = write(
+        tmp_path,
+        """
+        base = "pediatric"
+        [effort]
+        amplitude_mbar = 8
+        rate_per_min = 25
+        rate_cv = 0.2
+        interval_distribution = "gamma"
+        rise_shape = "linear"
+        p_double = 0.05
+        """,
+    )
+    s = get_scenario(path)
+    assert s.effort == Effort(
+        amplitude_mbar=8.0,
+        rate_per_min=25.0,
+        rate_cv=0.2,
+        interval_distribution="gamma",
+        rise_shape="linear",
+        p_double=0.05,
+    )
+    assert s.effort.enabled
+    assert dataclasses.replace(s, effort=Effort(), name="pediatric") == get_scenario("pediatric")
+    assert not get_scenario("pediatric").effort.enabled  # absent: sedated
+
+
+@pytest.mark.parametrize(
+    "text, key",
+    [
+        ("base = 'adult'\n[effort]\namplitude = 5\n", "'amplitude'"),
+        ("base = 'adult'\n[effort]\namplitude_mbar = 5\nrate_var = 0.1\n", "'rate_var'"),
+    ],
+)
+def test_an_unknown_effort_key_names_the_key_and_the_file(tmp_path, text, key):
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as info:
+        get_scenario(path)
+    assert key in str(info.value) and str(path) in str(info.value)
+    assert "amplitude_mbar" in info.value.accepted and "rate_cv" in info.value.accepted
+
+
+@pytest.mark.parametrize(
+    "key, value, accepted",
+    [
+        ("amplitude_mbar", "16", "0 <= x <= 15 mbar"),
+        ("amplitude_mbar", "-1", "0 <= x <= 15 mbar"),
+        ("rate_per_min", "0.5", "1 <= x <= 150 1/min"),
+        ("rate_cv", "0.6", "0 <= x <= 0.5"),
+        ("amplitude_cv", "-0.1", "0 <= x <= 0.5"),
+        ("rise_s", "0.0", "0.02 <= x <= 3 s"),
+        ("hold_s", "4", "0 <= x <= 3 s"),
+        ("release_s", "0.01", "0.02 <= x <= 3 s"),
+        ("p_missed", "0.7", "0 <= x <= 0.5"),
+        ("p_double", "1", "0 <= x <= 0.5"),
+        ("double_delay_s", "0", "0.02 <= x <= 10 s"),
+        ("first_onset_s", "-1", "0 <= x <= 3600 s"),
+        ("rise_shape", "square", "half-sine, exponential, linear"),
+        ("release_shape", "cosine", "half-sine, exponential, linear"),
+        ("interval_distribution", "normal", "lognormal, gamma"),
+        ("rate_per_min", "90", "rate < 85.7143 1/min"),  # 0.7 s of effort in 60/90 s
+    ],
+)
+def test_an_out_of_range_effort_value_names_the_key_and_the_range(key, value, accepted):
+    with pytest.raises(ConfigError) as info:
+        with_overrides(get_scenario("adult"), {f"effort.{key}": value})
+    assert info.value.where == f"effort.{key}"
+    assert accepted in info.value.accepted
+
+
+def test_an_out_of_range_effort_value_in_a_file_names_the_file_and_the_key(tmp_path):
+    path = write(tmp_path, "base = 'baby'\n[effort]\namplitude_mbar = 20\n")
+    with pytest.raises(ConfigError) as info:
+        get_scenario(path)
+    assert str(path) in str(info.value) and "effort.amplitude_mbar" in str(info.value)
+    assert "0 <= x <= 15 mbar" in str(info.value)
+
+
+def test_effort_set_keys_work_like_the_others(capsys):
+    s = with_overrides(
+        get_scenario("adult"),
+        parse_overrides(
+            ["effort.amplitude_mbar=10", "effort.rate_per_min=18", "effort.rate_cv=0.15"]
+        ),
+    )
+    assert (s.effort.amplitude_mbar, s.effort.rate_per_min, s.effort.rate_cv) == (10.0, 18.0, 0.15)
+    with pytest.raises(ConfigError, match=r"unknown scenario key 'effort\.amp'") as info:
+        with_overrides(s, {"effort.amp": "3"})
+    assert "effort.amplitude_mbar" in info.value.accepted
+    # and on the command line: `hil scenarios NAME --json` shows it; a bad value exits 2
+    assert hil_main(["scenarios", "adult-effort-10", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["effort"]["amplitude_mbar"] == 10.0
+    code = hil_main(["run", "--rig", "direct", "--breaths", "1", "--no-record",
+                     "--set", "effort.amplitude_mbar=99"])  # fmt: skip
+    assert code == 2
+    assert "effort.amplitude_mbar" in capsys.readouterr().err
+
+
+def test_effort_scenario_names_load_with_variants_and_are_named_in_errors():
+    assert get_scenario("adult-effort-5+long-hose").hose == Hose(1.6, 2.5, 8)
+    assert get_scenario("adult-effort-5+long-hose").effort.amplitude_mbar == 5.0
+    with pytest.raises(ConfigError) as info:
+        get_scenario("adult-effort-7")
+    assert "adult-effort-10" in info.value.accepted
+    assert set(effort_scenario_names()).isdisjoint(scenario_names())
