@@ -24,6 +24,14 @@ Patient
     ``p_aw - p_lung = R Q + R2 Q|Q|``, ``C dp_lung/dt = Q``; optionally a second compartment
     (linear R_2, C_2) in parallel at the airway. Integrated with the trapezoidal rule (A-stable,
     second order; the time constants of the shipped scenarios are >= 25 ms = 12 Ts).
+Patient effort (``scenario.effort``, none by default)
+    A spontaneously breathing patient's inspiratory muscle pressure Pmus >= 0
+    (:mod:`virtual_bench.effort`): ``p_aw + Pmus = R Q + R2 Q|Q| + V/C`` in each compartment
+    (Pmus is the pleural swing both see), so in the node solve each lung branch's source
+    ``s = x + a q`` becomes ``s - Pmus`` while the trapezoidal states still advance as
+    ``x_new = s + a q_new``; the truth's ``p_lung`` is then the alveolar pressure ``V/C - Pmus``.
+    With no effort Pmus is 0.0 and ``s - 0.0`` is ``s`` exactly: the sedated plant is the same
+    to the last bit as before effort existed (``tests/test_effort.py``).
 Y-piece node
     Algebraic: hose flow = patient flow + leak flow, at every sample. With the trapezoidal lung
     update folded in, this is one monotone scalar equation in p_aw, solved by Newton's method
@@ -42,13 +50,18 @@ Total pure delay from command to measured pressure: blower dead time 1 + hose 5 
 measured. :attr:`virtual_bench.scenarios.Scenario.total_delay_samples` gives it for any scenario.
 
 Determinism: the noise comes from ``numpy.random.default_rng(seed)``, drawn in blocks of
-4096; the same seed gives the same samples. ``reset(None)`` reuses the seed the plant was built
-with (0 by default), so two runs after ``reset()`` are identical.
+4096; the same seed gives the same samples. The efforts draw from their own stream,
+``default_rng(SeedSequence([seed, virtual_bench.effort.EFFORT_STREAM]))``, computed 4096 samples
+at a time: turning effort on changes no noise sample. ``reset(None)`` reuses the seed the
+plant was built with (0 by default), so two runs after ``reset()`` are identical.
 
 Ground truth (:meth:`SimulatedPlant.truth`) is the physical state at the time of the sample just
 returned: p_aw is the true Y-piece pressure *now*, which the measurement shows only about 6
 samples later. ``volume`` is the integral of the patient flow (0 at ambient pressure, i.e.
-C * p_lung); ``p_lung`` is the compliance-weighted mean of the compartments' pressures.
+C * p_lung); ``p_lung`` is the compliance-weighted mean of the compartments' pressures (less
+Pmus). ``p_mus`` and ``effort_onset`` (1.0 at the sample an effort starts) give the effort;
+:meth:`SimulatedPlant.efforts` lists every effort started (onset sample, peak) and
+:meth:`SimulatedPlant.missed_efforts` the slots the patient skipped.
 
 Speed: :meth:`SimulatedPlant.step` is plain float arithmetic on preallocated lists (one shared
 ring-buffer index for all delay lines), noise drawn 4096 samples at a time; about 2 us per step
