@@ -604,3 +604,19 @@ def test_effort_scenario_names_load_with_variants_and_are_named_in_errors():
         get_scenario("adult-effort-7")
     assert "adult-effort-10" in info.value.accepted
     assert set(effort_scenario_names()).isdisjoint(scenario_names())
+
+
+def test_hil_scenarios_lists_the_spontaneously_breathing_patients(capsys):
+    assert hil_main(["scenarios", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["spontaneous"]
+    assert [row["name"] for row in rows] == list(effort_scenario_names())
+    baby = rows[-1]
+    assert baby == {
+        "name": "baby-effort-10",
+        "effort_mbar": 10.0,
+        "effort_rate_per_min": 36.0,
+        "effort_rate_cv": 0.15,
+        "set_rate_per_min": 30.0,
+    }
+    assert hil_main(["scenarios"]) == 0
+    assert "pediatric-effort-10" in capsys.readouterr().out

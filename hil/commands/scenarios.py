@@ -11,7 +11,8 @@ def register(subparsers) -> None:
         help="list the named patient scenarios, or show one in full",
         description=(
             "Without NAME: a table of every named scenario (adult, pediatric, baby, iso-1 ... "
-            "iso-21). With NAME (a name with +variant suffixes, e.g. pediatric+long-hose, or a "
+            "iso-21), then the spontaneously breathing ones (adult-effort-5 ... baby-effort-10). "
+            "With NAME (a name with +variant suffixes, e.g. pediatric+long-hose, or a "
             ".toml file): every value of that scenario."
         ),
     )
@@ -35,6 +36,17 @@ def _summary(scenario) -> dict:
     }
 
 
+def _spontaneous(scenario) -> dict:
+    effort = scenario.effort
+    return {
+        "name": scenario.name,
+        "effort_mbar": effort.amplitude_mbar,
+        "effort_rate_per_min": effort.rate_per_min,
+        "effort_rate_cv": effort.rate_cv,
+        "set_rate_per_min": scenario.ventilation.rate_per_min,
+    }
+
+
 def _full(scenario) -> dict:
     out = scenario.to_dict()
     out["derived"] = {
@@ -52,7 +64,12 @@ def handler(args) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from virtual_bench.scenarios import get_scenario, scenario_names, variant_names
+    from virtual_bench.scenarios import (
+        effort_scenario_names,
+        get_scenario,
+        scenario_names,
+        variant_names,
+    )
 
     console = Console()
     if args.name:
@@ -78,7 +95,12 @@ def handler(args) -> int:
 
     rows = [_summary(get_scenario(name)) for name in scenario_names()]
     if args.json:
-        print(json.dumps({"scenarios": rows, "variants": list(variant_names())}, indent=2))
+        data = {
+            "scenarios": rows,
+            "variants": list(variant_names()),
+            "spontaneous": [_spontaneous(get_scenario(n)) for n in effort_scenario_names()],
+        }
+        print(json.dumps(data, indent=2))
         return 0
     table = Table(
         title="named scenarios",
@@ -105,5 +127,9 @@ def handler(args) -> int:
     console.print(table)
     console.print(
         "variants (append to a name, e.g. pediatric+long-hose): " + ", ".join(variant_names())
+    )
+    console.print(
+        "spontaneously breathing (the paper patients with efforts; `hil scenarios NAME`): "
+        + ", ".join(effort_scenario_names())
     )
     return 0
