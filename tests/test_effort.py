@@ -428,3 +428,23 @@ def test_efforts_appear_in_a_run_record(tmp_path):
     onsets = np.flatnonzero(samples["effort_onset"] == 1.0)
     assert len(onsets) >= 3
     assert np.all(samples["p_mus"][onsets] == 0.0)
+
+
+def test_physical_faults_keep_the_patients_efforts():
+    """A disconnection and a patient change swap the plant's parameters, not its efforts: Pmus is
+    the same sample for sample as without the faults, and the lung still obeys its equation."""
+    from virtual_bench.faults import FaultSchedule, FaultyPlant, parse_fault_option
+
+    scenario = get_scenario("pediatric-effort-10")
+    options = ("disconnect@2s-4s", "patient@6s-9s,resistance=25,compliance=0.02")
+    schedule = FaultSchedule(fault=tuple(parse_fault_option(o) for o in options))
+    plant = FaultyPlant(SimulatedPlant(scenario), schedule, scenario.ventilation.period_s)
+    _, truth = drive(plant, scenario, 6000, seed=4)
+    _, healthy = drive(SimulatedPlant(scenario), scenario, 6000, seed=4)
+    np.testing.assert_array_equal(truth[:, F["p_mus"]], healthy[:, F["p_mus"]])
+    np.testing.assert_array_equal(truth[:, F["effort_onset"]], healthy[:, F["effort_onset"]])
+    assert not np.array_equal(truth[:, F["p_aw"]], healthy[:, F["p_aw"]])
+    k = slice(round(6.5 / TS), round(8.5 / TS))  # inside the patient change
+    q = truth[k, F["q_patient"]]
+    residual = truth[k, F["p_aw"]] + truth[k, F["p_mus"]] - 25 * q - truth[k, F["volume"]] / 0.02
+    assert np.abs(residual).max() < 1e-8
