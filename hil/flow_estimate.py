@@ -46,6 +46,13 @@ So the estimate lags the truth by 6 samples (12 ms: the line's 5 samples of tran
 and 0.0001 L/s (baby-effort-5): the model part is exact to the lag's discretisation. Ignoring
 the hose delay (pairing p_out with the wrong sample) gives 0.09 (adult) to 0.21 L/s (baby) rms,
 ignoring the line's lag 0.025 to 0.046 L/s, a linear hose (R_h2 = 0) 0.09 to 0.32 L/s.
+Seeds 0 to 4 give the same figures within 0.0002 L/s rms and 0.003 in correlation.
+
+For a trigger the raw estimate is noisy: a 0.05 L/s threshold is 3.3 noise standard
+deviations, crossed by noise alone within a few hundred samples. ``average_samples = M``
+trades noise for lag (same runs, patient flow, rms at the best lag): M = 4, lag 8 samples,
+0.0078 to 0.0084 L/s; M = 8, lag 10 (20 ms), 0.0056 to 0.0059 L/s; M = 16, lag 14, 0.0041 to
+0.0051 L/s (correlation 0.996 to 0.9999 at M = 8).
 
 Limits: the estimate trusts the hose and leak parameters; a hose of other resistance scales the
 flow (a 10 % error in R_h is a 10 % error in q_hose), an unknown leak shows as a flow offset
@@ -59,6 +66,7 @@ import math
 
 import numpy as np
 
+from drivers.errors import ConfigError
 from virtual_bench.scenarios import Hose, Leak, Scenario, SensorModel
 
 # Resolution of the outlet pressure in the blower's status frame (drivers/blower.dbc), mbar.
@@ -78,11 +86,14 @@ class FlowEstimator:
         Sample time, s (the scenario's, 2 ms).
     leak
         The leak at the Y-piece whose flow is subtracted, or None to estimate the hose flow.
+    average_samples
+        Length M of a moving average over the estimate, 1 to 50 samples (1: none). It divides
+        the white sensor noise by sqrt(M) and delays the estimate by (M - 1)/2 samples more.
 
     Attributes
     ----------
     q_hose
-        Hose flow estimate of the last step, L/s.
+        Hose flow estimate of the last step (not averaged), L/s.
     q
         The last value :meth:`step` returned, L/s.
     delay_samples
@@ -91,6 +102,8 @@ class FlowEstimator:
     """
 
     __slots__ = (
+        "_avg",
+        "_avg_i",
         "_b",
         "_buf",
         "_i",
@@ -107,7 +120,24 @@ class FlowEstimator:
         "ts",
     )
 
-    def __init__(self, hose: Hose, sensor: SensorModel, ts: float, leak: Leak | None = None):
+    def __init__(
+        self,
+        hose: Hose,
+        sensor: SensorModel,
+        ts: float,
+        leak: Leak | None = None,
+        *,
+        average_samples: int = 1,
+    ):
+        if (
+            isinstance(average_samples, bool)
+            or not isinstance(average_samples, int)
+            or not 1 <= average_samples <= 50
+        ):
+            raise ConfigError(
+                f"{average_samples!r}", where="average_samples", accepted="an integer 1 to 50"
+            )
+        self._avg = [0.0] * average_samples if average_samples > 1 else None
         self.ts = float(ts)
         self._rh1 = float(hose.resistance)
         self._rh2 = float(hose.resistance_quadratic)
@@ -123,18 +153,28 @@ class FlowEstimator:
         self.reset()
 
     @classmethod
-    def from_scenario(cls, scenario: Scenario, *, subtract_leak: bool = True) -> FlowEstimator:
+    def from_scenario(
+        cls, scenario: Scenario, *, subtract_leak: bool = True, average_samples: int = 1
+    ) -> FlowEstimator:
         """The estimator of ``scenario``'s hose, pilot line and (``subtract_leak``) leak."""
         return cls(
-            scenario.hose, scenario.sensor, scenario.ts, scenario.leak if subtract_leak else None
+            scenario.hose,
+            scenario.sensor,
+            scenario.ts,
+            scenario.leak if subtract_leak else None,
+            average_samples=average_samples,
         )
 
-    def reset(self, p_out_mbar: float = 0.0, p_measured_mbar: float = 0.0) -> None:
-        """Start from a steady state at these pressures (default: ambient, no flow)."""
+    def reset(self, p_out_mbar: float = 0.0) -> None:
+        """Start as if the outlet pressure had been ``p_out_mbar`` for ever (default: ambient),
+        with no flow so far."""
         self._buf[:] = [float(p_out_mbar)] * len(self._buf)
         self._i = 0
         self._z = float(p_out_mbar)
         self.q_hose = self.q = 0.0
+        self._avg_i = 0
+        if self._avg is not None:
+            self._avg[:] = [0.0] * len(self._avg)
 
     def step(self, p_out_mbar: float, p_measured_mbar: float) -> float:
         """One sample: the blower's outlet pressure and the measured airway pressure, mbar, of
@@ -161,6 +201,12 @@ class FlowEstimator:
                 q_hose -= self._kl * p / math.sqrt(abs(p) + self._p_lam)
             else:
                 q_hose -= self._kl * p
+        avg = self._avg
+        if avg is not None:
+            j = self._avg_i
+            avg[j] = q_hose
+            self._avg_i = j + 1 if j + 1 < len(avg) else 0
+            q_hose = sum(avg) / len(avg)
         self.q = q_hose
         return q_hose
 

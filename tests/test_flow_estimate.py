@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
+from drivers.errors import ConfigError
 from hil.flow_estimate import STATUS_RESOLUTION_MBAR, FlowEstimator, compare, measure
 from hil.records import CHANNEL_INDEX
 from hil.session import RunSpec, run_controller
@@ -136,3 +137,18 @@ def test_measure_reports_what_the_docstring_table_says():
     assert round(row["patient"]["rms_at_lag"], 4) == 0.0153
     assert round(row["hose"]["rms_at_lag"], 4) == 0.0150
     assert round(row["patient"]["corr"], 4) == 0.9797
+
+
+def test_averaging_trades_noise_for_lag(simulated):
+    """A moving average of M = 8 divides the (white) noise by about sqrt(8) = 2.8 and adds
+    (M - 1)/2 = 3.5 samples of lag."""
+    scenario, data = simulated
+    start = scenario.samples_per_breath
+    truth = data[CHANNEL_INDEX["q_patient"]][start:]
+    raw = compare(estimate(FlowEstimator.from_scenario(scenario), data)[start:], truth)
+    smooth = estimate(FlowEstimator.from_scenario(scenario, average_samples=8), data)[start:]
+    averaged = compare(smooth, truth)
+    assert averaged["lag"] - raw["lag"] in (3, 4)
+    assert averaged["rms_at_lag"] < raw["rms_at_lag"] / 2.2
+    with pytest.raises(ConfigError, match="average_samples"):
+        FlowEstimator.from_scenario(scenario, average_samples=0)
