@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
+from drivers.errors import ConfigError
 from virtual_bench.effort import (
     EFFORT_STREAM,
     EffortGenerator,
@@ -443,8 +444,30 @@ def test_physical_faults_keep_the_patients_efforts():
     _, healthy = drive(SimulatedPlant(scenario), scenario, 6000, seed=4)
     np.testing.assert_array_equal(truth[:, F["p_mus"]], healthy[:, F["p_mus"]])
     np.testing.assert_array_equal(truth[:, F["effort_onset"]], healthy[:, F["effort_onset"]])
+    assert plant.efforts() == [e for e in plant.inner.efforts()] and plant.efforts()
     assert not np.array_equal(truth[:, F["p_aw"]], healthy[:, F["p_aw"]])
     k = slice(round(6.5 / TS), round(8.5 / TS))  # inside the patient change
     q = truth[k, F["q_patient"]]
     residual = truth[k, F["p_aw"]] + truth[k, F["p_mus"]] - 25 * q - truth[k, F["volume"]] / 0.02
     assert np.abs(residual).max() < 1e-8
+
+
+def test_an_apnoea_stops_the_efforts_and_they_come_back_as_they_were():
+    base = Effort(amplitude_mbar=6, rate_per_min=20, rate_cv=0.15, p_missed=0.1)
+    apnoea = dataclasses.replace(base, apnoea_start_s=30.0, apnoea_end_s=60.0)
+    forever = dataclasses.replace(base, apnoea_start_s=30.0)
+    all_onsets = [ev.onset_sample for ev in draw(base, 120.0).efforts()]
+    with_apnoea = draw(apnoea, 120.0)
+    onsets = [ev.onset_sample for ev in with_apnoea.efforts()]
+    assert onsets == [n for n in all_onsets if not 30.0 <= n * TS < 60.0]
+    assert len(onsets) < len(all_onsets) - 5
+    assert set(with_apnoea.missed()) <= set(draw(base, 120.0).missed())
+    assert max(ev.onset_sample for ev in draw(forever, 120.0).efforts()) * TS < 30.0
+    with pytest.raises(ConfigError, match=r"effort\.apnoea_end_s"):
+        dataclasses.replace(base, apnoea_start_s=30.0, apnoea_end_s=20.0)
+    with pytest.raises(ConfigError, match=r"effort\.apnoea_end_s"):
+        dataclasses.replace(base, apnoea_end_s=20.0)
+    # and from the command line's --set, none included
+    s = with_overrides(get_scenario("adult-effort-5"), {"effort.apnoea_start_s": "40"})
+    assert s.effort.apnoea_start_s == 40.0 and s.effort.apnoea_end_s is None
+    assert with_overrides(s, {"effort.apnoea_start_s": "none"}).effort.apnoea_start_s is None

@@ -14,8 +14,9 @@ Slots
     coefficient of variation ``cv = rate_cv`` (cv = 0: every interval is m).
 Efforts
     Slot j is missed with probability ``p_missed`` (no effort; its time is kept, see
-    :meth:`EffortGenerator.missed`). Otherwise an effort starts at the sample
-    ``n_j = round(T_j / Ts)`` with peak ``a_j = amplitude_mbar exp(s_a z - s_a^2/2)``
+    :meth:`EffortGenerator.missed`); a slot in the apnoea window ``[apnoea_start_s,
+    apnoea_end_s)`` has no effort either (not counted as missed). Otherwise an effort starts at
+    the sample ``n_j = round(T_j / Ts)`` with peak ``a_j = amplitude_mbar exp(s_a z - s_a^2/2)``
     (``s_a^2 = ln(1 + amplitude_cv^2)``: mean ``amplitude_mbar``, CV ``amplitude_cv``), and with
     probability ``p_double`` a second ("double") effort of its own peak (same law) starts at
     ``n_j + round(double_delay_s / Ts)``.
@@ -194,7 +195,11 @@ class EffortGenerator:
             s = self._s_int
             interval = self._mean * math.exp(s * float(special.ndtri(u_interval)) - 0.5 * s * s)
         n = round(self._next_slot_s / self.ts)
+        t = self._next_slot_s
         self._next_slot_s += interval
+        if e.apnoea_start_s is not None and e.apnoea_start_s <= t:
+            if e.apnoea_end_s is None or t < e.apnoea_end_s:
+                return  # apnoea: no effort, and not a missed one either
         if u_missed < e.p_missed:
             self._missed.append(n)
             return

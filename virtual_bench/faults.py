@@ -482,6 +482,16 @@ class FaultyPlant:
     def truth(self) -> PlantTruth:
         return self.inner.truth()
 
+    def efforts(self) -> list:
+        """The inner plant's patient efforts (``SimulatedPlant.efforts``), [] if it has none."""
+        efforts = getattr(self.inner, "efforts", None)
+        return efforts() if efforts is not None else []
+
+    def missed_efforts(self) -> list[int]:
+        """The inner plant's missed effort slots (``SimulatedPlant.missed_efforts``)."""
+        missed = getattr(self.inner, "missed_efforts", None)
+        return missed() if missed is not None else []
+
     # -- what a status frame would say -------------------------------------------------------------
     def blower_status(self) -> BlowerStatus:
         """The blower's status as its CAN status frame would report it (outlet pressure from the

@@ -510,6 +510,11 @@ class Effort:
         Onset of a double effort after its first effort's onset, s; 0.02 <= d <= 10.
     first_onset_s
         Time of the first slot after the plant's reset, s; 0 <= t <= 3600.
+    apnoea_start_s, apnoea_end_s
+        The patient stops breathing: no effort starts in [start, end) (s since the plant's
+        reset; end None: to the end of the run; start None, the default: never). The slots in
+        it are still drawn, so the efforts after it are those without the apnoea.
+        0 <= start < end <= 1e6.
     """
 
     amplitude_mbar: float = 0.0
@@ -526,6 +531,8 @@ class Effort:
     p_double: float = 0.0
     double_delay_s: float = 0.8
     first_onset_s: float = 1.0
+    apnoea_start_s: float | None = None
+    apnoea_end_s: float | None = None
 
     def __post_init__(self) -> None:
         _check_range(
@@ -541,6 +548,23 @@ class Effort:
         _check_range("effort.p_double", self.p_double, 0, 0.5)
         _check_range("effort.double_delay_s", self.double_delay_s, 0.02, 10, unit="s")
         _check_range("effort.first_onset_s", self.first_onset_s, 0, 3600, unit="s")
+        if self.apnoea_start_s is not None:
+            _check_range("effort.apnoea_start_s", self.apnoea_start_s, 0, 1e6, unit="s")
+        if self.apnoea_end_s is not None:
+            if self.apnoea_start_s is None:
+                raise ConfigError(
+                    "an apnoea end without a start",
+                    where="effort.apnoea_end_s",
+                    accepted="effort.apnoea_start_s set too",
+                )
+            _check_range(
+                "effort.apnoea_end_s",
+                self.apnoea_end_s,
+                self.apnoea_start_s,
+                1e6,
+                low_open=True,
+                unit="s (after effort.apnoea_start_s)",
+            )
         for where, value, accepted in (
             ("effort.interval_distribution", self.interval_distribution, INTERVAL_DISTRIBUTIONS),
             ("effort.rise_shape", self.rise_shape, EFFORT_SHAPES),
