@@ -47,6 +47,7 @@ run through a rig, or read back from MCAP).
 
 from __future__ import annotations
 
+import bisect
 import itertools
 import math
 from typing import NamedTuple
@@ -169,7 +170,8 @@ class EffortGenerator:
         self._rng = np.random.default_rng(np.random.SeedSequence([int(seed), EFFORT_STREAM]))
         self._next_slot_s = self.effort.first_onset_s
         self._k0 = 0
-        self._events: list[EffortEvent] = []
+        self._events: list[EffortEvent] = []  # in onset order
+        self._onsets: list[int] = []  # their onset samples, for bisect
         self._missed: list[int] = []
         self._pending: list[EffortEvent] = []  # drawn, not yet over
 
@@ -204,13 +206,18 @@ class EffortGenerator:
             self._missed.append(n)
             return
         first = EffortEvent(n, n * self.ts, self._peak(u_peak), False)
-        self._events.append(first)
-        self._pending.append(first)
+        self._add(first)
         if u_double < e.p_double:
             m = n + self._double_delay
             second = EffortEvent(m, m * self.ts, self._peak(u_double_peak), True)
-            self._events.append(second)
-            self._pending.append(second)
+            self._add(second)
+
+    def _add(self, event: EffortEvent) -> None:
+        # a double may start after the next slot's effort: keep the list in onset order
+        i = bisect.bisect_right(self._onsets, event.onset_sample)
+        self._onsets.insert(i, event.onset_sample)
+        self._events.insert(i, event)
+        self._pending.append(event)
 
     # -- the samples -----------------------------------------------------------------------------
     def block(self, n: int) -> tuple[list[float], list[float]]:
@@ -247,10 +254,9 @@ class EffortGenerator:
     def efforts(self, upto_sample: int | None = None) -> list[EffortEvent]:
         """The efforts drawn so far in onset order, those starting at or before ``upto_sample``
         (all drawn, which may run a block ahead, when None)."""
-        events = sorted(self._events, key=lambda ev: ev.onset_sample)
         if upto_sample is None:
-            return events
-        return [ev for ev in events if ev.onset_sample <= upto_sample]
+            return list(self._events)
+        return self._events[: bisect.bisect_right(self._onsets, upto_sample)]
 
     def missed(self, upto_sample: int | None = None) -> list[int]:
         """Samples of the slots that had no effort (missed breaths), in order."""
