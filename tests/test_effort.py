@@ -471,3 +471,9 @@ def test_an_apnoea_stops_the_efforts_and_they_come_back_as_they_were():
     s = with_overrides(get_scenario("adult-effort-5"), {"effort.apnoea_start_s": "40"})
     assert s.effort.apnoea_start_s == 40.0 and s.effort.apnoea_end_s is None
     assert with_overrides(s, {"effort.apnoea_start_s": "none"}).effort.apnoea_start_s is None
+
+
+def test_no_efforts_come_from_channels_that_know_nothing():
+    nan = np.full(1000, np.nan)
+    assert efforts_from_truth(nan, nan, TS) == []
+    assert efforts_from_truth(np.zeros(1000), np.zeros(1000), TS) == []

@@ -70,7 +70,8 @@ class EffortEvent(NamedTuple):
     ----------
     onset_sample
         Sample index n (since the plant's reset) at which the effort starts (Pmus[n] = 0,
-        Pmus rises after it).
+        Pmus rises after it). In a direct or lockstep run this is the row of the run's samples
+        (row 0 is the reset), start-up included.
     onset_s
         ``n * Ts``, s.
     amplitude_mbar
