@@ -24,6 +24,14 @@ Patient
     ``p_aw - p_lung = R Q + R2 Q|Q|``, ``C dp_lung/dt = Q``; optionally a second compartment
     (linear R_2, C_2) in parallel at the airway. Integrated with the trapezoidal rule (A-stable,
     second order; the time constants of the shipped scenarios are >= 25 ms = 12 Ts).
+Patient effort (``scenario.effort``, none by default)
+    A spontaneously breathing patient's inspiratory muscle pressure Pmus >= 0
+    (:mod:`virtual_bench.effort`): ``p_aw + Pmus = R Q + R2 Q|Q| + V/C`` in each compartment
+    (Pmus is the pleural swing both see), so in the node solve each lung branch's source
+    ``s = x + a q`` becomes ``s - Pmus`` while the trapezoidal states still advance as
+    ``x_new = s + a q_new``; the truth's ``p_lung`` is then the alveolar pressure ``V/C - Pmus``.
+    With no effort Pmus is 0.0 and ``s - 0.0`` is ``s`` exactly: the sedated plant is the same
+    to the last bit as before effort existed (``tests/test_effort.py``).
 Y-piece node
     Algebraic: hose flow = patient flow + leak flow, at every sample. With the trapezoidal lung
     update folded in, this is one monotone scalar equation in p_aw, solved by Newton's method
@@ -42,13 +50,18 @@ Total pure delay from command to measured pressure: blower dead time 1 + hose 5 
 measured. :attr:`virtual_bench.scenarios.Scenario.total_delay_samples` gives it for any scenario.
 
 Determinism: the noise comes from ``numpy.random.default_rng(seed)``, drawn in blocks of
-4096; the same seed gives the same samples. ``reset(None)`` reuses the seed the plant was built
-with (0 by default), so two runs after ``reset()`` are identical.
+4096; the same seed gives the same samples. The efforts draw from their own stream,
+``default_rng(SeedSequence([seed, virtual_bench.effort.EFFORT_STREAM]))``, computed 4096 samples
+at a time: turning effort on changes no noise sample. ``reset(None)`` reuses the seed the
+plant was built with (0 by default), so two runs after ``reset()`` are identical.
 
 Ground truth (:meth:`SimulatedPlant.truth`) is the physical state at the time of the sample just
 returned: p_aw is the true Y-piece pressure *now*, which the measurement shows only about 6
 samples later. ``volume`` is the integral of the patient flow (0 at ambient pressure, i.e.
-C * p_lung); ``p_lung`` is the compliance-weighted mean of the compartments' pressures.
+C * p_lung); ``p_lung`` is the compliance-weighted mean of the compartments' pressures (less
+Pmus). ``p_mus`` and ``effort_onset`` (1.0 at the sample an effort starts) give the effort;
+:meth:`SimulatedPlant.efforts` lists every effort started (onset sample, peak) and
+:meth:`SimulatedPlant.missed_efforts` the slots the patient skipped.
 
 Speed: :meth:`SimulatedPlant.step` is plain float arithmetic on preallocated lists (one shared
 ring-buffer index for all delay lines), noise drawn 4096 samples at a time; about 2 us per step
@@ -65,10 +78,12 @@ from collections.abc import Callable
 import numpy as np
 
 from drivers.errors import ConfigError
+from virtual_bench.effort import EffortEvent, EffortGenerator
 from virtual_bench.protocol import Plant, PlantTruth
 from virtual_bench.scenarios import Scenario
 
 NOISE_BLOCK = 4096  # noise samples drawn from the Generator at a time
+EFFORT_BLOCK = 4096  # Pmus samples computed at a time
 NEWTON_TOL_MBAR = 1e-9  # Y-piece pressure step below which Newton has converged
 NEWTON_MAX_ITER = 12  # then bisection takes over (never needed on the shipped scenarios)
 
@@ -112,6 +127,10 @@ class SimulatedPlant:
         "_d_blower",
         "_d_hose",
         "_d_sensor",
+        "_effort",
+        "_effort_i",
+        "_effort_onset",
+        "_effort_onset_block",
         "_g2",
         "_i_noise",
         "_k",
@@ -124,6 +143,8 @@ class SimulatedPlant:
         "_p_aw_prev",
         "_p_laminar",
         "_p_max",
+        "_p_mus",
+        "_p_mus_block",
         "_p_out",
         "_p_stage1",
         "_q1",
@@ -202,6 +223,10 @@ class SimulatedPlant:
         self._sigma = float(sensor.noise_sigma_mbar)
         self._quant = float(sensor.quantisation_mbar)
         self._offset = float(sensor.offset_mbar)
+        # Patient effort (issue 11): none at all for a sedated patient, so its plant is today's.
+        self._effort = EffortGenerator(scenario.effort, ts) if scenario.effort.enabled else None
+        self._effort_i = 0
+        self._p_mus_block = self._effort_onset_block = None
         self.reset(seed)
 
     # -- Plant protocol --------------------------------------------------------------------
@@ -231,6 +256,11 @@ class SimulatedPlant:
         self._x1 = self._x2 = self._q1 = self._q2 = 0.0
         self._y_filtered = 0.0
         self._bisections = 0
+        self._p_mus = self._effort_onset = 0.0
+        if self._effort is not None:
+            self._effort.reset(seed)
+            self._effort_i = EFFORT_BLOCK
+            self._effort_step()  # sample 0 (every effort starts from 0 mbar)
         return self._measure(0.0)
 
     def step(self, command: float) -> float:
@@ -283,6 +313,11 @@ class SimulatedPlant:
         s1 = self._x1 + a1 * self._q1
         a2 = self._a2
         s2 = self._x2 + a2 * self._q2
+        # Patient effort: P_aw + P_mus = R Q + V/C, so Pmus lowers both lung branches' sources
+        # in the node solve (src = s - Pmus); the trapezoidal states below advance from s.
+        pmus = self._effort_step() if self._effort is not None else 0.0
+        src1 = s1 - pmus
+        src2 = s2 - pmus
         g2 = self._g2
         rh1 = self._rh1
         rh2 = self._rh2
@@ -304,7 +339,7 @@ class SimulatedPlant:
             ad = d if d >= 0.0 else -d
             q_hose = 2.0 * d / (rh1 + sqrt(rh1sq + 4.0 * rh2 * ad))
             dq_hose = 1.0 / (rh1 + 2.0 * rh2 * (q_hose if q_hose >= 0.0 else -q_hose))
-            d = p - s1
+            d = p - src1
             ad = d if d >= 0.0 else -d
             q1 = 2.0 * d / (r1 + sqrt(r1sq + 4.0 * r2 * ad))
             dq1 = 1.0 / (r1 + 2.0 * r2 * (q1 if q1 >= 0.0 else -q1))
@@ -316,7 +351,7 @@ class SimulatedPlant:
             else:
                 q_leak = kl * p
                 dq_leak = kl
-            residual = q_hose - q_leak - q1 - g2 * (p - s2)
+            residual = q_hose - q_leak - q1 - g2 * (p - src2)
             delta = residual / (dq_hose + dq_leak + dq1 + g2)
             p += delta
             if -NEWTON_TOL_MBAR < delta < NEWTON_TOL_MBAR:
@@ -326,8 +361,8 @@ class SimulatedPlant:
                 converged = True
                 break
         if not converged:
-            p, q1, q_leak = self._solve_node_bisect(p_src, s1, s2)
-        q2 = g2 * (p - s2)
+            p, q1, q_leak = self._solve_node_bisect(p_src, src1, src2)
+        q2 = g2 * (p - src2)
         self._p_aw = p
         self._q1 = q1
         self._q2 = q2
@@ -350,12 +385,26 @@ class SimulatedPlant:
         volume = c1 * self._x1 + c2 * self._x2
         return PlantTruth(
             p_aw=self._p_aw,
-            p_lung=volume / (c1 + c2),
+            # alveolar pressure: the elastic recoil V/C less the muscle's pull
+            p_lung=volume / (c1 + c2) - self._p_mus,
             q_patient=self._q1 + self._q2,
             volume=volume,
             q_leak=self._q_leak,
             p_out=self._p_out,
+            p_mus=self._p_mus,
+            effort_onset=self._effort_onset,
         )
+
+    def efforts(self) -> list[EffortEvent]:
+        """Every patient effort started up to the sample last returned, in onset order
+        (:class:`virtual_bench.effort.EffortEvent`: onset sample since the reset, onset time,
+        peak Pmus, double or not); empty without effort."""
+        return [] if self._effort is None else self._effort.efforts(self._k)
+
+    def missed_efforts(self) -> list[int]:
+        """Samples of the effort slots the patient skipped (missed breaths) up to the sample
+        last returned; empty without effort."""
+        return [] if self._effort is None else self._effort.missed(self._k)
 
     # -- internals -------------------------------------------------------------------------
 
@@ -363,6 +412,17 @@ class SimulatedPlant:
     def bisections(self) -> int:
         """Samples since reset at which Newton did not converge and bisection solved the node."""
         return self._bisections
+
+    def _effort_step(self) -> float:
+        """Pmus of the next sample, mbar (and its onset flag), from the effort's block."""
+        i = self._effort_i
+        if i == EFFORT_BLOCK:
+            self._p_mus_block, self._effort_onset_block = self._effort.block(EFFORT_BLOCK)
+            i = 0
+        self._effort_i = i + 1
+        self._effort_onset = self._effort_onset_block[i]
+        pmus = self._p_mus = self._p_mus_block[i]
+        return pmus
 
     def _refill_noise(self) -> None:
         # Python floats, so the per-step arithmetic never touches numpy scalars.
