@@ -134,10 +134,14 @@ class TriggeredRepetitiveController:
         windup_band: float = DEFAULT_WINDUP_BAND,
         first_period_gain: float = DEFAULT_FIRST_PERIOD_GAIN,
         min_trial_samples: int | None = None,
+        dead_time_samples: int | None = None,
     ):
         _configure_memory_loop(
             self, design, gain, u_min, u_max, initial_command, windup_band, first_period_gain
         )
+        if dead_time_samples is None:
+            dead_time_samples = getattr(design, "delay", 0)
+        self.dead_time_samples = integer("dead_time_samples", dead_time_samples, minimum=0)
         self._w_len = self.preview + 1
         self._clamp_len = self.preview + 2
         self._rt_len = self.preview + self.p_q + 1  # real-time s, for a new breath's prefix
@@ -204,6 +208,10 @@ class TriggeredRepetitiveController:
         self._w_hist = [0.0] * self._w_len
         self._clamp_hist = [False] * self._clamp_len
         self._k = 0
+        self._r_hist = [0.0] * (self.dead_time_samples + 1)
+        self._delayed = self.dead_time_samples > 0
+        self._changed = False
+        self._flat = 0
         # Three breaths' s, oldest first: the one before the previous (its s at the same tau is
         # what a clamped sample replays), the previous (what this breath's memory plays), this.
         self._buf_pp, self._buf_prev, self._buf_cur = self._bufs
@@ -238,9 +246,22 @@ class TriggeredRepetitiveController:
         if n <= 0:
             return
         m, p_q, preview = self.period_samples, self.p_q, self.preview
-        new = self._buf_pp
-        self._buf_pp, self._t_pp, self._n_pp = self._buf_prev, self._t_prev, self._n_prev
-        self._buf_prev, self._t_prev, self._n_prev = self._buf_cur, k - n, n
+        if n == m:
+            learned = m  # learned across its end, as the fixed RC (Notes)
+        elif n < self.min_trial_samples:
+            learned = 0
+        else:
+            learned = min(max(n - preview - p_q, 0), m)
+        if learned:
+            new = self._buf_pp
+            self._buf_pp, self._t_pp, self._n_pp = self._buf_prev, self._t_prev, self._n_prev
+            self._buf_prev, self._t_prev, self._n_prev = self._buf_cur, k - n, n
+            self._learned_below = learned
+            self.breaths_learned += 1
+        else:
+            # Not learned (a double trigger): the memory still plays the last breath learned,
+            # as if this one had not happened; its s is dropped.
+            new = self._buf_cur
         self._buf_cur, self._t_cur = new, k
         # The new breath's s before its start (Q's left edge): contiguous real-time s. Those
         # already written (i < k - P) come from the real-time ring, the last P as they come.
@@ -248,15 +269,10 @@ class TriggeredRepetitiveController:
         s_rt, rt_len = self._s_rt, self._rt_len
         for i in range(max(k - p_q, -preview), k - preview):
             new[i - k + p_q] = s_rt[i % rt_len]
-        if n == m:
-            learned = m  # learned across its end, as the fixed RC (Notes)
-        elif n < self.min_trial_samples:
-            learned = 0
-        else:
-            learned = min(max(n - preview - p_q, 0), m)
-        self._learned_below = learned
+        self._delayed = self.dead_time_samples > 0
+        self._changed = False
+        self._flat = 0
         self.breaths_started += 1
-        self.breaths_learned += learned > 0
 
     def set_period(self, period_samples: int, policy: Literal["clear", "keep"] = "clear") -> None:
         """A new memory length M (the backup rate or the expected breath changed).
@@ -318,15 +334,35 @@ class TriggeredRepetitiveController:
         u = self.u_max if v > self.u_max else (self.u_min if v < self.u_min else v)
         self.saturated = u != v
 
+        # The error the memory learns from: at the start of a breath, against the target
+        # dead_time samples late (Notes), until the target has changed and stayed flat as long.
+        e_mem = e
+        if self._delayed:
+            dead = self.dead_time_samples
+            hist = self._r_hist
+            slot = self._k % (dead + 1)
+            previous = hist[(self._k - 1) % (dead + 1)]
+            if target == previous:
+                self._flat += 1
+            else:
+                self._flat = 0
+                self._changed = True
+            hist[slot] = target
+            if self._changed and self._flat >= dead:
+                self._delayed = False
+            else:
+                e_mem = hist[(self._k - dead) % (dead + 1)] - measured
+        elif self.dead_time_samples:
+            self._r_hist[self._k % (self.dead_time_samples + 1)] = target
         # x[k] = (L_c e)[k], direct form II transposed (the same operations as the fixed RC's
         # step, kept inline: a call per tick costs more than the filter); frozen: zero error.
         if not self._learning_enabled:
             e_learn = 0.0
         elif self._soft_left:  # the first M learned samples: a fraction of the error
             self._soft_left -= 1
-            e_learn = self.first_period_gain * e
+            e_learn = self.first_period_gain * e_mem
         else:
-            e_learn = e
+            e_learn = e_mem
         b, a, z = self._b, self._a, self._state
         x = b[0] * e_learn + (z[0] if self._n_state else 0.0)
         for j in range(self._n_state - 1):

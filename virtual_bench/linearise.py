@@ -84,3 +84,52 @@ def closed_loop_response(
     zi = np.exp(-2j * np.pi * np.asarray(freq_hz, dtype=float) * scenario.ts)
     pc = plant_response(scenario, level_mbar, freq_hz) * integral_gain * zi / (1.0 - zi)
     return pc / (1.0 + pc)
+
+
+def plant_polynomials(scenario: Scenario, level_mbar: float) -> tuple[np.ndarray, np.ndarray]:
+    """The same ``P(z)`` as :func:`plant_response`, as polynomials ``(b, a)`` in ascending powers
+    of ``z^-1`` (``scipy.signal.lfilter`` form, ``b[0] == 0``), for stepping it in time (e.g.
+    :class:`rc.linear.LinearPlant`).
+
+    Each lag ``alpha / (1 - (1 - alpha) z^-1)``; each lung admittance
+    ``Y_i = (1 - z^-1) / (R_i (1 - z^-1) + Ts/(2 C_i) (1 + z^-1))``, so the Y-piece node
+    ``g_h / (g_h + g_leak + sum Y_i)`` is ``g_h prod D_i / ((g_h + g_leak) prod D_i +
+    sum_i N_i prod_{l != i} D_l)`` with ``Y_i = N_i / D_i``.
+    """
+    ts = scenario.ts
+    op = operating_point(scenario, level_mbar)
+    blower, patient, sensor = scenario.blower, scenario.patient, scenario.sensor
+    num = np.concatenate([np.zeros(scenario.total_delay_samples), [1.0]])
+    den = np.array([1.0])
+
+    def lag(tau_s: float) -> None:
+        nonlocal num, den
+        alpha = 1.0 - math.exp(-ts / tau_s)
+        num = alpha * num
+        den = np.convolve(den, [1.0, -(1.0 - alpha)])
+
+    lag(blower.time_constant_s)
+    if blower.second_time_constant_s > 0.0:
+        lag(blower.second_time_constant_s)
+    branches = [(patient.resistance, patient.compliance)]
+    if patient.compliance_2 is not None:
+        branches.append((patient.resistance_2, patient.compliance_2))
+    parts = [  # (N_i, D_i) of each compartment's admittance
+        (np.array([1.0, -1.0]), np.array([r + ts / (2.0 * c), ts / (2.0 * c) - r]))
+        for r, c in branches
+    ]
+    prod_d = np.array([1.0])
+    for _, d in parts:
+        prod_d = np.convolve(prod_d, d)
+    node_den = (op["g_hose"] + op["g_leak"]) * prod_d
+    for i, (n_i, _) in enumerate(parts):
+        term = n_i
+        for j, (_, d_j) in enumerate(parts):
+            if j != i:
+                term = np.convolve(term, d_j)
+        node_den = node_den + np.pad(term, (0, node_den.size - term.size))
+    num = np.convolve(num, op["g_hose"] * prod_d)
+    den = np.convolve(den, node_den)
+    if sensor.time_constant_s > 0.0:
+        lag(sensor.time_constant_s)
+    return num, den
