@@ -138,6 +138,9 @@ class IntegralController:
     def set_period(self, period_samples: int, policy: str = "clear") -> None:
         """No-op: the integral controller does not depend on the period."""
 
+    def start_breath(self) -> None:
+        """No-op: the integral controller does not depend on when a breath starts."""
+
     def step(self, target: float, measured: float) -> float:
         u = self._u + self.gain * self._ec_prev
         if u > self.u_max:
@@ -342,6 +345,10 @@ class RepetitiveController:
     @property
     def frozen(self) -> bool:
         return not self._learning_enabled
+
+    def start_breath(self) -> None:
+        """No-op: this memory is indexed by the phase of a fixed period N, whenever a breath is
+        triggered (:class:`rc.triggered.TriggeredRepetitiveController` follows the starts)."""
 
     def set_period(self, period_samples: int, policy: Literal["clear", "warp"] = "clear") -> None:
         """Change the period N (the clinician changed the rate), without a transient blow-up.

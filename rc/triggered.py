@@ -218,6 +218,7 @@ class TriggeredRepetitiveController:
         self._t_pp, self._t_prev, self._t_cur = -2 * m, -m, 0
         self._n_pp = self._n_prev = m
         self._learned_below = m
+        self._cur_learnable = True
         self._learning_enabled = True
         self._soft_left = m
         self.breaths_started = 0
@@ -246,7 +247,9 @@ class TriggeredRepetitiveController:
         if n <= 0:
             return
         m, p_q, preview = self.period_samples, self.p_q, self.preview
-        if n == m:
+        if not self._cur_learnable:  # the memory was cleared during this breath
+            learned = 0
+        elif n == m:
             learned = m  # learned across its end, as the fixed RC (Notes)
         elif n < self.min_trial_samples:
             learned = 0
@@ -263,6 +266,7 @@ class TriggeredRepetitiveController:
             # as if this one had not happened; its s is dropped.
             new = self._buf_cur
         self._buf_cur, self._t_cur = new, k
+        self._cur_learnable = True
         # The new breath's s before its start (Q's left edge): contiguous real-time s. Those
         # already written (i < k - P) come from the real-time ring, the last P as they come.
         new[:] = 0.0
@@ -309,6 +313,7 @@ class TriggeredRepetitiveController:
         if policy == "clear":
             self._soft_left = m_new
             self._learned_below = 0
+            self._cur_learnable = False  # this breath's s is part cleared: not learned
             return
         keep = min(m_old, m_new) + 2 * self.p_q
         for new, was in zip(self._bufs, old, strict=True):
