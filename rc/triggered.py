@@ -49,6 +49,11 @@ class TriggeredRepetitiveController:
     min_trial_samples
         A breath shorter than this is not learned from (a double trigger): default
         ``max(P + p_q + 1, M // 4)`` samples; at most M.
+    dead_time_samples
+        D: from a breath's start until its target has changed and then stayed flat for D
+        samples, the memory learns from ``r[k - D] - y[k]`` (the target D samples late) instead
+        of ``r[k] - y[k]``; the integral loop always acts on ``r[k] - y[k]``. Default: the
+        design's preview P (= d + p, 13 samples for the shipped design). 0: the plain error.
 
     Notes
     -----
@@ -72,13 +77,15 @@ class TriggeredRepetitiveController:
       the rest of the memory from before; one longer than the memory learns all of it (and
       the tail beyond M gets no correction);
     - a breath shorter than ``min_trial_samples`` (a double trigger) is not learned at all:
-      the next breath replays the memory as it was, sample for sample;
+      the next breath plays the memory of the last breath learned, sample for sample as if
+      the short one had not happened;
     - a breath of exactly M samples (the memory length is the backup period and this was a
       backup breath, or every breath of a regular patient) is learned over all M samples
       across its end, as the fixed RC does: its last ``P + p_q`` samples use the first errors
       of the next breath, since the next breath started where every such breath ends. With
-      every breath M samples long this *is* ``RepetitiveController(design, M)``, tick for
-      tick (the same floating-point operations; tested to be identical).
+      every breath M samples long and ``dead_time_samples=0`` this *is*
+      ``RepetitiveController(design, M)``, tick for tick (the same floating-point
+      operations; tested to be identical). The bench's sedated runs keep the fixed RC.
 
     Why keep rather than learn the edge, and why this left edge: ``s`` carries sensor noise
     amplified by ``L`` (about 100 mbar rms with the shipped design and 0.02 mbar of noise)
@@ -90,23 +97,44 @@ class TriggeredRepetitiveController:
     ``s``. Zero-padding e before ``L`` at the edge instead (freeze style) gives the step
     response of ``L`` (``|L|`` 67 at 23 Hz) on the error at the edge.
 
+    **Why the start of a breath is learned against the target D samples late.** No command
+    after the trigger reaches the measured pressure in fewer than ``d + p`` samples; the fixed
+    RC meets its rise on time only because it starts the command before the rise (its next
+    breath always comes at N). Learned against the target itself, ``L e`` asks for that
+    command before the trigger, where it can never be given; through Q's window at the left
+    edge it pulls the memory at the start of the breath, and the memory converges to a large
+    error after the rise (linear pediatric patient, breaths of N samples, M = 1.5 N: 179
+    against 296 for the integral loop). Against the target D samples late, the goal is one
+    a command from the trigger on can meet (96.6 with D = 12, 93.1 with D = P = 13, 90.6
+    with 16, 94.2 with 18 on the simulated pediatric patient with 15 % length CV; adult
+    32.9 / 31.6 / 30.5 / 31.5, baby 48.3 / 46.5 / 45.3 / 47.1: the best D depends on the
+    rise and on Q's bandwidth, whose smoothed command rises over a few samples more than
+    the dead time). Once the target is flat for D samples the two targets agree, and from
+    there on the memory learns the target itself: the end of the inspiration comes at a
+    known time after the start and is met on time, as by the fixed RC.
+
     **Stability and convergence for varying lengths.** Let ``W*`` be the memory that
     removes the part of the error that repeats on the time-since-trigger axis,
-    ``W* = Q (W* + L e*)``. On a position learned by breath j the deviation
-    ``D = W - W*`` evolves as ``D_{j+1} = Q (1 - L T) D_j`` (the lifted error map of the
-    design, T the closed integral loop), on a kept one ``D_{j+1} = D_j``. In the frequency
-    domain ``|Q (1 - T L)| <= gamma < 1`` (the design's stability condition, ``gamma`` its
-    margin, 0.178 for the shipped design): on the positions every breath covers,
-    ``tau < n_min - P - p_q``, the deviation contracts by ``gamma`` per breath whatever the
-    lengths (up to the trial-edge terms Q and L reach across, ``P + p_q`` samples, and the
-    plant's state at the trigger, which varies with the previous breath: part of the floor).
-    Positions covered only by longer breaths are updated only on those breaths: they contract
-    by ``gamma`` per covering breath, slower per breath but still to the same floor. Kept
-    positions never grow (factor 1), so no length sequence makes the memory diverge; beyond M,
-    and before a breath's first learned output, the integral loop alone acts, whose stability
-    does not depend on the memory. ``tests/test_rc_triggered.py`` checks it numerically: the
-    lifted map's norm (an independent matrix computation) against ``gamma``, and the
-    breath-by-breath contraction of a simulated run with 15 % length variability.
+    ``W* = Q (W* + L e*)``. On a position breath j learns, the deviation ``X = W - W*``
+    evolves as ``X_{j+1} = Q (1 - L T) X_j`` (T the closed integral loop: the lifted error
+    map of the design), on a kept one ``X_{j+1} = X_j``. The design guarantees
+    ``|Q (1 - T L)| <= gamma < 1`` at every frequency (0.178 for the shipped design over
+    its six FRFs), so the lifted map restricted to positions far from the breath's edges
+    has 2-norm <= gamma (rows of a Toeplitz operator), whatever the lengths. Hence: on the
+    positions every breath learns, ``tau < n_min - P - p_q``, the deviation contracts by
+    ``gamma`` per breath; positions that only longer breaths reach are updated only on
+    those, so they contract by ``gamma`` per covering breath (slower per breath, to the same
+    floor); kept positions never grow (factor 1); beyond M, and wherever the memory
+    outputs 0, the integral loop alone acts, whose stability does not depend on the memory.
+    What this does not bound: the deviation left on rarely reached positions enters the
+    next breath through the plant's state at its trigger and Q's left window, so a single
+    breath after a long one can see its common-position deviation grow (1.36 times, at
+    1e-8 of the initial deviation, after an 1868-sample breath among ~1400-sample ones):
+    the contraction is per position and asymptotic, not a bound on every breath's norm.
+    Measured (``tests/test_rc_triggered.py``, the linearised pediatric patient at PEEP,
+    where ``max |Q (1 - T L)|`` is 0.0694; the lifted matrix's interior rows give 0.0693):
+    0.062 to 0.067 per breath on the common positions with 15 % length CV, and the whole
+    deviation down to rounding (1e-10) within 20 breaths.
     The soft start (``first_period_gain`` g) learns the first M samples with ``g L``: stable
     for any ``0 < g <= 1`` where ``|Q| <= 1``, as for the fixed RC. :meth:`freeze` stops every
     new error from entering (``s = w``: a frozen memory is smoothed by Q once per breath on
@@ -114,10 +142,11 @@ class TriggeredRepetitiveController:
     the previous breath's ``s`` at the same position (as the fixed RC does), or, where that
     breath did not reach, not learned.
 
-    The floor is set by what does not repeat on the time-since-trigger axis: the plant's
-    state at the trigger (the previous breath's length), the patient's effort, noise, and the
-    first ``d`` samples after each trigger, which no command after the trigger can reach (the
-    fixed RC anticipates them because its next breath always comes at N).
+    The floor is set by what does not repeat on the time-since-trigger axis (the plant's
+    state at the trigger, which depends on the previous breath's length; the patient's
+    effort; noise) and by the start of every breath, which no command after the trigger can
+    meet sooner: about ``r[k] - r[k - D]`` over the rise (pediatric, 30 mbar in 50 ms: a
+    2-norm of 93 of the 297 the integral loop leaves; adult 31.6 of 104; baby 46.5 of 147).
 
     No allocation per step: preallocated buffers, python floats for the IIR, one ``np.dot``;
     :meth:`start_breath` does ``O(M)`` work (rotating three breath buffers).
@@ -139,8 +168,8 @@ class TriggeredRepetitiveController:
         _configure_memory_loop(
             self, design, gain, u_min, u_max, initial_command, windup_band, first_period_gain
         )
-        if dead_time_samples is None:
-            dead_time_samples = getattr(design, "delay", 0)
+        if dead_time_samples is None:  # P = d + p: how late a command reaches the measurement
+            dead_time_samples = self.preview
         self.dead_time_samples = integer("dead_time_samples", dead_time_samples, minimum=0)
         self._w_len = self.preview + 1
         self._clamp_len = self.preview + 2

@@ -14,6 +14,7 @@ import rc
 from rc import RCParameterError, RepetitiveController, TriggeredRepetitiveController
 from rc.linear import LinearPlant, complementary_sensitivity, frequency_response
 from virtual_bench.linearise import closed_loop_response, plant_polynomials, plant_response
+from virtual_bench.plant import make_plant
 from virtual_bench.scenarios import get_scenario
 
 INF = float("inf")
@@ -112,40 +113,53 @@ def lifted_interior_norm(b, a, size=1400, rows=(500, 900)):
     return float(np.linalg.norm(g, 2))
 
 
-def run_breaths(ctl, b, a, profile, lengths, bump=0.0):
-    """Closed loop on the linear plant: one period at PEEP frozen, then one breath per length,
-    the target aligned to each breath's start; returns each breath's error (target - y)."""
-    plant, y = LinearPlant(b, a), 0.0
+def run_breaths(ctl, plant, profile, lengths, bump=0.0, at_patient=False):
+    """Closed loop on ``plant`` (reset with seed 0): one period at PEEP frozen, then one breath
+    per length, the target aligned to each breath's start (the profile, then PEEP); returns
+    each breath's error target - y at the sensor (``at_patient``: also target - true p_aw)."""
+    y = plant.reset(0)
     shape, peep = profile.samples(), profile.peep
     ctl.freeze()
     for _ in range(profile.period_samples):
         y = plant.step(ctl.step(peep, y))
     ctl.resume()
-    errors = []
+    errors, patient = [], []
     for j, n in enumerate(lengths):
         ctl.start_breath()
         r = np.full(n, peep)
         r[: min(n, shape.size)] = shape[:n]
         if j == 0:  # a disturbance of the first breath only: what follows is homogeneous
             r = r + bump * np.exp(-0.5 * ((np.arange(n) - 300) / 30.0) ** 2)
-        e = np.empty(n)
+        e, e_p = np.empty(n), np.empty(n)
         for t in range(n):
             e[t] = r[t] - y
+            if at_patient:
+                e_p[t] = r[t] - plant.truth().p_aw
             y = plant.step(ctl.step(r[t], y))
         errors.append(e)
-    return errors
+        patient.append(e_p)
+    return (errors, patient) if at_patient else errors
 
 
-def test_varying_breaths_contract_to_a_floor_within_the_designs_condition():
-    sc = get_scenario("pediatric")
+def paper_patient(name):
+    sc = get_scenario(name)
     v = sc.ventilation
-    b, a = plant_polynomials(sc, v.peep_mbar)
     profile = rc.BreathProfile.from_rate(
         v.rate_per_min, v.inspiratory_time_s, v.peep_mbar, v.ipap_mbar, v.rise_time_s
     )
+    return sc, profile
+
+
+def varying_lengths(n, count, cv=0.15, seed=5):
+    return np.round(n * (1.0 + cv * np.random.default_rng(seed).standard_normal(count))).astype(int)
+
+
+def test_varying_breaths_contract_to_a_floor_within_the_designs_condition():
+    sc, profile = paper_patient("pediatric")
+    v = sc.ventilation
+    b, a = plant_polynomials(sc, v.peep_mbar)
     n = profile.period_samples
-    lengths = np.round(n * (1.0 + 0.15 * np.random.default_rng(5).standard_normal(20)))
-    lengths = lengths.astype(int)
+    lengths = varying_lengths(n, 20)
     assert 0.10 < lengths.std() / lengths.mean() < 0.20 and lengths.min() > 1000
 
     def make():
@@ -153,17 +167,19 @@ def test_varying_breaths_contract_to_a_floor_within_the_designs_condition():
             DESIGN, int(1.5 * n), u_min=-INF, u_max=INF, first_period_gain=0.8
         )
 
-    errors = run_breaths(make(), b, a, profile, lengths)
+    errors = run_breaths(make(), LinearPlant(b, a), profile, lengths)
     norms = np.array([np.linalg.norm(e) for e in errors])
-    integral = run_breaths(rc.IntegralController(u_min=-INF, u_max=INF), b, a, profile, lengths)
+    integral = run_breaths(
+        rc.IntegralController(u_min=-INF, u_max=INF), LinearPlant(b, a), profile, lengths
+    )
     floor = norms[-5:].mean()
     # the aligned error falls breath by breath to a floor, and stays there
     assert np.all(np.diff(norms[:4]) < 0)
     np.testing.assert_allclose(norms[4:], floor, rtol=2e-3)
-    assert floor < np.linalg.norm(integral[-1]) / 3.0  # 96.6 against 296.5 here
+    assert floor < np.linalg.norm(integral[-1]) / 3.0  # 93.1 against 296.5 here
 
     # homogeneous part: two runs differing only in the first breath's target
-    bumped = run_breaths(make(), b, a, profile, lengths, bump=1.0)
+    bumped = run_breaths(make(), LinearPlant(b, a), profile, lengths, bump=1.0)
     common = lengths.min() - DESIGN.preview - DESIGN.p_q  # positions every breath learns
     pairs = list(zip(errors, bumped, strict=True))
     d_all = np.array([np.linalg.norm(x - y) for x, y in pairs])
@@ -185,6 +201,40 @@ def test_varying_breaths_contract_to_a_floor_within_the_designs_condition():
     assert np.all(ratios[2:][dominant] <= gamma)
     # and everything, those positions too, contracts to rounding within 20 breaths
     assert d_all[-1] < 1e-10 * d_all[0]
+
+
+def compare_on_the_simulated_patient(name, breaths=12):
+    """Aligned error 2-norm per breath, mbar, at the sensor and at the patient, of the integral
+    loop, the fixed RC (period N, blind to the starts) and the triggered RC (M = 1.5 N) on the
+    simulated (nonlinear, noisy) paper patient, breaths of 15 % CV, no patient effort."""
+    sc, profile = paper_patient(name)
+    n = profile.period_samples
+    lengths = varying_lengths(n, breaths)
+    controllers = {
+        "integral": rc.IntegralController(),
+        "fixed": RepetitiveController(DESIGN, n, first_period_gain=0.8),
+        "triggered": TriggeredRepetitiveController(DESIGN, int(1.5 * n), first_period_gain=0.8),
+    }
+    out = {}
+    for label, ctl in controllers.items():
+        sensor, patient = run_breaths(ctl, make_plant(sc), profile, lengths, at_patient=True)
+        out[label] = (
+            np.array([np.linalg.norm(e) for e in sensor]),
+            np.array([np.linalg.norm(e) for e in patient]),
+        )
+    return out
+
+
+@pytest.mark.parametrize("name", ["adult", "pediatric", "baby"])
+def test_on_the_simulated_patient_it_beats_both_fixed_controllers(name):
+    out = compare_on_the_simulated_patient(name)
+    (i_s, i_p), (f_s, f_p), (t_s, t_p) = out["integral"], out["fixed"], out["triggered"]
+    # from the fifth breath on, at a floor (pediatric: 93 at the sensor, 75 at the patient)
+    np.testing.assert_allclose(t_s[4:], t_s[-1], rtol=0.01)
+    assert i_s[-1] / t_s[-1] > 3.0 and i_p[-1] / t_p[-1] > 3.0
+    # the fixed RC learns the wrong samples: worse than the integral loop on most breaths
+    fixed_s, fixed_p = np.median(f_s[4:]), np.median(f_p[4:])
+    assert fixed_s > i_s[-1] and fixed_s / t_s[-1] > 3.0 and fixed_p / t_p[-1] > 3.0
 
 
 # -- (c) frozen: nothing new is learned ------------------------------------------------------------
