@@ -50,10 +50,11 @@ class TriggeredRepetitiveController:
         A breath shorter than this is not learned from (a double trigger): default
         ``max(P + p_q + 1, M // 4)`` samples; at most M.
     dead_time_samples
-        D: from a breath's start until its target has changed and then stayed flat for D
-        samples, the memory learns from ``r[k - D] - y[k]`` (the target D samples late) instead
-        of ``r[k] - y[k]``; the integral loop always acts on ``r[k] - y[k]``. Default: the
-        design's preview P (= d + p, 13 samples for the shipped design). 0: the plain error.
+        D: from a triggered breath's start until its target has changed and then stayed flat
+        for D samples, the memory learns from ``r[k - D] - y[k]`` (the target D samples late)
+        instead of ``r[k] - y[k]``; the integral loop always acts on ``r[k] - y[k]``. Default:
+        the design's preview P (= d + p, 13 samples for the shipped design). 0: the plain
+        error.
 
     Notes
     -----
@@ -83,7 +84,7 @@ class TriggeredRepetitiveController:
       backup breath, or every breath of a regular patient) is learned over all M samples
       across its end, as the fixed RC does: its last ``P + p_q`` samples use the first errors
       of the next breath, since the next breath started where every such breath ends. With
-      every breath M samples long and ``dead_time_samples=0`` this *is*
+      every breath M samples long this *is*
       ``RepetitiveController(design, M)``, tick for tick (the same floating-point
       operations; tested to be identical). The bench's sedated runs keep the fixed RC.
 
@@ -111,7 +112,12 @@ class TriggeredRepetitiveController:
     rise and on Q's bandwidth, whose smoothed command rises over a few samples more than
     the dead time). Once the target is flat for D samples the two targets agree, and from
     there on the memory learns the target itself: the end of the inspiration comes at a
-    known time after the start and is met on time, as by the fixed RC.
+    known time after the start and is met on time, as by the fixed RC. A breath that starts
+    exactly M samples after the previous start (a backup breath when M is the backup
+    period; after :meth:`reset`, the first) was scheduled: the previous breath, learned
+    across its end, anticipates its rise as the fixed RC does, so it learns against the
+    target itself. Where scheduled and triggered breaths mix, the start of the memory is
+    pulled towards two goals, each update a contraction: it stays bounded between them.
 
     **Stability and convergence for varying lengths.** Let ``W*`` be the memory that
     removes the part of the error that repeats on the time-since-trigger axis,
@@ -238,7 +244,7 @@ class TriggeredRepetitiveController:
         self._clamp_hist = [False] * self._clamp_len
         self._k = 0
         self._r_hist = [0.0] * (self.dead_time_samples + 1)
-        self._delayed = self.dead_time_samples > 0
+        self._delayed = False  # the breath before counts as M long: this one was scheduled
         self._changed = False
         self._flat = 0
         # Three breaths' s, oldest first: the one before the previous (its s at the same tau is
@@ -296,13 +302,16 @@ class TriggeredRepetitiveController:
             new = self._buf_cur
         self._buf_cur, self._t_cur = new, k
         self._cur_learnable = True
+        # A breath that starts M samples after the last start was scheduled (the backup
+        # period, when M is it): the breath before, learned across its end, anticipates its
+        # rise, so it learns against the target itself (Notes).
+        self._delayed = self.dead_time_samples > 0 and n != m
         # The new breath's s before its start (Q's left edge): contiguous real-time s. Those
         # already written (i < k - P) come from the real-time ring, the last P as they come.
         new[:] = 0.0
         s_rt, rt_len = self._s_rt, self._rt_len
         for i in range(max(k - p_q, -preview), k - preview):
             new[i - k + p_q] = s_rt[i % rt_len]
-        self._delayed = self.dead_time_samples > 0
         self._changed = False
         self._flat = 0
         self.breaths_started += 1
@@ -440,7 +449,8 @@ class TriggeredRepetitiveController:
         self._ec_prev = e + w
         self._k = k + 1
         self.rc_output = w
-        self.learning = learn
+        # what the memory stores of s[i]: positions -p_q .. M + p_q - 1 of its breath
+        self.learning = learn and i - self._t_cur < m + p_q
         return u
 
     def _output(self, tau: int, m: int) -> float:

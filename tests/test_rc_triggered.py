@@ -51,12 +51,14 @@ def drive(ctl, e, starts=()):
         (Filters(np.array([1.5, -0.7]), np.array([1.0, -0.5]), 4, np.full(7, 1 / 7)), 10),
     ],
 )
-def test_breaths_of_the_memory_length_are_the_fixed_rc_exactly(filters, n):
+@pytest.mark.parametrize("dead_time", [None, 0])  # every breath scheduled: no delay either way
+def test_breaths_of_the_memory_length_are_the_fixed_rc_exactly(filters, n, dead_time):
     rng = np.random.default_rng(11)
     e = rng.normal(size=30 * n) + 3.0 * np.sin(2 * np.pi * np.arange(30 * n) / n)
     kwargs = dict(u_min=0.0, u_max=1.0, windup_band=4.0, first_period_gain=0.8)
     fixed = RepetitiveController(filters, n, **kwargs)
-    trig = TriggeredRepetitiveController(filters, n, dead_time_samples=0, **kwargs)
+    trig = TriggeredRepetitiveController(filters, n, dead_time_samples=dead_time, **kwargs)
+    assert trig.dead_time_samples == (filters.preview if dead_time is None else 0)
     out = []
     for ctl in (fixed, trig):
         starts = range(n, e.size, n) if ctl is trig else ()
@@ -305,8 +307,11 @@ def test_beyond_the_memory_the_integral_loop_acts_alone():
     m = 100
     ctl = TriggeredRepetitiveController(DESIGN, m, u_min=-INF, u_max=INF)
     e = np.random.default_rng(2).normal(size=1000)
-    _, w, _ = drive(ctl, e, [100, 200, 300])  # then one breath of 700 samples
+    _, w, learning = drive(ctl, e, [100, 200, 300])  # then one breath of 700 samples
     assert np.abs(w[300:400]).max() > 0.1 and np.all(w[400:] == 0.0)
+    # s[k - P] is stored up to M + p_q after the start (Q's right edge), not beyond
+    last = 300 + 100 + DESIGN.p_q + DESIGN.preview
+    assert learning[300:last].all() and not learning[last:].any()
 
 
 def test_start_breath_twice_is_one_start_and_reset_repeats_a_run():
