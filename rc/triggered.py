@@ -138,7 +138,7 @@ class TriggeredRepetitiveController:
     1e-8 of the initial deviation, after an 1868-sample breath among ~1400-sample ones):
     the contraction is per position and asymptotic, not a bound on every breath's norm.
     Measured (``tests/test_rc_triggered.py``, the linearised pediatric patient at PEEP,
-    where ``max |Q (1 - T L)|`` is 0.0694; the lifted matrix's interior rows give 0.0693):
+    where ``max |Q (1 - T L)|`` is 0.0694; interior rows of the lifted matrix give 0.0691):
     0.062 to 0.067 per breath on the common positions with 15 % length CV, and the whole
     deviation down to rounding (1e-10) within 20 breaths.
     The soft start (``first_period_gain`` g) learns the first M samples with ``g L``: stable
