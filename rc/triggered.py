@@ -49,6 +49,12 @@ class TriggeredRepetitiveController:
     min_trial_samples
         A breath shorter than this is not learned from (a double trigger): default
         ``max(P + p_q + 1, M // 4)`` samples; at most M.
+    dead_time_samples
+        D: from a triggered breath's start until its target has changed and then stayed flat
+        for D samples, the memory learns from ``r[k - D] - y[k]`` (the target D samples late)
+        instead of ``r[k] - y[k]``; the integral loop always acts on ``r[k] - y[k]``. Default:
+        the design's preview P (= d + p, 13 samples for the shipped design). 0: the plain
+        error.
 
     Notes
     -----
@@ -72,13 +78,15 @@ class TriggeredRepetitiveController:
       the rest of the memory from before; one longer than the memory learns all of it (and
       the tail beyond M gets no correction);
     - a breath shorter than ``min_trial_samples`` (a double trigger) is not learned at all:
-      the next breath replays the memory as it was, sample for sample;
+      the next breath plays the memory of the last breath learned, sample for sample as if
+      the short one had not happened;
     - a breath of exactly M samples (the memory length is the backup period and this was a
       backup breath, or every breath of a regular patient) is learned over all M samples
       across its end, as the fixed RC does: its last ``P + p_q`` samples use the first errors
       of the next breath, since the next breath started where every such breath ends. With
-      every breath M samples long this *is* ``RepetitiveController(design, M)``, tick for
-      tick (the same floating-point operations; tested to be identical).
+      every breath M samples long this *is*
+      ``RepetitiveController(design, M)``, tick for tick (the same floating-point
+      operations; tested to be identical). The bench's sedated runs keep the fixed RC.
 
     Why keep rather than learn the edge, and why this left edge: ``s`` carries sensor noise
     amplified by ``L`` (about 100 mbar rms with the shipped design and 0.02 mbar of noise)
@@ -90,23 +98,49 @@ class TriggeredRepetitiveController:
     ``s``. Zero-padding e before ``L`` at the edge instead (freeze style) gives the step
     response of ``L`` (``|L|`` 67 at 23 Hz) on the error at the edge.
 
+    **Why the start of a breath is learned against the target D samples late.** No command
+    after the trigger reaches the measured pressure in fewer than ``d + p`` samples; the fixed
+    RC meets its rise on time only because it starts the command before the rise (its next
+    breath always comes at N). Learned against the target itself, ``L e`` asks for that
+    command before the trigger, where it can never be given; through Q's window at the left
+    edge it pulls the memory at the start of the breath, and the memory converges to a large
+    error after the rise (linear pediatric patient, breaths of N samples, M = 1.5 N: 179
+    against 296 for the integral loop). Against the target D samples late, the goal is one
+    a command from the trigger on can meet (96.6 with D = 12, 93.1 with D = P = 13, 90.6
+    with 16, 94.2 with 18 on the simulated pediatric patient with 15 % length CV; adult
+    32.9 / 31.6 / 30.5 / 31.5, baby 48.3 / 46.5 / 45.3 / 47.1: the best D depends on the
+    rise and on Q's bandwidth, whose smoothed command rises over a few samples more than
+    the dead time). Once the target is flat for D samples the two targets agree, and from
+    there on the memory learns the target itself: the end of the inspiration comes at a
+    known time after the start and is met on time, as by the fixed RC. A breath that starts
+    exactly M samples after the previous start (a backup breath when M is the backup
+    period; after :meth:`reset`, the first) was scheduled: the previous breath, learned
+    across its end, anticipates its rise as the fixed RC does, so it learns against the
+    target itself. Where scheduled and triggered breaths mix, the start of the memory is
+    pulled towards two goals, each update a contraction: it stays bounded between them.
+
     **Stability and convergence for varying lengths.** Let ``W*`` be the memory that
     removes the part of the error that repeats on the time-since-trigger axis,
-    ``W* = Q (W* + L e*)``. On a position learned by breath j the deviation
-    ``D = W - W*`` evolves as ``D_{j+1} = Q (1 - L T) D_j`` (the lifted error map of the
-    design, T the closed integral loop), on a kept one ``D_{j+1} = D_j``. In the frequency
-    domain ``|Q (1 - T L)| <= gamma < 1`` (the design's stability condition, ``gamma`` its
-    margin, 0.178 for the shipped design): on the positions every breath covers,
-    ``tau < n_min - P - p_q``, the deviation contracts by ``gamma`` per breath whatever the
-    lengths (up to the trial-edge terms Q and L reach across, ``P + p_q`` samples, and the
-    plant's state at the trigger, which varies with the previous breath: part of the floor).
-    Positions covered only by longer breaths are updated only on those breaths: they contract
-    by ``gamma`` per covering breath, slower per breath but still to the same floor. Kept
-    positions never grow (factor 1), so no length sequence makes the memory diverge; beyond M,
-    and before a breath's first learned output, the integral loop alone acts, whose stability
-    does not depend on the memory. ``tests/test_rc_triggered.py`` checks it numerically: the
-    lifted map's norm (an independent matrix computation) against ``gamma``, and the
-    breath-by-breath contraction of a simulated run with 15 % length variability.
+    ``W* = Q (W* + L e*)``. On a position breath j learns, the deviation ``X = W - W*``
+    evolves as ``X_{j+1} = Q (1 - L T) X_j`` (T the closed integral loop: the lifted error
+    map of the design), on a kept one ``X_{j+1} = X_j``. The design guarantees
+    ``|Q (1 - T L)| <= gamma < 1`` at every frequency (0.178 for the shipped design over
+    its six FRFs), so the lifted map restricted to positions far from the breath's edges
+    has 2-norm <= gamma (rows of a Toeplitz operator), whatever the lengths. Hence: on the
+    positions every breath learns, ``tau < n_min - P - p_q``, the deviation contracts by
+    ``gamma`` per breath; positions that only longer breaths reach are updated only on
+    those, so they contract by ``gamma`` per covering breath (slower per breath, to the same
+    floor); kept positions never grow (factor 1); beyond M, and wherever the memory
+    outputs 0, the integral loop alone acts, whose stability does not depend on the memory.
+    What this does not bound: the deviation left on rarely reached positions enters the
+    next breath through the plant's state at its trigger and Q's left window, so a single
+    breath after a long one can see its common-position deviation grow (1.36 times, at
+    1e-8 of the initial deviation, after an 1868-sample breath among ~1400-sample ones):
+    the contraction is per position and asymptotic, not a bound on every breath's norm.
+    Measured (``tests/test_rc_triggered.py``, the linearised pediatric patient at PEEP,
+    where ``max |Q (1 - T L)|`` is 0.0694; interior rows of the lifted matrix give 0.0691):
+    0.062 to 0.067 per breath on the common positions with 15 % length CV, and the whole
+    deviation down to rounding (1e-10) within 20 breaths.
     The soft start (``first_period_gain`` g) learns the first M samples with ``g L``: stable
     for any ``0 < g <= 1`` where ``|Q| <= 1``, as for the fixed RC. :meth:`freeze` stops every
     new error from entering (``s = w``: a frozen memory is smoothed by Q once per breath on
@@ -114,10 +148,11 @@ class TriggeredRepetitiveController:
     the previous breath's ``s`` at the same position (as the fixed RC does), or, where that
     breath did not reach, not learned.
 
-    The floor is set by what does not repeat on the time-since-trigger axis: the plant's
-    state at the trigger (the previous breath's length), the patient's effort, noise, and the
-    first ``d`` samples after each trigger, which no command after the trigger can reach (the
-    fixed RC anticipates them because its next breath always comes at N).
+    The floor is set by what does not repeat on the time-since-trigger axis (the plant's
+    state at the trigger, which depends on the previous breath's length; the patient's
+    effort; noise) and by the start of every breath, which no command after the trigger can
+    meet sooner: about ``r[k] - r[k - D]`` over the rise (pediatric, 30 mbar in 50 ms: a
+    2-norm of 93 of the 297 the integral loop leaves; adult 31.6 of 104; baby 46.5 of 147).
 
     No allocation per step: preallocated buffers, python floats for the IIR, one ``np.dot``;
     :meth:`start_breath` does ``O(M)`` work (rotating three breath buffers).
@@ -134,10 +169,14 @@ class TriggeredRepetitiveController:
         windup_band: float = DEFAULT_WINDUP_BAND,
         first_period_gain: float = DEFAULT_FIRST_PERIOD_GAIN,
         min_trial_samples: int | None = None,
+        dead_time_samples: int | None = None,
     ):
         _configure_memory_loop(
             self, design, gain, u_min, u_max, initial_command, windup_band, first_period_gain
         )
+        if dead_time_samples is None:  # P = d + p: how late a command reaches the measurement
+            dead_time_samples = self.preview
+        self.dead_time_samples = integer("dead_time_samples", dead_time_samples, minimum=0)
         self._w_len = self.preview + 1
         self._clamp_len = self.preview + 2
         self._rt_len = self.preview + self.p_q + 1  # real-time s, for a new breath's prefix
@@ -204,12 +243,17 @@ class TriggeredRepetitiveController:
         self._w_hist = [0.0] * self._w_len
         self._clamp_hist = [False] * self._clamp_len
         self._k = 0
+        self._r_hist = [0.0] * (self.dead_time_samples + 1)
+        self._delayed = False  # the breath before counts as M long: this one was scheduled
+        self._changed = False
+        self._flat = 0
         # Three breaths' s, oldest first: the one before the previous (its s at the same tau is
         # what a clamped sample replays), the previous (what this breath's memory plays), this.
         self._buf_pp, self._buf_prev, self._buf_cur = self._bufs
         self._t_pp, self._t_prev, self._t_cur = -2 * m, -m, 0
         self._n_pp = self._n_prev = m
         self._learned_below = m
+        self._cur_learnable = True
         self._learning_enabled = True
         self._soft_left = m
         self.breaths_started = 0
@@ -238,25 +282,39 @@ class TriggeredRepetitiveController:
         if n <= 0:
             return
         m, p_q, preview = self.period_samples, self.p_q, self.preview
-        new = self._buf_pp
-        self._buf_pp, self._t_pp, self._n_pp = self._buf_prev, self._t_prev, self._n_prev
-        self._buf_prev, self._t_prev, self._n_prev = self._buf_cur, k - n, n
+        if not self._cur_learnable:  # the memory was cleared during this breath
+            learned = 0
+        elif n == m:
+            learned = m  # learned across its end, as the fixed RC (Notes)
+        elif n < self.min_trial_samples:
+            learned = 0
+        else:
+            learned = min(max(n - preview - p_q, 0), m)
+        if learned:
+            new = self._buf_pp
+            self._buf_pp, self._t_pp, self._n_pp = self._buf_prev, self._t_prev, self._n_prev
+            self._buf_prev, self._t_prev, self._n_prev = self._buf_cur, k - n, n
+            self._learned_below = learned
+            self.breaths_learned += 1
+        else:
+            # Not learned (a double trigger): the memory still plays the last breath learned,
+            # as if this one had not happened; its s is dropped.
+            new = self._buf_cur
         self._buf_cur, self._t_cur = new, k
+        self._cur_learnable = True
+        # A breath that starts M samples after the last start was scheduled (the backup
+        # period, when M is it): the breath before, learned across its end, anticipates its
+        # rise, so it learns against the target itself (Notes).
+        self._delayed = self.dead_time_samples > 0 and n != m
         # The new breath's s before its start (Q's left edge): contiguous real-time s. Those
         # already written (i < k - P) come from the real-time ring, the last P as they come.
         new[:] = 0.0
         s_rt, rt_len = self._s_rt, self._rt_len
         for i in range(max(k - p_q, -preview), k - preview):
             new[i - k + p_q] = s_rt[i % rt_len]
-        if n == m:
-            learned = m  # learned across its end, as the fixed RC (Notes)
-        elif n < self.min_trial_samples:
-            learned = 0
-        else:
-            learned = min(max(n - preview - p_q, 0), m)
-        self._learned_below = learned
+        self._changed = False
+        self._flat = 0
         self.breaths_started += 1
-        self.breaths_learned += learned > 0
 
     def set_period(self, period_samples: int, policy: Literal["clear", "keep"] = "clear") -> None:
         """A new memory length M (the backup rate or the expected breath changed).
@@ -293,6 +351,7 @@ class TriggeredRepetitiveController:
         if policy == "clear":
             self._soft_left = m_new
             self._learned_below = 0
+            self._cur_learnable = False  # this breath's s is part cleared: not learned
             return
         keep = min(m_old, m_new) + 2 * self.p_q
         for new, was in zip(self._bufs, old, strict=True):
@@ -318,15 +377,35 @@ class TriggeredRepetitiveController:
         u = self.u_max if v > self.u_max else (self.u_min if v < self.u_min else v)
         self.saturated = u != v
 
+        # The error the memory learns from: at the start of a breath, against the target
+        # dead_time samples late (Notes), until the target has changed and stayed flat as long.
+        e_mem = e
+        if self._delayed:
+            dead = self.dead_time_samples
+            hist = self._r_hist
+            slot = self._k % (dead + 1)
+            previous = hist[(self._k - 1) % (dead + 1)]
+            if target == previous:
+                self._flat += 1
+            else:
+                self._flat = 0
+                self._changed = True
+            hist[slot] = target
+            if self._changed and self._flat >= dead:
+                self._delayed = False
+            else:
+                e_mem = hist[(self._k - dead) % (dead + 1)] - measured
+        elif self.dead_time_samples:
+            self._r_hist[self._k % (self.dead_time_samples + 1)] = target
         # x[k] = (L_c e)[k], direct form II transposed (the same operations as the fixed RC's
         # step, kept inline: a call per tick costs more than the filter); frozen: zero error.
         if not self._learning_enabled:
             e_learn = 0.0
         elif self._soft_left:  # the first M learned samples: a fraction of the error
             self._soft_left -= 1
-            e_learn = self.first_period_gain * e
+            e_learn = self.first_period_gain * e_mem
         else:
-            e_learn = e
+            e_learn = e_mem
         b, a, z = self._b, self._a, self._state
         x = b[0] * e_learn + (z[0] if self._n_state else 0.0)
         for j in range(self._n_state - 1):
@@ -370,7 +449,8 @@ class TriggeredRepetitiveController:
         self._ec_prev = e + w
         self._k = k + 1
         self.rc_output = w
-        self.learning = learn
+        # what the memory stores of s[i]: positions -p_q .. M + p_q - 1 of its breath
+        self.learning = learn and i - self._t_cur < m + p_q
         return u
 
     def _output(self, tau: int, m: int) -> float:

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
+from drivers.errors import ConfigError
 from virtual_bench.effort import (
     EFFORT_STREAM,
     EffortGenerator,
@@ -428,3 +429,51 @@ def test_efforts_appear_in_a_run_record(tmp_path):
     onsets = np.flatnonzero(samples["effort_onset"] == 1.0)
     assert len(onsets) >= 3
     assert np.all(samples["p_mus"][onsets] == 0.0)
+
+
+def test_physical_faults_keep_the_patients_efforts():
+    """A disconnection and a patient change swap the plant's parameters, not its efforts: Pmus is
+    the same sample for sample as without the faults, and the lung still obeys its equation."""
+    from virtual_bench.faults import FaultSchedule, FaultyPlant, parse_fault_option
+
+    scenario = get_scenario("pediatric-effort-10")
+    options = ("disconnect@2s-4s", "patient@6s-9s,resistance=25,compliance=0.02")
+    schedule = FaultSchedule(fault=tuple(parse_fault_option(o) for o in options))
+    plant = FaultyPlant(SimulatedPlant(scenario), schedule, scenario.ventilation.period_s)
+    _, truth = drive(plant, scenario, 6000, seed=4)
+    _, healthy = drive(SimulatedPlant(scenario), scenario, 6000, seed=4)
+    np.testing.assert_array_equal(truth[:, F["p_mus"]], healthy[:, F["p_mus"]])
+    np.testing.assert_array_equal(truth[:, F["effort_onset"]], healthy[:, F["effort_onset"]])
+    assert plant.efforts() == [e for e in plant.inner.efforts()] and plant.efforts()
+    assert not np.array_equal(truth[:, F["p_aw"]], healthy[:, F["p_aw"]])
+    k = slice(round(6.5 / TS), round(8.5 / TS))  # inside the patient change
+    q = truth[k, F["q_patient"]]
+    residual = truth[k, F["p_aw"]] + truth[k, F["p_mus"]] - 25 * q - truth[k, F["volume"]] / 0.02
+    assert np.abs(residual).max() < 1e-8
+
+
+def test_an_apnoea_stops_the_efforts_and_they_come_back_as_they_were():
+    base = Effort(amplitude_mbar=6, rate_per_min=20, rate_cv=0.15, p_missed=0.1)
+    apnoea = dataclasses.replace(base, apnoea_start_s=30.0, apnoea_end_s=60.0)
+    forever = dataclasses.replace(base, apnoea_start_s=30.0)
+    all_onsets = [ev.onset_sample for ev in draw(base, 120.0).efforts()]
+    with_apnoea = draw(apnoea, 120.0)
+    onsets = [ev.onset_sample for ev in with_apnoea.efforts()]
+    assert onsets == [n for n in all_onsets if not 30.0 <= n * TS < 60.0]
+    assert len(onsets) < len(all_onsets) - 5
+    assert set(with_apnoea.missed()) <= set(draw(base, 120.0).missed())
+    assert max(ev.onset_sample for ev in draw(forever, 120.0).efforts()) * TS < 30.0
+    with pytest.raises(ConfigError, match=r"effort\.apnoea_end_s"):
+        dataclasses.replace(base, apnoea_start_s=30.0, apnoea_end_s=20.0)
+    with pytest.raises(ConfigError, match=r"effort\.apnoea_end_s"):
+        dataclasses.replace(base, apnoea_end_s=20.0)
+    # and from the command line's --set, none included
+    s = with_overrides(get_scenario("adult-effort-5"), {"effort.apnoea_start_s": "40"})
+    assert s.effort.apnoea_start_s == 40.0 and s.effort.apnoea_end_s is None
+    assert with_overrides(s, {"effort.apnoea_start_s": "none"}).effort.apnoea_start_s is None
+
+
+def test_no_efforts_come_from_channels_that_know_nothing():
+    nan = np.full(1000, np.nan)
+    assert efforts_from_truth(nan, nan, TS) == []
+    assert efforts_from_truth(np.zeros(1000), np.zeros(1000), TS) == []

@@ -14,8 +14,9 @@ Slots
     coefficient of variation ``cv = rate_cv`` (cv = 0: every interval is m).
 Efforts
     Slot j is missed with probability ``p_missed`` (no effort; its time is kept, see
-    :meth:`EffortGenerator.missed`). Otherwise an effort starts at the sample
-    ``n_j = round(T_j / Ts)`` with peak ``a_j = amplitude_mbar exp(s_a z - s_a^2/2)``
+    :meth:`EffortGenerator.missed`); a slot in the apnoea window ``[apnoea_start_s,
+    apnoea_end_s)`` has no effort either (not counted as missed). Otherwise an effort starts at
+    the sample ``n_j = round(T_j / Ts)`` with peak ``a_j = amplitude_mbar exp(s_a z - s_a^2/2)``
     (``s_a^2 = ln(1 + amplitude_cv^2)``: mean ``amplitude_mbar``, CV ``amplitude_cv``), and with
     probability ``p_double`` a second ("double") effort of its own peak (same law) starts at
     ``n_j + round(double_delay_s / Ts)``.
@@ -46,6 +47,7 @@ run through a rig, or read back from MCAP).
 
 from __future__ import annotations
 
+import bisect
 import itertools
 import math
 from typing import NamedTuple
@@ -68,7 +70,8 @@ class EffortEvent(NamedTuple):
     ----------
     onset_sample
         Sample index n (since the plant's reset) at which the effort starts (Pmus[n] = 0,
-        Pmus rises after it).
+        Pmus rises after it). In a direct or lockstep run this is the row of the run's samples
+        (row 0 is the reset), start-up included.
     onset_s
         ``n * Ts``, s.
     amplitude_mbar
@@ -168,7 +171,8 @@ class EffortGenerator:
         self._rng = np.random.default_rng(np.random.SeedSequence([int(seed), EFFORT_STREAM]))
         self._next_slot_s = self.effort.first_onset_s
         self._k0 = 0
-        self._events: list[EffortEvent] = []
+        self._events: list[EffortEvent] = []  # in onset order
+        self._onsets: list[int] = []  # their onset samples, for bisect
         self._missed: list[int] = []
         self._pending: list[EffortEvent] = []  # drawn, not yet over
 
@@ -194,18 +198,27 @@ class EffortGenerator:
             s = self._s_int
             interval = self._mean * math.exp(s * float(special.ndtri(u_interval)) - 0.5 * s * s)
         n = round(self._next_slot_s / self.ts)
+        t = self._next_slot_s
         self._next_slot_s += interval
+        if e.apnoea_start_s is not None and e.apnoea_start_s <= t:
+            if e.apnoea_end_s is None or t < e.apnoea_end_s:
+                return  # apnoea: no effort, and not a missed one either
         if u_missed < e.p_missed:
             self._missed.append(n)
             return
         first = EffortEvent(n, n * self.ts, self._peak(u_peak), False)
-        self._events.append(first)
-        self._pending.append(first)
+        self._add(first)
         if u_double < e.p_double:
             m = n + self._double_delay
             second = EffortEvent(m, m * self.ts, self._peak(u_double_peak), True)
-            self._events.append(second)
-            self._pending.append(second)
+            self._add(second)
+
+    def _add(self, event: EffortEvent) -> None:
+        # a double may start after the next slot's effort: keep the list in onset order
+        i = bisect.bisect_right(self._onsets, event.onset_sample)
+        self._onsets.insert(i, event.onset_sample)
+        self._events.insert(i, event)
+        self._pending.append(event)
 
     # -- the samples -----------------------------------------------------------------------------
     def block(self, n: int) -> tuple[list[float], list[float]]:
@@ -242,10 +255,9 @@ class EffortGenerator:
     def efforts(self, upto_sample: int | None = None) -> list[EffortEvent]:
         """The efforts drawn so far in onset order, those starting at or before ``upto_sample``
         (all drawn, which may run a block ahead, when None)."""
-        events = sorted(self._events, key=lambda ev: ev.onset_sample)
         if upto_sample is None:
-            return events
-        return [ev for ev in events if ev.onset_sample <= upto_sample]
+            return list(self._events)
+        return self._events[: bisect.bisect_right(self._onsets, upto_sample)]
 
     def missed(self, upto_sample: int | None = None) -> list[int]:
         """Samples of the slots that had no effort (missed breaths), in order."""
