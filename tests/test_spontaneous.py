@@ -372,3 +372,30 @@ def test_causal_floor_of_a_step_and_a_ramp():
     r = np.minimum(k / 25.0, 1.0) * 30.0
     late = np.minimum(np.maximum(k - 12, 0) / 25.0, 1.0) * 30.0
     assert causal_floor(ramp, 12) == pytest.approx(np.sqrt(np.sum((r - late) ** 2)))
+
+
+def test_efforts_stop_apnoea_alarm_backup_breaths_and_recovery():
+    """The patient stops breathing from 20 s to 50 s of the run (plant time): the apnoea alarm
+    starts the apnoea time after the last triggered breath, pressure support falls back to
+    backup breaths at the backup rate, and the alarm ends at the first trigger after the
+    efforts resume."""
+    from virtual_bench.scenarios import with_overrides
+
+    scenario = with_overrides(
+        get_scenario("baby-effort-10"),
+        {"effort.apnoea_start_s": 20.0, "effort.apnoea_end_s": 50.0},
+    )
+    mode = VentilationMode(mode="psv", apnoea_s=10.0, backup_rate_per_min=12.0)
+    periods = round(60.0 / scenario.ventilation.period_s)
+    result = run_controller(RunSpec(scenario, periods, ventilation=mode), "integral", None)
+    apnoea = [e for e in result.events if e.kind == "apnoea"]
+    assert [e.detail["state"] for e in apnoea] == ["start", "end"]
+    triggers = [e.t for e in result.events if e.kind == "trigger"]
+    last_before = max(t for t in triggers if t < apnoea[0].t)
+    assert apnoea[0].t == pytest.approx(last_before + 10.0, abs=TS)
+    backups = [e.t for e in result.events if e.kind == "backup_breath"]
+    during = [t for t in backups if apnoea[0].t < t < apnoea[1].t]
+    assert len(during) >= 3
+    np.testing.assert_allclose(np.diff(during), 5.0, atol=TS)  # 60 / 12 breaths/min
+    first_after = min(t for t in triggers if t > apnoea[0].t)
+    assert apnoea[1].t == pytest.approx(first_after) and first_after > 50.0 - 5.0
