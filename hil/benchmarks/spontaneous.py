@@ -23,10 +23,10 @@ loop's 12 samples on the rise, exact elsewhere; :func:`causal_floor`): the part 
 memory indexed by the time since the trigger can remove, whatever the variability.
 
 Rise times (``--rise-times``): the scenarios' 50 ms and 100 ms. A triggered breath's rise cannot
-be anticipated (the breath starts when the patient triggers it), so the loop's 12-sample delay
-and the memory's smoothing by Q at the breath's start leave the first 200 ms of the rise to
-feedback: at 50 ms nearly all of the triggered RC's error is there, and the ratio to the integral
-controller depends on the rise time even more than for sedated breaths.
+be anticipated (the breath starts when the patient triggers it): the loop's 12-sample delay
+leaves the causal floor on the rise, the largest part of the triggered RC's error, so the ratio
+to the integral controller depends on the rise time (3.1 to 4.6 at 50 ms, 4.1 to 5.9 at 100 ms,
+3 seeds).
 
 ``--safety-minutes M``: each patient with 5 and 10 mbar efforts, integral and triggered RC, M
 simulated minutes each: the alarms raised (a disconnection or occlusion here is a false alarm).
