@@ -61,6 +61,7 @@ import importlib
 import inspect
 import math
 from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 
@@ -77,6 +78,91 @@ def _inverse_parabola(dp: float, r1: float, r2: float) -> float:
     """Flow Q solving ``r1 Q + r2 Q|Q| = dp`` (r1 > 0, r2 >= 0), the stable closed form."""
     adp = dp if dp >= 0.0 else -dp
     return 2.0 * dp / (r1 + math.sqrt(r1 * r1 + 4.0 * r2 * adp))
+
+
+class PlantCoefficients(NamedTuple):
+    """The per-sample coefficients of :meth:`SimulatedPlant.step` for one scenario (see the
+    module docstring for the model); :func:`plant_coefficients` is the one place they are
+    derived, for the scalar plant and for the campaign's batched kernel
+    (:mod:`hil.campaign.kernel`).
+
+    Pressures mbar, flows L/s, resistances mbar*s/L (quadratic: mbar*s^2/L^2), compliances
+    L/mbar, delays in samples of Ts.
+    """
+
+    alpha1: float  # blower lag, 1 - exp(-Ts/tau)
+    alpha2: float  # second blower lag (1.0: none)
+    p_max: float  # blower command and outlet limit
+    slew_step: float  # outlet change limit per sample (slew rate * Ts)
+    d_blower: int  # blower dead time
+    d_hose: int  # hose propagation delay
+    d_sensor: int  # pilot-line delay
+    rh1: float  # hose, linear
+    rh2: float  # hose, quadratic
+    kl: float  # leak coefficient (orifice: L/s/sqrt(mbar); linear: L/s/mbar)
+    leak_orifice: bool  # orifice (True) or linear leak
+    p_laminar: float  # orifice's laminar pressure
+    c1: float  # compliance of compartment 1
+    a1: float  # trapezoidal Ts / (2 C1)
+    r1_eff: float  # R + a1: compartment 1 seen from the airway in one trapezoidal step
+    r2_pat: float  # patient's quadratic resistance
+    c2: float  # compliance of compartment 2 (0: none)
+    a2: float  # Ts / (2 C2) (0: none)
+    g2: float  # 1 / (R2 + a2), compartment 2's conductance in one step (0: none)
+    b_sensor: float  # pilot-line lag, 1 - exp(-Ts/tau_s) (1.0: none)
+    sigma: float  # sensor noise standard deviation
+    quant: float  # sensor quantisation step (0: none)
+    offset: float  # sensor offset
+
+
+def plant_coefficients(scenario: Scenario) -> PlantCoefficients:
+    """The coefficients of :meth:`SimulatedPlant.step` for ``scenario`` (exact ZOH lags,
+    trapezoidal lung, one sample time ``scenario.ts``)."""
+    ts = float(scenario.ts)
+    blower, hose, leak, patient, sensor = (
+        scenario.blower,
+        scenario.hose,
+        scenario.leak,
+        scenario.patient,
+        scenario.sensor,
+    )
+    # Blower: exact ZOH discretisation of each lag; a missing second lag passes through.
+    tau2 = blower.second_time_constant_s
+    # Patient, trapezoidal rule: x_new = x + a (q_old + q_new), a = Ts / (2 C).
+    c1 = float(patient.compliance)
+    a1 = ts / (2.0 * c1)
+    if patient.compliance_2 is not None:
+        c2 = float(patient.compliance_2)
+        a2 = ts / (2.0 * c2)
+        g2 = 1.0 / (patient.resistance_2 + a2)
+    else:
+        c2 = a2 = g2 = 0.0
+    tau_s = sensor.time_constant_s
+    return PlantCoefficients(
+        alpha1=1.0 - math.exp(-ts / blower.time_constant_s),
+        alpha2=1.0 - math.exp(-ts / tau2) if tau2 > 0.0 else 1.0,
+        p_max=float(blower.p_max_mbar),
+        slew_step=blower.slew_rate_mbar_per_s * ts,
+        d_blower=blower.dead_time_samples,
+        d_hose=hose.delay_samples,
+        d_sensor=sensor.delay_samples,
+        rh1=float(hose.resistance),
+        rh2=float(hose.resistance_quadratic),
+        kl=float(leak.k),
+        leak_orifice=leak.kind == "orifice",
+        p_laminar=float(leak.p_laminar_mbar),
+        c1=c1,
+        a1=a1,
+        r1_eff=patient.resistance + a1,
+        r2_pat=float(patient.resistance_quadratic),
+        c2=c2,
+        a2=a2,
+        g2=g2,
+        b_sensor=1.0 - math.exp(-ts / tau_s) if tau_s > 0.0 else 1.0,
+        sigma=float(sensor.noise_sigma_mbar),
+        quant=float(sensor.quantisation_mbar),
+        offset=float(sensor.offset_mbar),
+    )
 
 
 class SimulatedPlant:
@@ -153,55 +239,24 @@ class SimulatedPlant:
                 accepted="virtual_bench.scenarios.Scenario",
             )
         self.scenario = scenario
-        self.ts = ts = float(scenario.ts)
+        self.ts = float(scenario.ts)
         self._seed = seed
-        blower, hose, leak, patient, sensor = (
-            scenario.blower,
-            scenario.hose,
-            scenario.leak,
-            scenario.patient,
-            scenario.sensor,
-        )
-        # Blower: exact ZOH discretisation of each lag; a missing second lag passes through.
-        self._alpha1 = 1.0 - math.exp(-ts / blower.time_constant_s)
-        tau2 = blower.second_time_constant_s
-        self._alpha2 = 1.0 - math.exp(-ts / tau2) if tau2 > 0.0 else 1.0
-        self._p_max = float(blower.p_max_mbar)
-        self._slew_step = blower.slew_rate_mbar_per_s * ts
+        c = plant_coefficients(scenario)
+        self._alpha1, self._alpha2 = c.alpha1, c.alpha2
+        self._p_max, self._slew_step = c.p_max, c.slew_step
+        self._d_blower, self._d_hose, self._d_sensor = c.d_blower, c.d_hose, c.d_sensor
         # Delay lines share one power-of-two ring and one moving index.
-        self._d_blower = blower.dead_time_samples
-        self._d_hose = hose.delay_samples
-        self._d_sensor = sensor.delay_samples
         size = 1 << max(self._d_blower, self._d_hose, self._d_sensor).bit_length()
         self._mask = size - 1
         self._buf_cmd = [0.0] * size
         self._buf_out = [0.0] * size
         self._buf_aw = [0.0] * size
-        # Hose, leak.
-        self._rh1 = float(hose.resistance)
-        self._rh2 = float(hose.resistance_quadratic)
-        self._kl = float(leak.k)
-        self._leak_orifice = leak.kind == "orifice"
-        self._p_laminar = float(leak.p_laminar_mbar)
-        # Patient, trapezoidal rule: x_new = x + a (q_old + q_new), a = Ts / (2 C).
-        self._c1 = float(patient.compliance)
-        self._a1 = ts / (2.0 * self._c1)
-        self._r1_eff = patient.resistance + self._a1
-        self._r2_pat = float(patient.resistance_quadratic)
-        if patient.compliance_2 is not None:
-            self._c2 = float(patient.compliance_2)
-            self._a2 = ts / (2.0 * self._c2)
-            self._g2 = 1.0 / (patient.resistance_2 + self._a2)
-        else:
-            self._c2 = 0.0
-            self._a2 = 0.0
-            self._g2 = 0.0
-        # Sensor.
-        tau_s = sensor.time_constant_s
-        self._b_sensor = 1.0 - math.exp(-ts / tau_s) if tau_s > 0.0 else 1.0
-        self._sigma = float(sensor.noise_sigma_mbar)
-        self._quant = float(sensor.quantisation_mbar)
-        self._offset = float(sensor.offset_mbar)
+        self._rh1, self._rh2 = c.rh1, c.rh2
+        self._kl, self._leak_orifice, self._p_laminar = c.kl, c.leak_orifice, c.p_laminar
+        self._c1, self._a1, self._r1_eff, self._r2_pat = c.c1, c.a1, c.r1_eff, c.r2_pat
+        self._c2, self._a2, self._g2 = c.c2, c.a2, c.g2
+        self._b_sensor, self._sigma = c.b_sensor, c.sigma
+        self._quant, self._offset = c.quant, c.offset
         self.reset(seed)
 
     # -- Plant protocol --------------------------------------------------------------------
