@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 import shlex
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -174,30 +175,35 @@ def _ratio(reference: np.ndarray | None, e2: np.ndarray, breath: int) -> float |
     return value if math.isfinite(value) else None
 
 
-def run_case(
-    case: Case, controllers: Sequence[Controller], designs: Mapping[str, Any]
-) -> list[dict[str, Any]]:
-    """Run every controller on ``case``; one row per controller (integral first).
+@dataclass
+class RunOutcome:
+    """What a row needs of one controller's run: per-breath arrays and the alarms.
 
-    Parameters
+    Attributes
     ----------
-    case
-        The case (its ``hil run`` options).
-    controllers
-        The campaign's controllers, the integral reference first.
-    designs
-        Controller name -> :class:`rc.design.RCDesign` for each RC.
-
-    Returns
-    -------
-    list of dict
-        Rows of :data:`SCHEMA`; a case that cannot be built or run has its error in every row
-        (a fault ends only that controller's run: its partial breaths are kept).
+    e2_sensor, e2_patient
+        Error 2-norm per completed breath, mbar.
+    peak_p_aw
+        Highest true airway pressure per breath, mbar.
+    tidal_volume
+        Tidal volume per breath, mL.
+    alarms
+        Kinds of the monitor's warnings and faults, sorted.
     """
+
+    e2_sensor: np.ndarray
+    e2_patient: np.ndarray
+    peak_p_aw: np.ndarray
+    tidal_volume: np.ndarray
+    alarms: list[str] = field(default_factory=list)
+
+
+def _setup(case: Case):
+    """``(scenario, run spec, rise time, build error)`` of ``case``, as ``hil run`` builds
+    them (spec None when the case cannot be built)."""
     from drivers.errors import BenchError
     from hil.commands._options import resolve_scenario
-    from hil.metrics import convergence_breath
-    from hil.session import RunSpec, run_controller
+    from hil.session import RunSpec
 
     scenario = spec = None
     build_error = None
@@ -219,7 +225,64 @@ def run_case(
             rise = spec.profile.rise_time_s
         except (BenchError, ValueError) as exc:
             build_error, spec = _describe(exc), None
+    return scenario, spec, rise, build_error
+
+
+def run_scalar(spec, controller: Controller, design) -> tuple[RunOutcome | None, str | None]:
+    """One controller's run of ``spec`` on the scalar path (:func:`hil.session.run_controller`,
+    direct rig, behind the safety monitor): its outcome (None if nothing ran) and its error."""
+    from drivers.errors import BenchError
+    from hil.session import run_controller
+
+    result, error = None, None
+    try:
+        result = run_controller(spec, controller.kind, design, keep_samples=False)
+    except (BenchError, ValueError, ArithmeticError) as exc:
+        result, error = getattr(exc, "run_result", None), _describe(exc)
+    if result is None:
+        return None, error
+    outcome = RunOutcome(
+        e2_sensor=result.metric("e2_sensor"),
+        e2_patient=result.metric("e2_patient"),
+        peak_p_aw=result.metric("peak_p_aw"),
+        tidal_volume=result.metric("tidal_volume"),
+        alarms=sorted({e.kind for e in result.events if e.severity != "info"}),
+    )
+    return outcome, error
+
+
+def run_case(
+    case: Case,
+    controllers: Sequence[Controller],
+    designs: Mapping[str, Any],
+    outcomes: Mapping[int, RunOutcome] | None = None,
+) -> list[dict[str, Any]]:
+    """Run every controller on ``case``; one row per controller (integral first).
+
+    Parameters
+    ----------
+    case
+        The case (its ``hil run`` options).
+    controllers
+        The campaign's controllers, the integral reference first.
+    designs
+        Controller name -> :class:`rc.design.RCDesign` for each RC.
+    outcomes
+        Controller index -> its run's outcome, already computed (by the batched kernel); the
+        controllers not in it run on the scalar path.
+
+    Returns
+    -------
+    list of dict
+        Rows of :data:`SCHEMA`; a case that cannot be built or run has its error in every row
+        (a fault ends only that controller's run: its partial breaths are kept).
+    """
+    from drivers.errors import BenchError
+    from hil.metrics import convergence_breath
+
+    scenario, spec, rise, build_error = _setup(case)
     base = _case_columns(case, scenario, rise if rise is not None else case.rise_time_s)
+    outcomes = outcomes or {}
 
     rows = []
     reference: dict[str, np.ndarray] | None = None
@@ -242,27 +305,26 @@ def run_case(
             rows.append(row)
             continue
         design = designs.get(controller.name)
-        result, error = None, None
-        try:
-            result = run_controller(spec, controller.kind, design, keep_samples=False)
-        except (BenchError, ValueError, ArithmeticError) as exc:
-            result, error = getattr(exc, "run_result", None), _describe(exc)
-        if result is not None:
-            e2s, e2p = result.metric("e2_sensor"), result.metric("e2_patient")
+        if index in outcomes:
+            outcome, error = outcomes[index], None
+        else:
+            outcome, error = run_scalar(spec, controller, design)
+        if outcome is not None:
+            e2s, e2p = outcome.e2_sensor, outcome.e2_patient
             row.update(
                 e2_sensor=e2s.tolist(),
                 e2_patient=e2p.tolist(),
                 completed_breaths=int(e2s.size),
-                alarms=sorted({e.kind for e in result.events if e.severity != "info"}),
+                alarms=list(outcome.alarms),
                 bounded=error is None and _bounded(e2s, case.breaths),
             )
             if e2s.size:
                 row["converged_breath"] = convergence_breath(e2s)
-                peak = result.metric("peak_p_aw")
+                peak = outcome.peak_p_aw
                 row["peak_p_aw_mbar"] = (
                     float(np.nanmax(peak)) if np.any(np.isfinite(peak)) else None
                 )
-                tidal = float(result.metric("tidal_volume")[-1])
+                tidal = float(outcome.tidal_volume[-1])
                 row["tidal_volume_ml"] = tidal
                 if row.get("iso_expected_tidal_volume_ml") is not None:
                     row["tidal_volume_error_ml"] = tidal - row["iso_expected_tidal_volume_ml"]
@@ -287,14 +349,88 @@ def run_case(
     return rows
 
 
+@dataclass
+class BatchStats:
+    """How a batch's runs were computed (kernel ``batched``): runs in the kernel, runs the
+    kernel handed back to the scalar path (with why), runs it could not take at all."""
+
+    kernel_runs: int = 0
+    fallback: list[tuple[int, str, str]] = field(default_factory=list)
+    unsupported: list[tuple[int, str, str]] = field(default_factory=list)
+
+
+def kernel_outcomes_for(
+    cases: Sequence[Case],
+    controllers: Sequence[Controller],
+    designs: Mapping[str, Any],
+    stats: BatchStats | None = None,
+) -> list[dict[int, RunOutcome]]:
+    """Per case, controller index -> outcome of every run the batched kernel can give exactly
+    (:mod:`hil.campaign.kernel`); the others (unsupported, or flagged by its monitor screen)
+    are left out, for the scalar path."""
+    from drivers.errors import BenchError
+    from hil.campaign.kernel import kernel_unsupported, prepare_run, run_kernel
+
+    stats = stats if stats is not None else BatchStats()
+    items, where = [], []
+    for ci, case in enumerate(cases):
+        _, spec, _, _ = _setup(case)
+        if spec is None:
+            continue
+        why = kernel_unsupported(spec)
+        for index, controller in enumerate(controllers):
+            if why is not None:
+                stats.unsupported.append((case.case_id, controller.name, why))
+                continue
+            try:
+                items.append(prepare_run(spec, controller.kind, designs.get(controller.name)))
+            except (BenchError, ValueError, ArithmeticError):
+                continue  # the scalar path reports it in the row, as it always has
+            where.append((ci, index))
+    result: list[dict[int, RunOutcome]] = [{} for _ in cases]
+    for (ci, index), out in zip(where, run_kernel(items), strict=True):
+        if out.flag is not None:
+            tick, why = out.flag
+            stats.fallback.append(
+                (cases[ci].case_id, controllers[index].name, f"tick {tick}: {why}")
+            )
+            continue
+        stats.kernel_runs += 1
+        result[ci][index] = RunOutcome(
+            out.e2_sensor, out.e2_patient, out.peak_p_aw, out.tidal_volume, []
+        )
+    return result
+
+
 def run_batch(
-    cases: Sequence[Case], controllers: Sequence[Controller], designs: Mapping[str, Any]
+    cases: Sequence[Case],
+    controllers: Sequence[Controller],
+    designs: Mapping[str, Any],
+    kernel: str = "batched",
 ) -> pa.Table:
     """Run one batch of cases and return its rows as an Arrow table of :data:`SCHEMA`.
 
-    This is the seam where a batched kernel (many cases stepped at once, vectorised or
-    compiled) would plug in: it must return the same table, row for row. Today it runs the
-    cases one after another through :func:`run_case` (the scalar direct loop).
+    Parameters
+    ----------
+    kernel
+        ``"batched"`` (default): every run the batched kernel supports is stepped in one
+        compiled call (:mod:`hil.campaign.kernel`), the rest (a user's plant, faults, physics
+        the kernel does not model, a run its monitor screen flags) through :func:`run_case`'s
+        scalar path. ``"scalar"``: every run through :func:`hil.session.run_controller`, one
+        after another (the reference the kernel is checked against). Both give the same table,
+        row for row (values to rounding, ~1e-12 relative).
     """
-    rows = [row for case in cases for row in run_case(case, controllers, designs)]
+    from hil.campaign.kernel import KERNELS
+
+    if kernel not in KERNELS:
+        raise ValueError(f"unknown kernel {kernel!r}; accepted: {', '.join(KERNELS)}")
+    if kernel == "scalar":
+        rows = [row for case in cases for row in run_case(case, controllers, designs)]
+    else:
+        done = kernel_outcomes_for(cases, controllers, designs)
+        rows = [
+            row
+            for case, outcomes in zip(cases, done, strict=True)
+            for row in run_case(case, controllers, designs, outcomes)
+        ]
     return pa.Table.from_pylist(rows, schema=SCHEMA)
