@@ -24,9 +24,10 @@ thresholds from the :class:`hil.safety.SafetyMonitor` built with the run's
 ``numpy.random.default_rng(seed).standard_normal(n) * sigma``, the same stream the plant draws in
 blocks of 4096. The equations are the scalar step's, statement for statement (Newton on the
 Y-piece node from the extrapolated warm start with the same stop rule, the bisection fallback,
-the trapezoidal lung, the quantiser), so the kernel's samples equal the scalar loop's to rounding
-(``tests/test_campaign_kernel.py`` checks 1e-9 mbar per sample; only the RC's FIR dot product
-sums in another order than BLAS).
+the trapezoidal lung, the quantiser), and the RC's FIR is the same BLAS ``ddot`` numpy's
+controller calls (numba's ``np.dot``), so the kernel's samples are the scalar loop's bit for bit on
+this machine; each breath's 2-norm is then summed by numpy as :func:`hil.metrics.breath_metrics`
+sums it (``tests/test_campaign_kernel.py`` checks 1e-9 mbar per sample, and the rows equal).
 
 Safety: detect, then fall back
 ------------------------------
@@ -201,7 +202,8 @@ class KernelOutcome:
 # Parameter layout of one run (rows of the int and float parameter tables).
 _I = (
     "n_ticks startup period breaths target_off noise_off kind d_blower d_hose d_sensor orifice "
-    "preview p_q n_state ring_m ring_off resp_delay stuck_samples occl_samples startup_timeout"
+    "preview p_q n_state ring_m ring_off resp_delay stuck_samples occl_samples startup_timeout "
+    "e_off"
 ).split()
 _F = (
     "alpha1 alpha2 p_max slew rh1 rh2 kl p_lam c1 a1 r1_eff r2_pat c2 a2 g2 b_sensor quant offset "
@@ -335,15 +337,33 @@ def prepare_run(run, kind: str, design) -> _Run:
     )
 
 
+CHUNK_SAMPLES = 4_000_000  # breath samples per compiled call (2 error channels: 64 MB)
+
+
 def run_kernel(runs: Sequence[_Run], *, trace: bool = False) -> list[KernelOutcome]:
-    """Step every run of ``runs`` to its end in one compiled call (one core).
+    """Step every run of ``runs`` to its end in compiled calls of up to :data:`CHUNK_SAMPLES`
+    breath samples each (one core).
 
     ``trace``: keep every tick's measured pressure, command and true airway pressure in
     :attr:`KernelOutcome.trace` (for the tests' sample-by-sample comparison).
     """
+    outcomes: list[KernelOutcome] = []
+    chunk: list[_Run] = []
+    samples = 0
+    for r in runs:
+        n = r.ints[II["breaths"]] * r.ints[II["period"]]
+        if chunk and samples + n > CHUNK_SAMPLES:
+            outcomes += _run_chunk(chunk, trace)
+            chunk, samples = [], 0
+        chunk.append(r)
+        samples += n
+    if chunk:
+        outcomes += _run_chunk(chunk, trace)
+    return outcomes
+
+
+def _run_chunk(runs: Sequence[_Run], trace: bool) -> list[KernelOutcome]:
     n = len(runs)
-    if n == 0:
-        return []
     ip = np.zeros((n, len(_I)), dtype=np.int64)
     fp = np.zeros((n, len(_F)))
     ns_max = max(len(r.b) for r in runs)
@@ -352,7 +372,7 @@ def run_kernel(runs: Sequence[_Run], *, trace: bool = False) -> list[KernelOutco
     la = np.zeros((n, ns_max))
     qrev = np.zeros((n, q_max))
     targets, noises = [], []
-    t_off = z_off = r_off = 0
+    t_off = z_off = r_off = e_off = 0
     noise_cache: dict[tuple[int, float, int], int] = {}
     for j, r in enumerate(runs):
         ip[j] = r.ints
@@ -374,8 +394,11 @@ def run_kernel(runs: Sequence[_Run], *, trace: bool = False) -> list[KernelOutco
         ip[j, II["noise_off"]] = noise_cache[key]
         ip[j, II["ring_off"]] = r_off
         r_off += 2 * r.ints[II["ring_m"]]
+        ip[j, II["e_off"]] = e_off
+        e_off += r.ints[II["breaths"]] * r.ints[II["period"]]
     breaths_max = int(ip[:, II["breaths"]].max())
     out = np.full((4, n, breaths_max), np.nan)
+    errors = np.full((2, e_off), np.nan)
     flags = np.zeros((n, 2), dtype=np.int64)
     bisections = np.zeros(n, dtype=np.int64)
     t_max = int(ip[:, II["n_ticks"]].max()) if trace else 1
@@ -389,6 +412,7 @@ def run_kernel(runs: Sequence[_Run], *, trace: bool = False) -> list[KernelOutco
         np.concatenate(targets),
         np.concatenate(noises),
         np.zeros(max(r_off, 1)),
+        errors,
         out,
         flags,
         bisections,
@@ -396,12 +420,19 @@ def run_kernel(runs: Sequence[_Run], *, trace: bool = False) -> list[KernelOutco
     )
     outcomes = []
     for j in range(n):
-        nb = int(ip[j, II["breaths"]])
+        nb, period, off = (int(ip[j, II[name]]) for name in ("breaths", "period", "e_off"))
         code, tick = int(flags[j, 0]), int(flags[j, 1])
+        # each breath's 2-norm exactly as hil.metrics.breath_metrics sums it (numpy's
+        # pairwise sum over the breath's contiguous samples)
+        e2 = np.empty((2, nb))
+        for b in range(nb):
+            for c in range(2):
+                e = errors[c, off + b * period : off + (b + 1) * period]
+                e2[c, b] = float(np.sqrt(np.sum(e**2)))
         outcomes.append(
             KernelOutcome(
-                e2_sensor=np.sqrt(out[0, j, :nb]),
-                e2_patient=np.sqrt(out[1, j, :nb]),
+                e2_sensor=e2[0],
+                e2_patient=e2[1],
                 peak_p_aw=out[2, j, :nb].copy(),
                 tidal_volume=out[3, j, :nb].copy(),
                 flag=(tick, FLAG_REASONS[code]) if code else None,
@@ -440,12 +471,14 @@ def _mod(a, m):
 
 
 @_jit
-def _simulate(ip, fp, lb, la, qrev, targets, noise, rings, out, flags, bisections, trace):
+def _simulate(ip, fp, lb, la, qrev, targets, noise, rings, errors, out, flags, bisections, trace):
     """Every run, tick by tick: monitor screen, controller, metrics, plant (module docstring).
 
-    ``out[0..3, run, breath]``: sum of squared sensor error, sum of squared patient error, peak
-    true airway pressure, tidal volume (mL). ``trace[run, 0..2, k]`` (when its last axis is
-    not 1): y[k], u[k] and the true p_aw at sample k.
+    ``errors[0..1, e_off + i]``: the sensor and patient error of breath tick i of a run (the
+    breath's 2-norm is then computed as the scalar loop does, :func:`hil.metrics.breath_metrics`);
+    ``out[2..3, run, breath]``: peak true airway pressure, tidal volume (mL).
+    ``trace[run, 0..2, k]`` (when its last axis is not 1): y[k], u[k] and the true p_aw at
+    sample k.
     """
     tracing = trace.shape[2] > 1
     n_runs = ip.shape[0]
@@ -471,6 +504,7 @@ def _simulate(ip, fp, lb, la, qrev, targets, noise, rings, out, flags, bisection
         stuck_samples = ip[j, 17]
         occl_samples = ip[j, 18]
         startup_timeout = ip[j, 19]
+        e_off = ip[j, 20]
         (
             alpha1,
             alpha2,
@@ -588,6 +622,9 @@ def _simulate(ip, fp, lb, la, qrev, targets, noise, rings, out, flags, bisection
         for i in range(2 * ring_m):
             rings[ring_off + i] = 0.0
         soft_left = period
+        n_taps = 2 * p_q + 1
+        # the BLAS dot numpy's controller calls (numba's np.dot: the same kernel, bit for bit)
+        q_j = np.ascontiguousarray(qrev[j, :n_taps])
         # -- monitor screen state (SafetyMonitor.reset)
         for i in range(_HISTORY):
             uh[i] = 0.0
@@ -689,10 +726,9 @@ def _simulate(ip, fp, lb, la, qrev, targets, noise, rings, out, flags, bisection
                 gate = clamp_hist[_mod(ii + 1, cl)] if preview >= 1 else clamped
                 start = _mod(k - period - p_q, ring_m)
                 w = 0.0
+                win = ring_off + start  # the FIR's window, contiguous in the doubled ring
                 if preview == 0:
-                    w = 0.0
-                    for i in range(2 * p_q + 1):
-                        w += qrev[j, i] * rings[ring_off + start + i]
+                    w = np.dot(q_j, rings[win : win + n_taps])
                     w_hist[0] = w
                 if gate:
                     s_i = rings[ring_off + _mod(ii - period, ring_m)]
@@ -702,9 +738,7 @@ def _simulate(ip, fp, lb, la, qrev, targets, noise, rings, out, flags, bisection
                 rings[ring_off + pos] = s_i
                 rings[ring_off + pos + ring_m] = s_i
                 if preview != 0:
-                    w = 0.0
-                    for i in range(2 * p_q + 1):
-                        w += qrev[j, i] * rings[ring_off + start + i]
+                    w = np.dot(q_j, rings[win : win + n_taps])
                     w_hist[_mod(k, wl)] = w
                 ec_prev = e + w
             else:
@@ -730,14 +764,12 @@ def _simulate(ip, fp, lb, la, qrev, targets, noise, rings, out, flags, bisection
                 es = r - y
                 ep = r - p_aw
                 vol = c1 * x1 + c2 * x2
+                errors[0, e_off + kk] = es
+                errors[1, e_off + kk] = ep
                 if phase == 0:
-                    out[0, j, breath] = 0.0
-                    out[1, j, breath] = 0.0
                     out[2, j, breath] = p_aw
                     vmax = vol
                     vmin = vol
-                out[0, j, breath] += es * es
-                out[1, j, breath] += ep * ep
                 if p_aw > out[2, j, breath]:
                     out[2, j, breath] = p_aw
                 if vol > vmax:
