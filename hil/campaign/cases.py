@@ -1,7 +1,10 @@
-"""One case's runs and their result rows; the batch function (the seam for a batched kernel).
+"""One case's runs and their result rows; the batch function.
 
-Every run goes through :func:`hil.session.run_controller` (the project's one run path), on the
-direct rig, behind the safety monitor, with ``keep_samples=False``. A case that cannot be built
+A run is computed by the batched kernel (:mod:`hil.campaign.kernel`, many runs in one compiled
+call, the same samples) or by :func:`hil.session.run_controller` (the project's one run path), on
+the direct rig, behind the safety monitor, with ``keep_samples=False``: the scalar path, for
+``kernel="scalar"`` and for every run the kernel cannot give exactly (a user's plant, physics it
+does not model, a run during which the safety monitor might act). A case that cannot be built
 (bad parameters) or whose run faults is a row with its error, never an exception out of
 :func:`run_batch`.
 
@@ -26,7 +29,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from hil.campaign.spec import Case, Controller
+from hil.campaign.spec import KERNELS, Case, Controller
 
 RATIO_BREATHS = (5, 10, 30)
 # bounded: the last third of the breaths never exceeds this many times the middle third's
@@ -420,8 +423,6 @@ def run_batch(
         after another (the reference the kernel is checked against). Both give the same table,
         row for row (values to rounding, ~1e-12 relative).
     """
-    from hil.campaign.kernel import KERNELS
-
     if kernel not in KERNELS:
         raise ValueError(f"unknown kernel {kernel!r}; accepted: {', '.join(KERNELS)}")
     if kernel == "scalar":

@@ -37,6 +37,7 @@ controller) is the same table on 1, 2 or N workers.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -284,6 +285,7 @@ def run_campaign(
     runner: BatchRunner = run_batch,
     quiet: bool = False,
     stream=None,
+    kernel: str | None = None,
 ) -> CampaignRun:
     """Run every batch of ``spec`` without a results file in ``out_dir``.
 
@@ -300,8 +302,10 @@ def run_campaign(
     retries
         Dask ``retries=`` of a batch that raises.
     runner
-        The batch function (:func:`hil.campaign.cases.run_batch`, the seam for a batched
-        kernel); it must be importable on the workers.
+        The batch function (default :func:`hil.campaign.cases.run_batch`); it must be
+        importable on the workers.
+    kernel
+        ``"batched"`` or ``"scalar"`` for the default runner (default: the spec's ``kernel``).
     quiet
         No progress bar nor progress lines.
 
@@ -315,6 +319,8 @@ def run_campaign(
 
     out_dir = Path(out_dir)
     stream = stream if stream is not None else sys.stdout
+    if runner is run_batch:
+        runner = functools.partial(run_batch, kernel=kernel or spec.kernel)
     prepare_out_dir(spec, out_dir)
     batches = spec.batches()
     todo = missing_batches(spec, out_dir)

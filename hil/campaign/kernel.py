@@ -76,8 +76,6 @@ from numba import njit
 
 from virtual_bench.plant import NEWTON_MAX_ITER, NEWTON_TOL_MBAR, plant_coefficients
 
-KERNELS = ("batched", "scalar")
-DEFAULT_KERNEL = "batched"
 _HISTORY = 256  # the monitor's command history ring (hil.safety._HISTORY)
 
 # Why the kernel handed a run back to the scalar path (the first condition met, by tick).

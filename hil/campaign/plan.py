@@ -36,11 +36,14 @@ def case_ticks(case: Case) -> int | None:
         return None
 
 
-def plan(spec: CampaignSpec, *, workers: int, timed_cases: int = 3) -> dict[str, Any]:
+def plan(
+    spec: CampaignSpec, *, workers: int, timed_cases: int = 3, kernel: str | None = None
+) -> dict[str, Any]:
     """Cases, batches, ticks, and the estimated time on ``workers`` workers of this machine.
 
     ``timed_cases`` cases spread over the campaign are run for :data:`TIMING_BREATHS` breaths
-    each, with every controller, to measure seconds per tick.
+    each, with every controller, to measure seconds per tick, with ``kernel`` (default: the
+    spec's; the batched kernel's compilation, cached once per machine, is not timed).
     """
     from hil.campaign.cases import run_batch
     from hil.campaign.execute import load_designs
@@ -56,9 +59,10 @@ def plan(spec: CampaignSpec, *, workers: int, timed_cases: int = 3) -> dict[str,
     seconds_per_tick = None
     if sample:
         short = [dataclasses.replace(c, breaths=min(c.breaths, TIMING_BREATHS)) for c in sample]
-        run_batch(short[:1], spec.controllers, designs)  # warm-up: imports, caches
+        kernel = kernel or spec.kernel
+        run_batch(short[:1], spec.controllers, designs, kernel)  # warm-up: imports, caches
         start = time.perf_counter()
-        run_batch(short, spec.controllers, designs)
+        run_batch(short, spec.controllers, designs, kernel)
         elapsed = time.perf_counter() - start
         timed_ticks = sum(case_ticks(c) or 0 for c in short) * len(spec.controllers)
         seconds_per_tick = elapsed / timed_ticks
@@ -76,5 +80,6 @@ def plan(spec: CampaignSpec, *, workers: int, timed_cases: int = 3) -> dict[str,
         "seconds_per_tick": seconds_per_tick,
         "timed_cases": len(sample),
         "workers": workers,
+        "kernel": kernel or spec.kernel,
         "estimated_s": estimate,
     }

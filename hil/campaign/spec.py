@@ -15,6 +15,7 @@ and the file)::
     rise_times_s = [0.0, 0.05]  # target rise times, s (default: each scenario's own)
     startup_s = 1.0             # time at PEEP before the first breath, s (default: one period)
     batch_size = 8              # cases per batch, i.e. per Dask task and per Parquet file
+    kernel = "batched"          # or "scalar" (hil.campaign.kernel; the same table either way)
 
     [scenarios]
     bases = ["paper", "iso", "iso-7", "my-patient.toml"]   # required
@@ -71,6 +72,7 @@ from drivers.config import SEED_MAX, check_seed, from_mapping, load_toml
 from drivers.errors import ConfigError
 
 DISTRIBUTIONS = ("uniform", "log-uniform")
+KERNELS = ("batched", "scalar")  # how runs are computed (hil.campaign.kernel, or one by one)
 PAPER_BASES = ("adult", "pediatric", "baby")
 MAX_CASES = 10_000_000
 MC_PARAMETERS = ("resistance", "compliance", "rate", "ie_ratio")
@@ -155,6 +157,7 @@ class _File:
     rise_times_s: tuple[float, ...] = ()
     startup_s: float | None = None
     batch_size: int = 8
+    kernel: str = "batched"
     scenarios: Scenarios = field(default_factory=Scenarios)
     monte_carlo: MonteCarlo = field(default_factory=MonteCarlo)
     controllers: tuple[ControllerEntry, ...] = ()
@@ -250,6 +253,10 @@ class CampaignSpec:
         Patients per base (0: the base patients) and the four distributions, resolved.
     controllers
         The controllers compared, the integral one first.
+    kernel
+        ``"batched"`` (the compiled kernel, scalar path where it cannot) or ``"scalar"`` (every
+        run through :func:`hil.session.run_controller`): how the runs are computed, not what
+        they compute, so it is not part of the :meth:`fingerprint` (the table is the same).
     """
 
     path: str
@@ -265,6 +272,7 @@ class CampaignSpec:
     patients_per_base: int
     distributions: dict[str, tuple[str, float, float]]
     controllers: tuple[Controller, ...]
+    kernel: str = "batched"
 
     @property
     def n_cases(self) -> int:
@@ -468,6 +476,8 @@ def load_campaign(path: str | Path) -> CampaignSpec:
         raise _err(f"{raw.breaths} breaths", f"{where}:breaths", "1 to 100000")
     if not 1 <= raw.batch_size <= 100_000:
         raise _err(f"batch size {raw.batch_size}", f"{where}:batch_size", "1 to 100000 cases")
+    if raw.kernel not in KERNELS:
+        raise _err(f"kernel {raw.kernel!r}", f"{where}:kernel", " or ".join(KERNELS))
     for i, rise in enumerate(raw.rise_times_s):
         if not 0.0 <= rise <= 5.0 or math.isnan(rise):
             raise _err(f"{rise!r} s", f"{where}:rise_times_s[{i}]", "0 to 5 s")
@@ -493,6 +503,7 @@ def load_campaign(path: str | Path) -> CampaignSpec:
         patients_per_base=n,
         distributions=_resolve_distributions(raw.monte_carlo, where),
         controllers=_resolve_controllers(raw.controllers, root, where),
+        kernel=raw.kernel,
     )
     if spec.n_cases > MAX_CASES:
         raise _err(f"{spec.n_cases} cases", where, f"at most {MAX_CASES}")
@@ -609,6 +620,7 @@ def spec_summary(spec: CampaignSpec) -> dict[str, Any]:
         "patients_per_base": spec.patients_per_base,
         "distributions": {k: list(v) for k, v in spec.distributions.items()},
         "controllers": [dataclasses.asdict(c) for c in spec.controllers],
+        "kernel": spec.kernel,
         "cases": spec.n_cases,
         "batches": spec.n_batches,
         "fingerprint": spec.fingerprint(),

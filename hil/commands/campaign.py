@@ -62,6 +62,8 @@ def _scheduler(text: str) -> str:
 
 
 def register(subparsers) -> None:
+    from hil.campaign.spec import KERNELS as KERNEL_CHOICES
+
     parser = subparsers.add_parser(
         "campaign",
         help=HELP,
@@ -79,6 +81,11 @@ def register(subparsers) -> None:
     plan.add_argument("spec", metavar="SPEC.toml", help="campaign spec (examples/campaigns/)")
     plan.add_argument(
         "--workers", type=_positive_int, help="workers to estimate for (default: one per core)"
+    )
+    plan.add_argument(
+        "--kernel",
+        choices=KERNEL_CHOICES,
+        help="time the batched kernel or the scalar loop (default: the spec's kernel, batched)",
     )
     plan.add_argument("--json", action="store_true", help="print one JSON object")
     plan.set_defaults(handler=plan_command)
@@ -111,6 +118,13 @@ def register(subparsers) -> None:
         help="retries of a batch that raises (Dask retries=; a batch lost with its worker is "
         "rescheduled anyway), default 2",
     )
+    run.add_argument(
+        "--kernel",
+        choices=KERNEL_CHOICES,
+        help="batched: the compiled kernel for every run it supports, the scalar path for the "
+        "rest; scalar: every run through the one run path, one by one (the same table; "
+        "default: the spec's kernel, batched)",
+    )
     run.add_argument("--json", action="store_true", help="print one JSON summary, no progress")
     run.set_defaults(handler=run_command)
 
@@ -140,7 +154,7 @@ def plan_command(args: argparse.Namespace) -> int:
 
     spec = load_campaign(args.spec)
     workers = args.workers or default_workers()
-    result = plan(spec, workers=workers)
+    result = plan(spec, workers=workers, kernel=args.kernel)
     if args.json:
         print(json.dumps(result, allow_nan=False))
         return 0
@@ -158,7 +172,8 @@ def plan_command(args: argparse.Namespace) -> int:
         )
     if est is not None:
         print(
-            f"estimated time on {workers} worker(s) of this machine: {_duration(est)} "
+            f"estimated time on {workers} worker(s) of this machine, {result['kernel']} kernel: "
+            f"{_duration(est)} "
             f"({result['seconds_per_tick'] * 1e6:.1f} us per tick, timed on "
             f"{result['timed_cases']} cases)"
         )
@@ -190,6 +205,7 @@ def run_command(args: argparse.Namespace) -> int:
         scheduler=args.scheduler,
         retries=args.retries,
         quiet=args.json,
+        kernel=args.kernel,
     )
     if args.json:
         print(json.dumps(result.as_dict(), allow_nan=False))
