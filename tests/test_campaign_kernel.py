@@ -182,3 +182,28 @@ def test_runs_the_kernel_does_not_model_go_to_the_scalar_path(monkeypatch):
     assert kernel_unsupported(spec) is None  # at its default: nothing the kernel misses
     quad = _spec("adult", ["patient.resistance_quadratic=5"], None, None)
     assert "patient.resistance_quadratic" in kernel_unsupported(quad)
+
+
+def test_the_numpy_alternative_gives_the_scalar_plants_samples():
+    """The numpy plant step vectorised across cases (measured against the kernel by ``hil
+    benchmark campaign``) is the scalar plant too, bisection included."""
+    from hil.campaign.vectorised import numpy_plant_steps
+
+    scenarios = [
+        _spec(name, sets, rise, startup).scenario for name, sets, rise, startup, _ in CASES
+    ]
+    seeds = list(range(len(scenarios)))
+    # every plant driven by the closed-loop commands of the case that needs bisection
+    name, sets, rise, startup, _ = next(c for c in CASES if c[4] == "bisection")
+    out = kernel_outcomes(
+        [(_spec(name, sets, rise, startup), "rc", load_run_design(None))], trace=True
+    )
+    steps = np.tile(out[0].trace[1], (len(scenarios), 1))
+    got = numpy_plant_steps(scenarios, seeds, steps)
+    bisections = 0
+    for i, (scenario, seed) in enumerate(zip(scenarios, seeds, strict=True)):
+        plant = SimulatedPlant(scenario)
+        want = [plant.reset(seed)] + [plant.step(u) for u in steps[i]]
+        assert np.max(np.abs(np.asarray(want) - got[i])) <= TOL_MBAR, scenario.name
+        bisections += plant.bisections
+    assert bisections > 0  # the bisection case did need it
