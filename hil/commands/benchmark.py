@@ -30,6 +30,11 @@ BENCHMARKS = (
         "hil.benchmarks.design",
         "identification + design over K seeds on the shipped plant and variants",
     ),
+    (
+        "campaign",
+        "hil.benchmarks.campaign",
+        "batched kernel vs the scalar direct loop per core, numpy vs numba, 1 vs 2 workers",
+    ),
 )
 # Kept for callers that iterate the modules.
 BENCHMARK_MODULES = tuple(module for _, module, _ in BENCHMARKS)
