@@ -17,7 +17,10 @@ from typing import Any
 from hil.campaign.spec import CampaignSpec, Case
 
 CLUSTER_START_S = 5.0  # starting an embedded LocalCluster of spawned worker processes, s
-TIMING_BREATHS = 3
+TIMING_BREATHS = 3  # breaths of a timed case on the scalar path
+# on the batched kernel a case's fixed costs (scenario, margin, rows) weigh more at few breaths,
+# and its runs are cheap: time the spec's own breaths, up to this many
+TIMING_BREATHS_BATCHED = 30
 
 
 def case_ticks(case: Case) -> int | None:
@@ -42,8 +45,9 @@ def plan(
     """Cases, batches, ticks, and the estimated time on ``workers`` workers of this machine.
 
     ``timed_cases`` cases spread over the campaign are run for :data:`TIMING_BREATHS` breaths
-    each, with every controller, to measure seconds per tick, with ``kernel`` (default: the
-    spec's; the batched kernel's compilation, cached once per machine, is not timed).
+    each (batched kernel: up to :data:`TIMING_BREATHS_BATCHED`), with every controller, to
+    measure seconds per tick, with ``kernel`` (default: the spec's; the batched kernel's
+    compilation, cached once per machine, is not timed).
     """
     from hil.campaign.cases import run_batch
     from hil.campaign.execute import load_designs
@@ -57,9 +61,10 @@ def plan(
     sample = valid[::step][:timed_cases]
     designs = load_designs(spec.controllers)
     seconds_per_tick = None
+    kernel = kernel or spec.kernel
     if sample:
-        short = [dataclasses.replace(c, breaths=min(c.breaths, TIMING_BREATHS)) for c in sample]
-        kernel = kernel or spec.kernel
+        most = TIMING_BREATHS_BATCHED if kernel == "batched" else TIMING_BREATHS
+        short = [dataclasses.replace(c, breaths=min(c.breaths, most)) for c in sample]
         run_batch(short[:1], spec.controllers, designs, kernel)  # warm-up: imports, caches
         start = time.perf_counter()
         run_batch(short, spec.controllers, designs, kernel)
@@ -80,6 +85,6 @@ def plan(
         "seconds_per_tick": seconds_per_tick,
         "timed_cases": len(sample),
         "workers": workers,
-        "kernel": kernel or spec.kernel,
+        "kernel": kernel,
         "estimated_s": estimate,
     }
