@@ -50,17 +50,19 @@ reference shift, and any scenario field the kernel does not model set away from 
 
 numba, not numpy across cases: measured
 ---------------------------------------
-Both were built and timed side by side on this 2-core machine (``hil benchmark campaign``
-prints the figures of the run): the plant step vectorised over cases with numpy
-(:func:`numpy_plant_steps`, masked Newton over a batch) versus the same step compiled with numba.
-The numpy step pays ~1 us of interpreter and dispatch per array operation and needs about a
-hundred of them per tick (plus the Newton iterations of the slowest case in the batch), so it
-wins only for batches of thousands of cases, whose state then falls out of the cache, and the
-controller's ring buffers and FIR (51 taps, per-case period) vectorise badly. The numba step is
-plain scalar code per case: no dispatch, state in registers, the same branches as the scalar
-step. It is the faster by one to two orders of magnitude at the batch sizes of a campaign (see
-the benchmark's ``numpy_vs_numba`` row), so the kernel is numba. Compiled once per machine
-(``cache=True``, in ``__pycache__``), a few seconds.
+Both were built and timed side by side on this 2-core machine (``hil benchmark campaign``, its
+``numpy_vs_numba`` table; load average 4 to 6 from other work): the plant step alone vectorised
+over B cases with numpy (:func:`hil.campaign.vectorised.numpy_plant_steps`, masked Newton, the
+same samples) took 9,000 ns per case and tick at B = 16, 1,280 at B = 256 and 610 at B = 2,048;
+the compiled kernel's *whole* tick (plant, controller, monitor screen, metrics, its set-up
+included) 146 ns; the scalar plant's step 2,600 ns. The numpy step pays about a microsecond of
+dispatch per array operation and needs dozens of them per Newton iteration, each iteration run
+until the slowest case of the batch converges; at a campaign batch (16 cases) that is 60 times the
+compiled tick, and even at 2,048 cases it is 4 times, for the plant alone: the RC's per-case rings
+and FIR windows and the monitor's counters would come on top. The
+numba step is the scalar code per case, compiled: no dispatch, state in registers, the scalar
+step's branches and stop rules unchanged (which is what makes it exact). So the kernel is numba
+(``numba>=0.60``; compiled once per machine, ``cache=True`` in ``__pycache__``, a few seconds).
 """
 
 from __future__ import annotations
