@@ -110,6 +110,7 @@ def test_drawn_patients_lie_inside_the_iso_ranges(tmp_path):
         (SMALL + "resistance = { low = 1, high = 200 }\n", "monte_carlo.resistance.low"),
         (SMALL + "\n[[controllers]]\nkind = 'pid'\n", "controllers[0].kind"),
         (SMALL.replace("breaths = 3", "breaths = 'many'"), "breaths"),
+        (SMALL.replace("batch_size = 2", 'batch_size = 2\nkernel = "gpu"'), "kernel"),
     ],
 )
 def test_a_malformed_spec_is_one_line_and_exit_2_naming_the_key(tmp_path, capsys, text, named):
