@@ -259,6 +259,7 @@ def run_case(
     controllers: Sequence[Controller],
     designs: Mapping[str, Any],
     outcomes: Mapping[int, RunOutcome] | None = None,
+    setup: tuple | None = None,
 ) -> list[dict[str, Any]]:
     """Run every controller on ``case``; one row per controller (integral first).
 
@@ -273,6 +274,8 @@ def run_case(
     outcomes
         Controller index -> its run's outcome, already computed (by the batched kernel); the
         controllers not in it run on the scalar path.
+    setup
+        ``case``'s :func:`_setup`, if already made.
 
     Returns
     -------
@@ -283,7 +286,7 @@ def run_case(
     from drivers.errors import BenchError
     from hil.metrics import convergence_breath
 
-    scenario, spec, rise, build_error = _setup(case)
+    scenario, spec, rise, build_error = setup if setup is not None else _setup(case)
     base = _case_columns(case, scenario, rise if rise is not None else case.rise_time_s)
     outcomes = outcomes or {}
 
@@ -367,17 +370,18 @@ def kernel_outcomes_for(
     controllers: Sequence[Controller],
     designs: Mapping[str, Any],
     stats: BatchStats | None = None,
+    setups: Sequence[tuple] | None = None,
 ) -> list[dict[int, RunOutcome]]:
     """Per case, controller index -> outcome of every run the batched kernel can give exactly
     (:mod:`hil.campaign.kernel`); the others (unsupported, or flagged by its monitor screen)
-    are left out, for the scalar path."""
+    are left out, for the scalar path. ``setups``: each case's :func:`_setup`, if made."""
     from drivers.errors import BenchError
     from hil.campaign.kernel import kernel_unsupported, prepare_run, run_kernel
 
     stats = stats if stats is not None else BatchStats()
     items, where = [], []
     for ci, case in enumerate(cases):
-        _, spec, _, _ = _setup(case)
+        _, spec, _, _ = setups[ci] if setups is not None else _setup(case)
         if spec is None:
             continue
         why = kernel_unsupported(spec)
@@ -428,10 +432,11 @@ def run_batch(
     if kernel == "scalar":
         rows = [row for case in cases for row in run_case(case, controllers, designs)]
     else:
-        done = kernel_outcomes_for(cases, controllers, designs)
+        setups = [_setup(case) for case in cases]
+        done = kernel_outcomes_for(cases, controllers, designs, setups=setups)
         rows = [
             row
-            for case, outcomes in zip(cases, done, strict=True)
-            for row in run_case(case, controllers, designs, outcomes)
+            for case, outcomes, setup in zip(cases, done, setups, strict=True)
+            for row in run_case(case, controllers, designs, outcomes, setup)
         ]
     return pa.Table.from_pylist(rows, schema=SCHEMA)
