@@ -38,6 +38,7 @@ CASES = [
     ("pediatric+narrow-hose", ["blower.p_max_mbar=36.5"], 0.0, None, "upper saturation"),
     ("adult", ["hose.resistance=0.01", "hose.resistance_quadratic=20"], 0.0, None, "bisection"),
     ("iso-21", ["blower.second_time_constant_s=0.01", "hose.delay_samples=9"], None, None, "lags"),
+    ("iso-9", ["sensor.quantisation_mbar=0", "sensor.offset_mbar=0.3"], 0.1, None, "no quantiser"),
 ]
 
 
