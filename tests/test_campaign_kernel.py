@@ -208,3 +208,35 @@ def test_the_numpy_alternative_gives_the_scalar_plants_samples():
         assert np.max(np.abs(np.asarray(want) - got[i])) <= TOL_MBAR, scenario.name
         bisections += plant.bisections
     assert bisections > 0  # the bisection case did need it
+
+
+def test_the_rcs_windup_band_and_its_gated_learning_are_the_scalar_ones(monkeypatch, design):
+    """The shipped 300 mbar band is never reached by a run the monitor leaves alone; with a
+    2 mbar band (the same controller object on both paths) the integrator state is clamped and
+    the memory's learning gated at every saturation: still the scalar loop's samples."""
+    import hil.session as session
+    from rc.controllers import RepetitiveController
+
+    make = session.make_controller
+
+    def narrow_band(kind, scenario, profile, design, *, u_max=None):
+        controller = make(kind, scenario, profile, design, u_max=u_max)
+        if kind != "rc":
+            return controller
+        return RepetitiveController(
+            design,
+            profile.period_samples,
+            u_max=controller.u_max,
+            windup_band=2.0,
+            first_period_gain=controller.first_period_gain,
+        )
+
+    monkeypatch.setattr(session, "make_controller", narrow_band)
+    spec = _spec("pediatric+narrow-hose", ["blower.p_max_mbar=36.5"], 0.0, None)
+    (out,) = kernel_outcomes([(spec, "rc", design)], trace=True)
+    assert out.flag is None and out.band_clamps > 50
+    ref = run_controller(spec, "rc", design)
+    for channel, row in (("measured", 0), ("command", 1), ("p_aw", 2)):
+        gap = np.max(np.abs(ref.data[CHANNEL_INDEX[channel]] - out.trace[row]))
+        assert gap <= TOL_MBAR, f"{channel} differs by {gap:.3g} mbar"
+    np.testing.assert_array_equal(out.e2_sensor, ref.metric("e2_sensor"))

@@ -185,6 +185,8 @@ class KernelOutcome:
         outcome's arrays are then incomplete and must not be used).
     bisections
         Plant samples solved by the bisection fallback.
+    band_clamps
+        Ticks at which the RC's integrator state was clamped at the edge of its windup band.
     trace
         With ``trace=True``: shape ``(3, ticks)``, y[k], u[k] and the true p_aw at sample k
         (NaN from a flagged tick on).
@@ -196,6 +198,7 @@ class KernelOutcome:
     tidal_volume: np.ndarray
     flag: tuple[int, str] | None
     bisections: int
+    band_clamps: int = 0
     trace: np.ndarray | None = None
 
 
@@ -400,7 +403,7 @@ def _run_chunk(runs: Sequence[_Run], trace: bool) -> list[KernelOutcome]:
     out = np.full((4, n, breaths_max), np.nan)
     errors = np.full((2, e_off), np.nan)
     flags = np.zeros((n, 2), dtype=np.int64)
-    bisections = np.zeros(n, dtype=np.int64)
+    counters = np.zeros((n, 2), dtype=np.int64)  # bisections, band clamps
     t_max = int(ip[:, II["n_ticks"]].max()) if trace else 1
     traces = np.full((n, 3, t_max), np.nan)
     _simulate(
@@ -415,7 +418,7 @@ def _run_chunk(runs: Sequence[_Run], trace: bool) -> list[KernelOutcome]:
         errors,
         out,
         flags,
-        bisections,
+        counters,
         traces,
     )
     outcomes = []
@@ -436,7 +439,8 @@ def _run_chunk(runs: Sequence[_Run], trace: bool) -> list[KernelOutcome]:
                 peak_p_aw=out[2, j, :nb].copy(),
                 tidal_volume=out[3, j, :nb].copy(),
                 flag=(tick, FLAG_REASONS[code]) if code else None,
-                bisections=int(bisections[j]),
+                bisections=int(counters[j, 0]),
+                band_clamps=int(counters[j, 1]),
                 trace=traces[j, :, : int(ip[j, II["n_ticks"]])] if trace else None,
             )
         )
@@ -471,7 +475,7 @@ def _mod(a, m):
 
 
 @_jit
-def _simulate(ip, fp, lb, la, qrev, targets, noise, rings, errors, out, flags, bisections, trace):
+def _simulate(ip, fp, lb, la, qrev, targets, noise, rings, errors, out, flags, counters, trace):
     """Every run, tick by tick: monitor screen, controller, metrics, plant (module docstring).
 
     ``errors[0..1, e_off + i]``: the sensor and patient error of breath tick i of a run (the
@@ -606,6 +610,7 @@ def _simulate(ip, fp, lb, la, qrev, targets, noise, rings, errors, out, flags, b
         q2 = 0.0
         y_f = 0.0
         n_bis = 0
+        n_band = 0
         # measurement of sample 0
         yv = 0.0 + offset + noise[z_off]
         if quant > 0.0:
@@ -701,9 +706,11 @@ def _simulate(ip, fp, lb, la, qrev, targets, noise, rings, errors, out, flags, b
                 if v > s_max:
                     v = s_max
                     clamped = True
+                    n_band += 1
                 elif v < s_min:
                     v = s_min
                     clamped = True
+                    n_band += 1
                 else:
                     clamped = False
                 u_state = v
@@ -865,7 +872,8 @@ def _simulate(ip, fp, lb, la, qrev, targets, noise, rings, errors, out, flags, b
             y = yv
         flags[j, 0] = flag
         flags[j, 1] = flag_k
-        bisections[j] = n_bis
+        counters[j, 0] = n_bis
+        counters[j, 1] = n_band
 
 
 def kernel_outcomes(
