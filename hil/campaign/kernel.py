@@ -58,11 +58,11 @@ the compiled kernel's *whole* tick (plant, controller, monitor screen, metrics, 
 included) 146 ns; the scalar plant's step 2,600 ns. The numpy step pays about a microsecond of
 dispatch per array operation and needs dozens of them per Newton iteration, each iteration run
 until the slowest case of the batch converges; at a campaign batch (16 cases) that is 60 times the
-compiled tick, and even at 2,048 cases it is 4 times, for the plant alone: the RC's per-case rings
-and FIR windows and the monitor's counters would come on top. The
-numba step is the scalar code per case, compiled: no dispatch, state in registers, the scalar
-step's branches and stop rules unchanged (which is what makes it exact). So the kernel is numba
-(``numba>=0.60``; compiled once per machine, ``cache=True`` in ``__pycache__``, a few seconds).
+compiled tick, and even at 2,048 cases it is 4 times, for the plant alone: the RC's per-case
+rings and FIR windows and the monitor's counters would come on top. The numba step is the scalar
+code per case, compiled: no dispatch, state in registers, the scalar step's branches and stop
+rules unchanged. So the kernel is numba (``numba>=0.60``; compiled once per machine,
+``cache=True`` in ``__pycache__``, a few seconds).
 """
 
 from __future__ import annotations
