@@ -240,3 +240,26 @@ def test_the_rcs_windup_band_and_its_gated_learning_are_the_scalar_ones(monkeypa
         gap = np.max(np.abs(ref.data[CHANNEL_INDEX[channel]] - out.trace[row]))
         assert gap <= TOL_MBAR, f"{channel} differs by {gap:.3g} mbar"
     np.testing.assert_array_equal(out.e2_sensor, ref.metric("e2_sensor"))
+
+
+def test_a_spontaneously_breathing_patient_runs_on_the_scalar_path(tmp_path):
+    """Patient effort (Pmus, issue 11) is physics the kernel does not model: those runs go to
+    the scalar path, not refused, and the batch's table is the scalar one."""
+    path = tmp_path / "effort.toml"
+    path.write_text(
+        'name = "effort"\nseed = 2\nbreaths = 3\n[scenarios]\nbases = ["adult-effort-5", "baby"]\n',
+        encoding="utf-8",
+    )
+    spec = load_campaign(path)
+    cases = spec.cases()
+    designs = load_designs(spec.controllers)
+    stats = BatchStats()
+    kernel_outcomes_for(cases, spec.controllers, designs, stats)
+    assert stats.kernel_runs == 2 and not stats.fallback
+    assert [(c, why) for _, c, why in stats.unsupported] == [
+        ("integral", "scenario fields the kernel does not model: effort"),
+        ("rc", "scenario fields the kernel does not model: effort"),
+    ]
+    batched = run_batch(cases, spec.controllers, designs, "batched")
+    _rows_equal(run_batch(cases, spec.controllers, designs, "scalar"), batched)
+    assert all(r["error"] is None and r["completed_breaths"] == 3 for r in batched.to_pylist())

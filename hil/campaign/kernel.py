@@ -141,6 +141,15 @@ def _unmodelled_fields(obj, prefix: str) -> list[str]:
     return out
 
 
+def unmodelled_fields(scenario) -> list[str]:
+    """The fields of ``scenario`` away from their defaults that the kernel does not model
+    (``"effort"``, a patient's muscle pressure, for one): such a run is the scalar path's."""
+    fields = _unmodelled_fields(scenario, "")
+    for part in ("patient", "ventilation", "hose", "leak", "blower", "sensor"):
+        fields += _unmodelled_fields(getattr(scenario, part), part)
+    return fields
+
+
 def kernel_unsupported(run) -> str | None:
     """Why the batched kernel cannot run :class:`hil.session.RunSpec` ``run`` (None: it can).
 
@@ -159,10 +168,7 @@ def kernel_unsupported(run) -> str | None:
         return "a rig other than direct"
     if run.reference_shift:
         return "a reference shift"
-    scenario = run.scenario
-    fields = _unmodelled_fields(scenario, "")
-    for part in ("patient", "ventilation", "hose", "leak", "blower", "sensor"):
-        fields += _unmodelled_fields(getattr(scenario, part), part)
+    fields = unmodelled_fields(run.scenario)
     if fields:
         return f"scenario fields the kernel does not model: {', '.join(fields)}"
     return None

@@ -43,7 +43,17 @@ def numpy_plant_steps(
     numpy.ndarray
         Shape ``(B, T + 1)``: y[0] (after reset) to y[T], mbar, the values
         ``SimulatedPlant.reset`` and ``step`` return.
+
+    Raises
+    ------
+    ValueError
+        For a scenario with physics the batched kernel does not model either (a patient effort).
     """
+    from hil.campaign.kernel import unmodelled_fields
+
+    for s in scenarios:
+        if unmodelled_fields(s):
+            raise ValueError(f"{s.name}: {', '.join(unmodelled_fields(s))} not modelled here")
     cs = [plant_coefficients(s) for s in scenarios]
     b, t = commands.shape
 
