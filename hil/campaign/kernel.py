@@ -46,7 +46,8 @@ run the monitor would have passed through untouched (its only events: the "armed
 hold/resume info events, which are no alarms). :func:`kernel_unsupported` sends whole runs to the
 scalar path: a user's plant model (``--plant``), injected faults, rig other than direct, a
 reference shift, and any scenario field the kernel does not model set away from its default
-(e.g. a patient effort added to the plant later), so a new physics is never silently dropped.
+(a patient's muscle pressure, ``scenario.effort``, for one), so a physics it lacks is never
+silently dropped.
 
 numba, not numpy across cases: measured
 ---------------------------------------
