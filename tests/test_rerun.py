@@ -347,14 +347,20 @@ def test_live_sink_streams_to_a_running_viewer(tmp_path):
         sink.close()  # a viewer that went away is not an error of the sink
         if viewer.poll() is not None:
             pytest.skip("the headless Rerun viewer exited while receiving (no renderer?)")
-        deadline = time.monotonic() + 10
+        # A software-rendered viewer on a loaded machine drops a control request now and then
+        # ("transport error") while it ingests: ask again until the deadline, then fail.
+        deadline = time.monotonic() + 30
+        paths: set = set()
         while True:
             try:
                 schema = client.get_recording_schema()
-            except Exception:
+            except ConnectionError:
                 if viewer.poll() is not None:
                     pytest.skip("the headless Rerun viewer exited while receiving")
-                raise
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.5)
+                continue
             paths = {e.entity_path for e in schema.entities}
             if "/pressure/rc" in paths or time.monotonic() > deadline:
                 break
