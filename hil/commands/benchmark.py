@@ -31,6 +31,11 @@ BENCHMARKS = (
         "identification + design over K seeds on the shipped plant and variants",
     ),
     (
+        "campaign",
+        "hil.benchmarks.campaign",
+        "batched kernel vs the scalar direct loop per core, numpy vs numba, 1 vs 2 workers",
+    ),
+    (
         "spontaneous",
         "hil.benchmarks.spontaneous",
         "integral, fixed-period RC and triggered RC on breathing patients",
