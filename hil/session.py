@@ -298,10 +298,10 @@ def run_controller(
     if config is not None and config.kind != "embedded":
         u_max = config.blower.max_setpoint_mbar  # the rig's blower, not the simulated one
     mode = run.ventilation
-    memory = mode.backup_samples(run.scenario) if mode.triggered else None
-    controller = make_controller(
-        kind, run.scenario, profile, design, u_max=u_max, memory_samples=memory
-    )
+    # the triggered RC's memory: the longest breath (the backup period); a sedated run calls
+    # make_controller as it always has
+    extra = {"memory_samples": mode.backup_samples(run.scenario)} if mode.triggered else {}
+    controller = make_controller(kind, run.scenario, profile, design, u_max=u_max, **extra)
     log = RunLog(kind, profile, sinks=sinks, on_breath=on_breath, keep_samples=keep_samples)
     startup = run.startup_samples
     n = startup + schedule.n_samples
