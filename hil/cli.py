@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import re
 import signal
 import sys
@@ -162,15 +161,14 @@ def _module_loader(module_name: str) -> Callable:
 def add_lazy_commands(subparsers, commands: Iterable[tuple[str, str, str]]) -> None:
     """Add ``(name, module, help)`` entries to ``subparsers``, each module imported when one of
     its commands is used (at once if ``subparsers`` is a plain argparse one). A module may
-    register several names; a module not built yet is left out."""
+    register several names. Every module must exist: a command is never silently left out of
+    the listing (a missing or broken module fails when its command is used, with its error)."""
     commands = tuple(commands)
     if not isinstance(subparsers, LazySubParsersAction):
         for module_name in dict.fromkeys(module for _, module, _ in commands):
             importlib.import_module(module_name).register(subparsers)
         return
     for name, module_name, help_text in commands:
-        if importlib.util.find_spec(module_name) is None:
-            continue
         group = tuple(n for n, m, _ in commands if m == module_name)
         subparsers.add_lazy(name, help_text, _module_loader(module_name), group)
 
