@@ -91,6 +91,20 @@ LUNG_FORGET = 0.7
 RISE_WINDOW_S = 0.1
 RISE_FRACTION = 0.5
 
+# The ramp detector (RampDetector, the default flow trigger): a template of RAMP_S, a baseline
+# of the BASELINE_S before it; the threshold is trigger_sigmas times the larger of the noise
+# floor (the start-up's white noise through the detector) and the rms of the statistic over the
+# quiet expirations of the last breaths (each weighing NOISE_FORGET times the one before; the
+# first breaths start from NOISE_PRIOR times the floor).
+RAMP_S = 0.08
+BASELINE_S = 0.2
+NOISE_FORGET = 0.7
+NOISE_PRIOR = 4.0
+# Before the first lung fit (the first breath) the ramp detector has no passive model to take
+# off the flow: the level rule on the patient flow triggers, at no less than this, L/min.
+FIRST_BREATH_LPM = 2.0
+DETECTORS = ("ramp", "level")
+
 # Pressure support cycles on flow only once the inspiratory flow has peaked above this, L/min.
 PSV_MIN_PEAK_LPM = 3.0
 
@@ -111,16 +125,29 @@ class VentilationMode:
         Pressure trigger sensitivity: a breath when the measured pressure falls this far below
         PEEP, mbar; 0 (default) turns it off.
     flow_trigger_lpm
-        Flow trigger: a breath when the estimated patient flow exceeds this, L/min (default 2);
-        0 turns it off. At least one trigger must be on in ``pc-ac`` and ``psv``.
+        Flow trigger: its lowest threshold on the effort flow, L/min (default 1); 0 turns the
+        flow trigger off. At least one trigger must be on in ``pc-ac`` and ``psv``. With the
+        ``ramp`` detector the threshold is the larger of this and ``trigger_sigmas`` times the
+        effort flow's measured noise (on the shipped patients 1.5 to 2.5 L/min, so this floor
+        does not bind); with ``level`` it is the threshold itself (2 was its default).
+    trigger_detector
+        ``"ramp"`` (default): :class:`RampDetector` on the effort flow with a noise-adaptive
+        threshold (module docstring); ``"level"``: the former rule, the low-passed effort flow
+        above ``flow_trigger_lpm`` plus ``flow_trigger_fraction`` of |q| for
+        ``trigger_samples``, having risen within 100 ms.
+    trigger_sigmas
+        The ramp detector's threshold in noise standard deviations (default 5): its statistic
+        is about Gaussian with the rms measured during the quiet expirations.
     trigger_samples
-        Consecutive samples the flow must exceed the threshold (default 3 = 6 ms): one noisy
-        sample of the estimate is no effort.
+        ``level``: consecutive samples the flow must exceed the threshold (default 3 = 6 ms):
+        one noisy sample of the estimate is no effort. (The ramp statistic is an 80 ms fit:
+        one sample moves it by 7 % of that sample; it needs no persistence.)
     flow_trigger_fraction
-        The flow trigger's threshold grows by this fraction of the expiratory flow's magnitude
-        (default 0.05): the passive-lung model's error grows with the flow (about 5 % of it on
-        the shipped patients, from the hose model and the estimate's lag), so early in a fast
-        expiration a fixed threshold is crossed by the model error alone (auto-triggers).
+        The flow trigger's threshold grows by this fraction of the expiratory flow's
+        magnitude (default 0.05; both detectors): the passive-lung model's error grows with
+        the flow (about 5 % of it on the shipped patients, from the hose model and the
+        estimate's lag), so early in a fast expiration a fixed threshold is crossed by the
+        model error alone (auto-triggers).
     flow_filter_s
         Time constant of the first-order low-pass on the estimated patient flow, s (default
         0.02): the estimate carries the sensor's noise divided by the hose resistance (0.02 mbar
@@ -146,7 +173,9 @@ class VentilationMode:
 
     mode: str = SEDATED
     pressure_trigger_mbar: float = 0.0
-    flow_trigger_lpm: float = 2.0
+    flow_trigger_lpm: float = 1.0
+    trigger_detector: str = "ramp"
+    trigger_sigmas: float = 5.0
     trigger_samples: int = 3
     flow_trigger_fraction: float = 0.05
     flow_filter_s: float = 0.02
@@ -159,6 +188,12 @@ class VentilationMode:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ConfigError(f"{self.mode!r}", where="--mode", accepted=", ".join(MODES))
+        if self.trigger_detector not in DETECTORS:
+            raise ConfigError(
+                f"{self.trigger_detector!r}",
+                where="--trigger-detector",
+                accepted=", ".join(DETECTORS),
+            )
 
         def check(name: str, value, lo: float, hi: float, unit: str, flag: str) -> None:
             if value is None:
@@ -170,6 +205,7 @@ class VentilationMode:
 
         check("pressure", self.pressure_trigger_mbar, 0, 20, "mbar", "--trigger-pressure")
         check("flow", self.flow_trigger_lpm, 0, 60, "L/min", "--trigger-flow")
+        check("sigmas", self.trigger_sigmas, 1, 20, "", "--trigger-sigmas")
         check("samples", self.trigger_samples, 1, 100, "samples", "trigger_samples")
         check("lockout", self.lockout_s, 0, 5, "s", "--trigger-lockout")
         check("filter", self.flow_filter_s, 0, 1, "s", "flow_filter_s")
@@ -259,6 +295,80 @@ class LeakEstimate:
         return 0.0 if k != k else k * self.g(p)
 
 
+class RampDetector:
+    """The onset of an effort in the effort flow: a matched filter for a ramp on a local baseline.
+
+    An effort's flow rises from 0 like its muscle pressure (a raised cosine: slowly at first);
+    the sample noise of the effort flow is white, about 1 to 1.3 L/min (the sensor's 0.02 mbar
+    over the hose). For a change of that kind the least-squares amplitude of a ramp that ends
+    now, fitted over the last ``w`` samples against the mean of the ``b`` samples before them,
+
+    ``a[k] = sum_i r_i (x[k-i] - m_b[k]) / sum_i r_i^2``,  ``r_i = (w - i) / w``, i = 0..w-1,
+
+    (``m_b[k]`` the mean of ``x[k-w-b+1 .. k-w]``) is the estimate of the effort flow now that
+    uses the samples best: its noise is ``sigma * g`` with ``g = sqrt(1/sum r^2 + (sum r)^2 /
+    (sum r^2)^2 / b)`` (0.31 at w = 40, b = 100), against 0.22 sigma for a 20 ms first-order
+    low-pass whose lag at a ramp is the full 20 ms, and the baseline takes off the passive
+    model's slow error (its mean over the last 200 ms), which a level threshold cannot. The
+    ramp is the first-order part of the onset (a raised cosine is quadratic for the first
+    tenth of its rise, then nearly linear); a quadratic template gave the same delays within
+    2 ms (measured, ``hil benchmark spontaneous``'s patients).
+
+    Parameters
+    ----------
+    w, b
+        Template and baseline lengths, samples (``RAMP_S``, ``BASELINE_S`` over Ts: 40 and 100
+        at 2 ms).
+
+    Attributes
+    ----------
+    gain
+        ``g`` above: the statistic's noise per unit of white sample noise.
+    """
+
+    __slots__ = ("_base", "_i", "_n", "_recent", "_ring", "_s", "_sw", "_sw2", "b", "gain", "w")
+
+    def __init__(self, w: int, b: int) -> None:
+        if w < 2 or b < 1:
+            raise ConfigError(f"w={w}, b={b}", where="RampDetector", accepted="w >= 2, b >= 1")
+        self.w, self.b = int(w), int(b)
+        r = np.arange(w, 0, -1) / w
+        self._sw = float(r.sum())
+        self._sw2 = float((r * r).sum())
+        self.gain = math.sqrt(1.0 / self._sw2 + self._sw**2 / self._sw2**2 / b)
+        self._ring = [0.0] * (w + b)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every sample (a new expiration)."""
+        self._ring[:] = [0.0] * len(self._ring)
+        self._i = 0
+        self._n = 0
+        self._s = self._recent = self._base = 0.0
+
+    def push(self, x: float) -> float:
+        """One sample of the effort flow (any unit); returns the statistic ``a`` (same unit), NaN
+        until ``w + b`` samples have come.
+
+        Running sums, O(1) per sample: ``S = sum r_i x[k-i]`` obeys ``S[k] = x[k] + S[k-1] -
+        R[k-1] / w`` with ``R`` the sum of the last w samples."""
+        ring, w = self._ring, self.w
+        size = len(ring)
+        i = self._i
+        oldest = ring[i]  # x[k - w - b]: leaves the baseline
+        j = i - w
+        mid = ring[j]  # x[k - w]: leaves the template, joins the baseline
+        self._s += x - self._recent / w
+        self._recent += x - mid
+        self._base += mid - oldest
+        ring[i] = x
+        self._i = i + 1 if i + 1 < size else 0
+        self._n += 1
+        if self._n < size:
+            return math.nan
+        return (self._s - self._sw * self._base / self.b) / self._sw2
+
+
 class BreathCycler:
     """The online breath logic of a triggered mode: one :meth:`update` per tick of a breath.
 
@@ -316,6 +426,17 @@ class BreathCycler:
         self.fit_from = max(self.n_f, round(FIT_FROM_S / profile.ts))
         self.intercept_from = max(self.fit_from, self.lockout - round(INTERCEPT_S / profile.ts))
         self.leak = LeakEstimate()
+        self.ramp = mode.trigger_detector == "ramp"
+        self.detector = RampDetector(round(RAMP_S / profile.ts), round(BASELINE_S / profile.ts))
+        self.sigmas = mode.trigger_sigmas
+        # the white noise of the flow estimate, L/s per sample (from the start-up's first
+        # differences; NaN until then) and the ramp statistic's mean square in quiet expirations
+        self.noise_white = math.nan
+        self.noise_m2 = math.nan
+        self.noise_breaths = 0
+        self._startup_last = math.nan
+        self._startup_d2 = 0.0
+        self._startup_n = 0
         self.q_filtered = 0.0
         self.a = self.b = self.c = 0.0  # the passive expiration q = a V + c y + b
         self.q_window = 0.0  # the mean flow of the lockout's passive window, L/s
@@ -348,6 +469,11 @@ class BreathCycler:
         self.chunks: list = []
         self.chunk = [0.0] * 9  # n, sums of V, y, q, VV, Vy, yy, Vq, yq
         self.effort_q = math.nan
+        # the ramp detector: this expiration's samples (from the lockout's end: the passive
+        # model's intercept is fitted there), and its statistic's square in chunks (sum, n)
+        self.detector.reset()
+        self.stat_chunks: list = []
+        self.stat_chunk = [0.0, 0]  # sum of a^2, samples
 
     def _psv_target(self, phase: int) -> float:
         if self.inspiring:
@@ -370,6 +496,62 @@ class BreathCycler:
             return
         self.a, self.c = self.lung
         self.b = (sq - self.a * sv - self.c * sy) / n
+
+    def _passive(self, volume: float, y: float) -> float:
+        """The passive expiration's flow at this volume and pressure, L/s, held inside the band
+        from the lockout's mean flow to 0 (an extrapolation outside it is the model's error,
+        not the patient's effort)."""
+        passive = self.a * volume + self.c * y + self.b
+        if passive > 0.0:
+            return 0.0
+        if passive < self.q_window:
+            return self.q_window
+        return passive
+
+    def noise_floor(self) -> float:
+        """The ramp statistic's noise from the white noise alone, L/s (NaN before the
+        start-up's estimate)."""
+        return self.detector.gain * self.noise_white
+
+    def ramp_threshold(self) -> float:
+        """The ramp detector's threshold now (before the flow term), L/s: ``trigger_sigmas``
+        times the larger of the noise floor, raised for the first breaths (``NOISE_PRIOR``
+        times it, decaying by ``NOISE_FORGET`` per breath: the lung model of one or two
+        breaths is poor), and the rms of the statistic over the quiet expirations; at least
+        ``flow_trigger_lpm``."""
+        sd = self.noise_floor()
+        if sd != sd:
+            return self.q_trigger
+        sd *= 1.0 + (NOISE_PRIOR - 1.0) * NOISE_FORGET**self.noise_breaths
+        m2 = self.noise_m2
+        if m2 == m2 and m2 > sd * sd:
+            sd = math.sqrt(m2)
+        return max(self.q_trigger, self.sigmas * sd)
+
+    def _learn_noise(self, triggered: bool) -> None:
+        """A breath ends. If it was triggered, the ramp statistic's mean square over its
+        expiration, but for the last :data:`EFFORT_GUARD_S` before the trigger, joins the
+        running estimate. An expiration that ended in a backup breath may hold an effort that
+        did not trigger, which would raise the threshold that missed it (a weak patient then
+        locks into backup breaths: measured on ``pediatric-effort-5``, 21 of 22 breaths)."""
+        self.noise_breaths += 1
+        self._stat_chunk_end()
+        chunks = self.stat_chunks
+        self.stat_chunks = []
+        if not triggered:
+            return
+        keep = chunks[: max(0, len(chunks) - self.guard_chunks)]
+        n = sum(c[1] for c in keep)
+        if n < 25:
+            return
+        m2 = sum(c[0] for c in keep) / n
+        old = self.noise_m2
+        self.noise_m2 = m2 if old != old else NOISE_FORGET * old + (1.0 - NOISE_FORGET) * m2
+
+    def _stat_chunk_end(self) -> None:
+        if self.stat_chunk[1]:
+            self.stat_chunks.append(self.stat_chunk)
+        self.stat_chunk = [0.0, 0]
 
     def _chunk_end(self) -> None:
         """Close a chunk of the expiration's samples (kept for the lung fit, see
@@ -405,11 +587,64 @@ class BreathCycler:
             self.lung = (a, c)
 
     def observe_startup(self, y: float, q_hose: float) -> None:
-        """A tick of the start-up at PEEP: its flow is leak (after the lung filled)."""
+        """A tick of the start-up at PEEP: its flow is leak (after the lung filled), and its
+        sample-to-sample differences are the estimate's white noise."""
         self.leak.add(q_hose, y)
+        if q_hose == q_hose:
+            last = self._startup_last
+            if last == last:
+                d = q_hose - last
+                self._startup_d2 += d * d
+                self._startup_n += 1
+            self._startup_last = q_hose
 
     def end_startup(self) -> None:
+        """The start-up ends: the leak's first estimate and the noise floor (the rms of the
+        first differences over sqrt 2, the white part; a slow leak transient does not count)."""
         self.leak.close()
+        if self._startup_n >= 20:
+            self.noise_white = math.sqrt(self._startup_d2 / (2.0 * self._startup_n))
+
+    def _level_step(self, q_raw: float, q: float, y: float, q_before: float) -> bool:
+        """The ``level`` flow trigger (and the ramp's before the first lung fit): this tick's
+        low-passed effort flow; True when it has exceeded the threshold long enough."""
+        if q_raw == q_raw:
+            # the residual of the passive model, low-passed like the flow (the model and the
+            # flow must be filtered alike, or the lag of a fast expiration is an effort)
+            residual = q_raw - self._passive(self.volume, y)
+            if self.lung is None:
+                self.effort_q = q
+            else:
+                self.effort_q += self.alpha * (residual - self.effort_q)
+        q_trigger = self.q_trigger
+        if self.ramp:  # no lung model yet: the patient flow itself, not below FIRST_BREATH_LPM
+            q_trigger = max(q_trigger, FIRST_BREATH_LPM / 60.0)
+        # an effort makes the flow rise: a model that drifts under a flat flow is none
+        if (
+            self.effort_q > q_trigger + self.trigger_fraction * (q if q >= 0.0 else -q)
+            and q - q_before > RISE_FRACTION * q_trigger
+        ):
+            self.flow_count += 1
+        else:
+            self.flow_count = 0
+        return self.flow_count >= self.trigger_samples
+
+    def _ramp_step(self, q_raw: float, y: float) -> bool:
+        """The ``ramp`` flow trigger: this tick's effort flow into :class:`RampDetector`; True
+        when its statistic exceeds :meth:`ramp_threshold`. The statistic's square joins this
+        expiration's quiet record (:meth:`_learn_noise` keeps what came before the effort)."""
+        if q_raw != q_raw:
+            return False
+        a = self.effort_q = self.detector.push(q_raw - self._passive(self.volume, y))
+        if a != a:
+            return False
+        chunk = self.stat_chunk
+        chunk[0] += a * a
+        chunk[1] += 1
+        if chunk[1] == self.chunk_samples:
+            self._stat_chunk_end()
+        q = self.q_patient
+        return a > self.ramp_threshold() + self.trigger_fraction * (q if q >= 0.0 else -q)
 
     def update(self, y: float, q_hose: float) -> int:
         """Advance one tick: the measured pressure ``y`` (mbar) and estimated hose flow ``q_hose``
@@ -454,32 +689,11 @@ class BreathCycler:
             if phase - self.cycle_phase == self.lockout - 1:
                 self._fit_intercept()
         else:
-            if q_raw == q_raw:
-                # the residual of the passive model, low-passed like the flow (the model and
-                # the flow must be filtered alike, or the lag of a fast expiration is an effort)
-                # a passive expiration's flow rises from the lockout's towards 0: the model's
-                # prediction is held inside that band (an extrapolation outside it is the
-                # model's error, not the patient's effort)
-                passive = self.a * self.volume + self.c * y + self.b
-                if passive > 0.0:
-                    passive = 0.0
-                elif passive < self.q_window:
-                    passive = self.q_window
-                residual = q_raw - passive
-                if self.lung is None:
-                    self.effort_q = q
-                else:
-                    self.effort_q += self.alpha * (residual - self.effort_q)
-            effort_q = self.effort_q
-            # an effort makes the flow rise: a model that drifts under a flat flow is none
-            if (
-                effort_q > self.q_trigger + self.trigger_fraction * (q if q >= 0.0 else -q)
-                and q - q_before > RISE_FRACTION * self.q_trigger
-            ):
-                self.flow_count += 1
+            if self.ramp and self.lung is not None:
+                fired = self._ramp_step(q_raw, y)
             else:
-                self.flow_count = 0
-            if self.flow_count >= self.trigger_samples or y < self.p_trigger:
+                fired = self._level_step(q_raw, q, y, q_before)
+            if fired or y < self.p_trigger:
                 event = TRIGGER
             elif phase >= self.backup:
                 event = BACKUP
@@ -500,6 +714,8 @@ class BreathCycler:
         if event == TRIGGER or event == BACKUP:
             self._chunk_end()
             self._fit_lung()
+            if self.ramp:
+                self._learn_noise(event == TRIGGER)
             self.leak.close()
             self.start_breath(event)
         else:

@@ -279,12 +279,12 @@ def test_no_false_alarm_with_efforts_short(design):
     """Two simulated minutes per patient with 10 mbar efforts, the integral and triggered RC:
     no disconnection, occlusion or other alarm (``hil benchmark spontaneous
     --safety-minutes 30`` runs 30 minutes)."""
-    from hil.benchmarks.spontaneous import TRIGGER_LPM
+    from hil.benchmarks.spontaneous import _mode
 
     for patient in ("adult", "pediatric", "baby"):
         scenario = get_scenario(f"{patient}-effort-10")
         periods = round(120.0 / scenario.ventilation.period_s)
-        mode = VentilationMode(mode="pc-ac", flow_trigger_lpm=TRIGGER_LPM[patient])
+        mode = _mode(patient)  # the benchmark's: the default trigger on every patient
         for kind in ("integral", "triggered-rc"):
             result = run_controller(
                 RunSpec(scenario, periods, ventilation=mode), kind, design, keep_samples=False

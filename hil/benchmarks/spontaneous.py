@@ -48,9 +48,12 @@ CONTROLLERS = ("integral", "rc", "triggered-rc")
 N_PERIODS = 34  # nominal periods per run: 38 to 46 breaths at the shipped effort rates
 B30 = (26, 30)  # breaths (from 1) whose mean is the "breath 30" figure
 FLOOR_BREATHS = (10, 30)
-# Flow trigger sensitivity per patient, L/min: 2 on the R = 50 mbar s/L patients; the adult's
-# flows are ten times larger (R = 5) and so is the model error of the effort flow (1 to 2
-# L/min of a 60 L/min expiration): at 2 L/min half its breaths were auto-triggers, at 5 none.
+# The ``level`` detector's flow trigger per patient, L/min (``--trigger-detector level``, the
+# former default, for comparison): 2 on the R = 50 mbar s/L patients; the adult's flows are ten
+# times larger (R = 5) and so is the model error of the effort flow (1 to 2 L/min of a 60
+# L/min expiration): at 2 L/min half its breaths were auto-triggers, at 5 none. The default
+# ``ramp`` detector runs the one default setting on every patient (its threshold adapts to the
+# noise it measures).
 TRIGGER_LPM = {"adult": 5.0, "pediatric": 2.0, "baby": 2.0}
 TARGET_VS_INTEGRAL = 3.0
 TARGET_VS_RC = 2.0
@@ -85,23 +88,38 @@ def register(subparsers) -> None:
         metavar="S,S",
         help="target rise times, s (default 0.05,0.1: the scenarios' 50 ms and 100 ms)",
     )
+    parser.add_argument(
+        "--trigger-detector",
+        choices=("ramp", "level"),
+        default="ramp",
+        help="flow trigger: ramp (default: the one default setting on every patient) or level "
+        "(the former rule, at 5 L/min on the adult and 2 on the others)",
+    )
     parser.add_argument("--no-floor", action="store_true", help="skip the zero-variability runs")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(handler=spontaneous_command)
 
 
-def _mode(patient: str):
+def _mode(patient: str, detector: str = "ramp"):
+    """The benchmark's ventilation: assist/control with the default trigger settings (the
+    ``level`` detector: its per-patient threshold, :data:`TRIGGER_LPM`)."""
     from hil.ventilation import VentilationMode
 
-    return VentilationMode(mode="pc-ac", flow_trigger_lpm=TRIGGER_LPM[patient])
+    if detector == "level":
+        return VentilationMode(
+            mode="pc-ac", trigger_detector="level", flow_trigger_lpm=TRIGGER_LPM[patient]
+        )
+    return VentilationMode(mode="pc-ac", trigger_detector=detector)
 
 
-def _run(scenario, patient, kind, design, seed, n_periods, keep=False, rise_time_s=None):
+def _run(
+    scenario, patient, kind, design, seed, n_periods, keep=False, rise_time_s=None, detector="ramp"
+):
     """One controller's run; (result, fault message or None)."""
     from drivers.errors import SafetyFault
     from hil.session import RunSpec, run_controller
 
-    spec = RunSpec(scenario, n_periods, seed, rise_time_s, ventilation=_mode(patient))
+    spec = RunSpec(scenario, n_periods, seed, rise_time_s, ventilation=_mode(patient, detector))
     try:
         return run_controller(spec, kind, design, keep_samples=keep), None
     except SafetyFault as exc:
@@ -161,7 +179,14 @@ def causal_floor(profile, delay_samples: int) -> float:
 
 
 def run_case(
-    patient: str, amplitude: int, seed: int, design, *, floor: bool = True, rise_time_s=None
+    patient: str,
+    amplitude: int,
+    seed: int,
+    design,
+    *,
+    floor: bool = True,
+    rise_time_s=None,
+    detector: str = "ramp",
 ) -> dict:
     from hil.metrics import asynchrony_summary
     from virtual_bench.scenarios import get_scenario, with_overrides
@@ -190,7 +215,7 @@ def run_case(
     }
     for kind in CONTROLLERS:
         result, fault = _run(
-            scenario, patient, kind, design, seed, N_PERIODS, kind == "integral", rise
+            scenario, patient, kind, design, seed, N_PERIODS, kind == "integral", rise, detector
         )
         e_s = result.metric("e2_aligned_sensor") if len(result.breaths) else np.empty(0)
         e_p = result.metric("e2_aligned_patient") if len(result.breaths) else np.empty(0)
@@ -205,6 +230,7 @@ def run_case(
             "asynchrony_index": summary.get("asynchrony_index"),
             "trigger_delay_median": summary.get("trigger_delay_median"),
             "trigger_delay_p95": summary.get("trigger_delay_p95"),
+            "rise_delay_median": summary.get("rise_delay_median"),
             "ineffective": summary.get("ineffective"),
             "auto_trigger": summary.get("auto_trigger"),
             "double_trigger": summary.get("double_trigger"),
@@ -216,7 +242,9 @@ def run_case(
             case["floor_decomposition"] = decomposition_floor(result, n_nominal)
     if floor:
         still = with_overrides(scenario, {"effort.rate_cv": 0.0, "effort.amplitude_cv": 0.0})
-        result, fault = _run(still, patient, "triggered-rc", design, seed, N_PERIODS, False, rise)
+        result, fault = _run(
+            still, patient, "triggered-rc", design, seed, N_PERIODS, False, rise, detector
+        )
         e_s = result.metric("e2_aligned_sensor") if len(result.breaths) else np.empty(0)
         e_p = result.metric("e2_aligned_patient") if len(result.breaths) else np.empty(0)
         case["floor_zero_variability"] = {
@@ -235,14 +263,22 @@ def run_case(
     return case
 
 
-def safety_case(patient: str, amplitude: int, kind: str, design, minutes: float, seed: int) -> dict:
+def safety_case(
+    patient: str,
+    amplitude: int,
+    kind: str,
+    design,
+    minutes: float,
+    seed: int,
+    detector: str = "ramp",
+) -> dict:
     from hil.metrics import asynchrony_summary
     from virtual_bench.scenarios import get_scenario
 
     scenario = get_scenario(f"{patient}-effort-{amplitude}")
     periods = max(1, round(minutes * 60.0 / scenario.ventilation.period_s))
     started = time.perf_counter()
-    result, fault = _run(scenario, patient, kind, design, seed, periods)
+    result, fault = _run(scenario, patient, kind, design, seed, periods, detector=detector)
     alarms = [
         {"kind": e.kind, "t": e.t, "message": e.message}
         for e in result.events
@@ -260,6 +296,8 @@ def safety_case(patient: str, amplitude: int, kind: str, design, minutes: float,
         "false_occlusion": sum(a["kind"] == "occlusion" for a in alarms),
         "apnoea": sum(a["kind"] == "apnoea" for a in alarms),
         "asynchrony_index": summary.get("asynchrony_index"),
+        "auto_trigger": summary.get("auto_trigger"),
+        "trigger_delay_median": summary.get("trigger_delay_median"),
         "speed_vs_real_time": (result.n_samples * result.ts) / (time.perf_counter() - started),
     }
 
@@ -333,6 +371,7 @@ def spontaneous_command(args: argparse.Namespace) -> int:
                                 design,
                                 floor=not args.no_floor,
                                 rise_time_s=rise,
+                                detector=args.trigger_detector,
                             )
                         )
                         bar.advance(1)
@@ -340,13 +379,20 @@ def spontaneous_command(args: argparse.Namespace) -> int:
                     for kind in ("integral", "triggered-rc"):
                         safety.append(
                             safety_case(
-                                patient, amplitude, kind, design, args.safety_minutes, seeds[0]
+                                patient,
+                                amplitude,
+                                kind,
+                                design,
+                                args.safety_minutes,
+                                seeds[0],
+                                args.trigger_detector,
                             )
                         )
                         bar.advance(1)
     out = {
         "design": args.design or "shipped default",
-        "mode": dataclasses.asdict(_mode("pediatric")) | {"flow_trigger_lpm": TRIGGER_LPM},
+        "mode": dataclasses.asdict(_mode("pediatric", args.trigger_detector))
+        | ({"flow_trigger_lpm": TRIGGER_LPM} if args.trigger_detector == "level" else {}),
         "b30": f"mean of breaths {B30[0]}-{B30[1]}",
         "error_definition": "aligned error: RMS over the breath of (target restarted at the "
         "breath's start - pressure) x sqrt(N nominal), mbar; at the sensor and at the patient",
@@ -379,7 +425,8 @@ def _print(out: dict) -> None:
     table = Table(
         title="Spontaneous breathing, assist/control PC: aligned error at the sensor, mean of "
         f"breaths {B30[0]}-{B30[1]}, mbar [at the patient]; asynchrony index %; trigger "
-        "delay median ms",
+        "delay median ms (effort onset to trigger; rise delay: onset to the airway pressure "
+        "at PEEP + 10 %)",
         title_justify="left",
     )
     for col in (
@@ -396,6 +443,7 @@ def _print(out: dict) -> None:
         "TRC b30, CV 0",
         "AI I / RC / TRC",
         "delay I / TRC",
+        "rise delay I / TRC",
         "faults",
     ):
         table.add_column(col, justify="right")
@@ -423,6 +471,13 @@ def _print(out: dict) -> None:
                 )
                 for x in (i, trc)
             ),
+            " / ".join(
+                _fmt(
+                    None if x.get("rise_delay_median") is None else 1000 * x["rise_delay_median"],
+                    0,
+                )
+                for x in (i, trc)
+            ),
             ", ".join(
                 f"{k}: {x['fault'].split(':')[0]}"
                 for k, x in (("RC", rc), ("I", i), ("TRC", trc))
@@ -445,6 +500,8 @@ def _print(out: dict) -> None:
             "apnoea",
             "other alarms",
             "AI %",
+            "auto-triggers",
+            "delay ms",
             "x real time",
         ):
             table.add_column(col, justify="right")
@@ -462,6 +519,11 @@ def _print(out: dict) -> None:
                 str(s["apnoea"]),
                 ", ".join(other) or "-",
                 _fmt(s["asynchrony_index"]),
+                str(s["auto_trigger"]),
+                _fmt(
+                    None if s["trigger_delay_median"] is None else 1000 * s["trigger_delay_median"],
+                    0,
+                ),
                 _fmt(s["speed_vs_real_time"], 0),
             )
         console.print(table)

@@ -87,8 +87,21 @@ def add_ventilation_options(parser: argparse.ArgumentParser) -> None:
         "--trigger-flow",
         type=float,
         metavar="L/MIN",
-        help="flow trigger: the effort flow (the estimated patient flow beyond a passive "
-        "expiration) above this, L/min (default 2; 0: off)",
+        help="flow trigger: the lowest threshold on the effort flow (the estimated patient "
+        "flow beyond a passive expiration), L/min (default 1; 0: off); with the level detector "
+        "the threshold itself",
+    )
+    group.add_argument(
+        "--trigger-detector",
+        choices=("ramp", "level"),
+        help="flow trigger detector: ramp (default: a ramp fit on a local baseline with a "
+        "noise-adaptive threshold) or level (the low-passed effort flow above --trigger-flow)",
+    )
+    group.add_argument(
+        "--trigger-sigmas",
+        type=float,
+        metavar="K",
+        help="ramp detector: threshold in noise standard deviations (default 5)",
     )
     group.add_argument(
         "--trigger-pressure",
@@ -136,6 +149,8 @@ def resolve_ventilation(args: argparse.Namespace):
         field: getattr(args, option)
         for field, option in (
             ("flow_trigger_lpm", "trigger_flow"),
+            ("trigger_detector", "trigger_detector"),
+            ("trigger_sigmas", "trigger_sigmas"),
             ("pressure_trigger_mbar", "trigger_pressure"),
             ("lockout_s", "trigger_lockout"),
             ("backup_rate_per_min", "backup_rate"),
