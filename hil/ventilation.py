@@ -23,36 +23,63 @@ no flow sensor), in the expiratory phase only, after the lockout (refractory tim
 the cycle:
 
 - pressure: the measured airway pressure falls more than ``pressure_trigger_mbar`` below PEEP;
-- flow: the *effort flow* exceeds ``flow_trigger_lpm`` (L/min) for ``trigger_samples``
-  consecutive samples. The patient flow q is the hose flow that
+- flow: the *effort flow* shows the onset of an effort. The patient flow q is the hose flow that
   :class:`hil.flow_estimate.FlowEstimator` estimates from the outlet pressure, the hose model and
   the measured pressure, minus the leak, which :class:`LeakEstimate` learns from the volume
   balance of each breath (what goes into the circuit and does not stay in the lung left through
-  the leak), low-passed over ``flow_filter_s``. The effort flow is q minus what a passive lung
-  would exhale: a passive lung obeys ``R q = p_aw - (V - V_rest)/C``, i.e. q is linear in the
-  volume V (here the integral of q since the breath's start) and the measured pressure y,
-  ``q = a V + c y + b`` (``a = -1/(R C)``, ``c = 1/R``); an effort adds Pmus/R to it. ``a`` and
-  ``c`` are the patient's: fitted by least squares, pooled over the last breaths (fixed effects:
-  each breath its own mean), on the expiratory samples from 0.25 s after the cycle to 0.4 s
-  before the next trigger (the patient passive). ``b`` holds the breath's start volume: fitted
-  per breath on the last 0.1 s of the lockout. The effort flow is ``q - (a V + c y + b)``
-  (the prediction held between the lockout's mean flow and 0), low-passed alike, about Pmus/R.
-  The trigger needs it above the threshold plus 5 % of |q|, for ``trigger_samples``, with the
-  flow risen by half the threshold in the last 0.1 s. A plain threshold on q misses the start
-  of an effort while
-  the lung still empties: on ``pediatric-effort-5`` (R C = 0.5 s) the flow is still -3 to -7
-  L/min when the next effort begins, and a +1 L/min threshold on q triggered about 0.22 s
-  (median) after the onset, where the effort flow at 2 L/min triggers after 0.17 s (the
-  half-sine rise of the effort reaches the 1.7 mbar that 2 L/min takes at R = 50 after about
-  0.12 s; the estimate's 12 ms lag, the 20 ms filter and the 6 ms persistence add the rest).
+  the leak). The effort flow is q minus what a passive lung would exhale: a passive lung obeys
+  ``R q = p_aw - (V - V_rest)/C``, i.e. q is linear in the volume V (here the integral of q
+  since the breath's start) and the measured pressure y, ``q = a V + c y + b`` (``a = -1/(R
+  C)``, ``c = 1/R``); an effort adds Pmus/R to it. ``a`` and ``c`` are the patient's: fitted by
+  least squares, pooled over the last breaths (fixed effects: each breath its own mean), on the
+  expiratory samples from 0.25 s after the cycle to 0.4 s before the next trigger (the patient
+  passive). ``b`` holds the breath's start volume: fitted per breath on the last 0.1 s of the
+  lockout. The effort flow is ``q - (a V + c y + b)`` (the prediction held between the
+  lockout's mean flow and 0), about Pmus/R.
 
-Which trigger is the default, and why: flow, at 2 L/min (``hil benchmark spontaneous`` sets 5
-L/min on ``adult``, whose expiratory flows are ten times larger: at 2 L/min the model error of the
-effort flow made half its breaths auto-triggers, at 5 none). In an open circuit with a blower that
-holds PEEP, an effort draws flow at almost constant pressure: on ``pediatric`` (R = 50 mbar s/L)
-a 1 mbar muscle pressure draws 0.02 L/s (1.2 L/min) while the airway pressure falls by about
-0.02 mbar, as much as the sensor's noise. The pressure trigger is off by default (0); it is the
-one a bench without a blower status has.
+Two detectors of the effort on that flow (``trigger_detector``):
+
+``ramp`` (default)
+    :class:`RampDetector`: each sample, the least-squares amplitude of a ramp over the last 80
+    ms against the mean of the 200 ms before it (the matched filter of an effort's onset on a
+    local baseline), from the lockout's end. It triggers when that exceeds ``trigger_sigmas``
+    (5) standard deviations of its noise, plus ``flow_trigger_fraction`` (5 %) of |q|, and at
+    least ``flow_trigger_lpm`` (1 L/min). The noise is measured, not set: the floor is the
+    white noise of the estimate (the start-up's sample-to-sample differences, 1 to 1.3 L/min
+    per sample on the shipped patients) times the detector's gain 0.31, raised 4-fold for the
+    first breaths (the lung fit of one or two breaths is poor; the factor decays by 0.7 per
+    breath); above it, the rms of the statistic over the quiet part of the last triggered
+    expirations (forgetting 0.7 per breath; an expiration that ended in a backup breath is not
+    used: an effort that did not trigger would raise the threshold that missed it, and on
+    ``pediatric-effort-5`` that locked 21 of 22 breaths into backup breaths). One setting for
+    every patient: the threshold is 1.5 to 1.8 L/min on the R = 50 patients and whatever the
+    model error makes it on the adult.
+``level``
+    The former rule: the effort flow, low-passed over ``flow_filter_s``, above
+    ``flow_trigger_lpm`` plus 5 % of |q| for ``trigger_samples``, with the flow risen by half
+    the threshold in the last 0.1 s. It needed 5 L/min on ``adult`` and 2 on the others.
+
+Why a ramp on a baseline: the effort's muscle pressure rises as a raised cosine (slowly at
+first), and the white noise of the estimate (the sensor's 0.02 mbar over the hose's 1 mbar s/L)
+is 1.1 L/min per sample. No detector beats the matched filter that knows the onset: at 5
+sigma it cannot trigger a 5 mbar effort on ``pediatric`` (R = 50, rise 0.35 s) sooner than
+132 ms after the onset (the estimate's 12 ms lag included), a 10 mbar one sooner than 102 ms;
+``baby`` 98 and 76 ms, ``adult`` 82 and 66 ms
+(:func:`hil.benchmarks.spontaneous.onset_delay_bound`, at the measured noise 1.1, 0.95 and
+1.28 L/min). So the issue's 100 ms cannot be met on ``pediatric-effort-5`` by any detector on
+this bench's measurements. The ramp fit gets within about 5 ms of the bound on a constructed
+effort (``tests/test_trigger_detector.py``: 126 vs 122 ms and 96 vs 92 ms without the lag, the level rule at 2 L/min 152 and 110 ms),
+where a level on a 20 ms low-pass loses the filter's lag and the persistence and its fixed
+threshold has to sit above the worst patient's model error. Measured, closed loop
+(``hil benchmark spontaneous --seeds 3``, integral controller, medians): see the benchmark.
+
+Which trigger is the default, and why: flow. In an open circuit with a blower that holds PEEP,
+an effort draws flow at almost constant pressure: on ``pediatric`` (R = 50 mbar s/L) a 1 mbar
+muscle pressure draws 0.02 L/s (1.2 L/min) while the airway pressure falls by about 0.02 mbar,
+as much as the sensor's noise (the flow estimate is that pressure drop over the hose: the two
+carry the same information, so an OR of the two triggers adds no sensitivity, only the
+pressure sensor's noise). The pressure trigger is off by default (0); it is the one a bench
+without a blower status has.
 
 Times are counted in samples of the run's Ts (2 ms); the event codes of :meth:`BreathCycler.update`
 are what the loop records (:data:`EVENT_KINDS`).

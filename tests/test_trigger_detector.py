@@ -111,7 +111,11 @@ def test_ramp_trigger_delay_on_a_constructed_effort():
     The bench's estimate adds its 12 ms lag to both. The bound of any detector at this noise
     (a matched filter that knows the onset, at 5 sigma) is 122 and 92 ms: the ramp is within
     4 ms of it."""
+    from hil.benchmarks.spontaneous import onset_delay_bound
+
     for amplitude, bound, gain in ((5.0, 0.135, 0.015), (10.0, 0.105, 0.008)):
+        floor = onset_delay_bound(amplitude, 0.35, R + R_HOSE, SIGMA, TS)
+        assert floor == pytest.approx(0.122 if amplitude == 5.0 else 0.092, abs=0.002)
         ramp, level = [], []
         for seed in range(20):
             for detector, out in (("ramp", ramp), ("level", level)):
@@ -120,7 +124,7 @@ def test_ramp_trigger_delay_on_a_constructed_effort():
                 at, onset = _breath(cycler, rng, 1.2, amplitude, 2.5)
                 assert at is not None and at > onset, (detector, amplitude, seed, at, onset)
                 out.append((at - onset) * TS)
-        assert np.median(ramp) <= bound, (amplitude, np.median(ramp))
+        assert floor <= np.median(ramp) <= bound, (amplitude, floor, np.median(ramp))
         assert np.median(ramp) <= np.median(level) - gain, (amplitude, ramp, level)
 
 

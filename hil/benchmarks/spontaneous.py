@@ -132,6 +132,36 @@ def _b30(values: np.ndarray) -> float | None:
     return float(np.mean(part)) if part.size == hi - lo + 1 else None
 
 
+def onset_delay_bound(
+    amplitude_mbar: float,
+    rise_s: float,
+    resistance: float,
+    sigma_lps: float,
+    ts: float,
+    *,
+    sigmas: float = 5.0,
+    lag_s: float = 0.0,
+) -> float:
+    """The least delay (s) from an effort's onset at which any detector can see it at
+    ``sigmas`` standard deviations of white noise: the matched filter that knows the onset.
+
+    The effort's flow is ``Pmus / R`` with the raised-cosine rise ``Pmus(t) = A (1 - cos(pi t /
+    rise)) / 2`` (``resistance`` R in mbar s/L, the patient's plus the hose's); its energy
+    over the first T seconds in units of the sample noise, ``sqrt(sum f^2) / sigma`` (sigma in
+    L/s per sample of ``ts`` s), grows with T; the bound is the first T at which it reaches
+    ``sigmas``, plus ``lag_s`` (the flow estimate's lag, 12 ms on the bench).
+    """
+    n = 0
+    energy = 0.0
+    while True:
+        t = min(n * ts, rise_s)
+        f = amplitude_mbar * 0.5 * (1.0 - math.cos(math.pi * t / rise_s)) / resistance
+        energy += f * f
+        if math.sqrt(energy) / sigma_lps >= sigmas:
+            return n * ts + lag_s
+        n += 1
+
+
 def decomposition_floor(result, n_nominal: int) -> dict[str, float | None]:
     """The floor of the non-repeating part, from one run's samples (module docstring, (1)).
 
