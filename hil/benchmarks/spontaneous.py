@@ -3,24 +3,28 @@
 The paper's three patients (``adult``, ``pediatric``, ``baby``) with efforts of 5 and 10 mbar and a
 15 % coefficient of variation of the effort rate (the shipped ``<patient>-effort-<A>`` scenarios),
 ventilated in assist/control pressure control (``hil run --mode pc-ac``: triggered by the
-patient, time-cycled, the paper's target profile restarted at each breath's start). The
+patient, time-cycled, the paper's target profile restarted at each breath's start), with the
+default trigger settings on every patient (``--trigger-detector level``: the former rule at its
+per-patient thresholds, :data:`TRIGGER_LPM`, for comparison). The
 integral controller, the paper's fixed-period RC and the triggered RC
 (:class:`rc.TriggeredRepetitiveController`) run on the same patients and seeds.
 
-Reported per case (patient x effort x seed), per controller: the aligned error at the sensor and
-at the patient (:func:`hil.metrics.aligned_error`; "b30": the mean over breaths 26-30, one
-breath alone varies with its effort), the ratios integral / triggered RC and fixed RC /
-triggered RC, the asynchrony index and the trigger delay (median, from the effort's onset),
-and any safety fault (a run that faults is reported as such). The floor that the non-repeating
-part of the effort sets is given two ways: (1) *decomposition*: the integral loop's aligned error
-of breaths 10-30 split into its mean over the breaths (on the time-since-start axis: what repeats)
-and the rest; a controller that removed exactly the repeating part would leave the rest, whose
-aligned norm (median over the breaths) is the floor; (2) *zero variability*: the triggered RC on
-the same patient with the rate and amplitude variability set to 0 (every effort alike), which
-shows how much of its error the variability causes. A third, the *causal floor*: the error of a
-perfect controller that cannot act before the trigger (the pressure the target delayed by the
-loop's 12 samples on the rise, exact elsewhere; :func:`causal_floor`): the part of the error no
-memory indexed by the time since the trigger can remove, whatever the variability.
+Reported per case (patient x effort x seed), per controller: the aligned error at the sensor and at
+the patient (:func:`hil.metrics.aligned_error`; "b30": the mean over breaths 26-30, one breath
+alone varies with its effort), the ratios integral / triggered RC and fixed RC / triggered RC, the
+asynchrony index, the trigger delay (median, from the effort's onset to the trigger) and the rise
+delay (median, from the onset to the true airway pressure at PEEP + 10 % of the span: what the
+patient feels; the loop's 12 samples and the blower's rise after the trigger), and any safety fault
+(a run that faults is reported as such). The floor that the non-repeating part of the effort sets
+is given two ways: (1) *decomposition*: the integral loop's aligned error of breaths 10-30 split
+into its mean over the breaths (on the time-since-start axis: what repeats) and the rest; a
+controller that removed exactly the repeating part would leave the rest, whose aligned norm (median
+over the breaths) is the floor; (2) *zero variability*: the triggered RC on the same patient with
+the rate and amplitude variability set to 0 (every effort alike), which shows how much of its error
+the variability causes. A third, the *causal floor*: the error of a perfect controller that cannot
+act before the trigger (the pressure the target delayed by the loop's 12 samples on the rise, exact
+elsewhere; :func:`causal_floor`): the part of the error no memory indexed by the time since the
+trigger can remove, whatever the variability.
 
 Rise times (``--rise-times``): the scenarios' 50 ms and 100 ms. A triggered breath's rise cannot
 be anticipated (the breath starts when the patient triggers it): the loop's 12-sample delay
