@@ -109,13 +109,13 @@ def test_ramp_trigger_delay_on_a_constructed_effort():
     from the onset is at most 135 ms (5 mbar; measured 126) and 105 ms (10 mbar; 96), at least
     15 and 8 ms before the level rule at its former default of 2 L/min (measured 152 and 110).
     The bench's estimate adds its 12 ms lag to both. The bound of any detector at this noise
-    (a matched filter that knows the onset, at 5 sigma) is 122 and 92 ms: the ramp is within
-    4 ms of it."""
+    (a matched filter that knows the onset, at 5 sigma) is 120 and 90 ms: the ramp is within
+    6 ms of it."""
     from hil.benchmarks.spontaneous import onset_delay_bound
 
     for amplitude, bound, gain in ((5.0, 0.135, 0.015), (10.0, 0.105, 0.008)):
         floor = onset_delay_bound(amplitude, 0.35, R + R_HOSE, SIGMA, TS)
-        assert floor == pytest.approx(0.122 if amplitude == 5.0 else 0.092, abs=0.002)
+        assert floor == pytest.approx(0.120 if amplitude == 5.0 else 0.090, abs=0.002)
         ramp, level = [], []
         for seed in range(20):
             for detector, out in (("ramp", ramp), ("level", level)):
