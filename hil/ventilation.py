@@ -44,16 +44,16 @@ Two detectors of the effort on that flow (``trigger_detector``):
     ms against the mean of the 200 ms before it (the matched filter of an effort's onset on a
     local baseline), from the lockout's end. It triggers when that exceeds ``trigger_sigmas``
     (5) standard deviations of its noise, plus ``flow_trigger_fraction`` (5 %) of |q|, and at
-    least ``flow_trigger_lpm`` (1 L/min). The noise is measured, not set: the floor is the
-    white noise of the estimate (the start-up's sample-to-sample differences, 1 to 1.3 L/min
-    per sample on the shipped patients) times the detector's gain 0.31, raised 4-fold for the
-    first breaths (the lung fit of one or two breaths is poor; the factor decays by 0.7 per
-    breath); above it, the rms of the statistic over the quiet part of the last triggered
-    expirations (forgetting 0.7 per breath; an expiration that ended in a backup breath is not
-    used: an effort that did not trigger would raise the threshold that missed it, and on
-    ``pediatric-effort-5`` that locked 21 of 22 breaths into backup breaths). One setting for
-    every patient: the threshold is 1.5 to 1.8 L/min on the R = 50 patients and whatever the
-    model error makes it on the adult.
+    least ``flow_trigger_lpm`` (1 L/min). The noise is measured, not set: the floor is the white
+    noise of the estimate (the start-up's sample-to-sample differences, 1 to 1.3 L/min per
+    sample on the shipped patients) times the detector's gain 0.31, raised 4-fold for the first
+    breaths (the lung fit of one or two breaths is poor; the factor decays by 0.7 per breath);
+    above it, the rms of the statistic over the quiet part of the last triggered expirations
+    (the median of its 50 ms chunks' mean squares, forgetting 0.7 per breath; an expiration that
+    ended in a backup breath is not used: an effort that did not trigger would raise the
+    threshold that missed it, and on ``pediatric-effort-5`` that locked 21 of 22 breaths into
+    backup breaths). One setting for every patient: the threshold is 1.5 to 1.8 L/min on the R =
+    50 patients and whatever the model error makes it on the adult.
 ``level``
     The former rule: the effort flow, low-passed over ``flow_filter_s``, above
     ``flow_trigger_lpm`` plus 5 % of |q| for ``trigger_samples``, with the flow risen by half
@@ -558,9 +558,13 @@ class BreathCycler:
     def _learn_noise(self, triggered: bool) -> None:
         """A breath ends. If it was triggered, the ramp statistic's mean square over its
         expiration, but for the last :data:`EFFORT_GUARD_S` before the trigger, joins the
-        running estimate. An expiration that ended in a backup breath may hold an effort that
-        did not trigger, which would raise the threshold that missed it (a weak patient then
-        locks into backup breaths: measured on ``pediatric-effort-5``, 21 of 22 breaths)."""
+        running estimate: the median over its 50 ms chunks, so that an effort inside the record
+        (one that began in the lockout of an auto-triggered breath: its flow swings by tens of
+        L/min) does not carry the threshold away (``adult-effort-10`` seed 1: the mean took it
+        to 70-90 L/min and the run to 95 % asynchrony). An expiration that ended in a backup
+        breath is not used: it may hold an effort that did not trigger, which would raise the
+        threshold that missed it (a weak patient then locks into backup breaths: measured on
+        ``pediatric-effort-5``, 21 of 22 breaths)."""
         self.noise_breaths += 1
         self._stat_chunk_end()
         chunks = self.stat_chunks
@@ -568,10 +572,10 @@ class BreathCycler:
         if not triggered:
             return
         keep = chunks[: max(0, len(chunks) - self.guard_chunks)]
-        n = sum(c[1] for c in keep)
-        if n < 25:
+        squares = sorted(c[0] / c[1] for c in keep if c[1])
+        if len(squares) < 3:
             return
-        m2 = sum(c[0] for c in keep) / n
+        m2 = squares[len(squares) // 2]
         old = self.noise_m2
         self.noise_m2 = m2 if old != old else NOISE_FORGET * old + (1.0 - NOISE_FORGET) * m2
 
