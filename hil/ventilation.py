@@ -23,36 +23,63 @@ no flow sensor), in the expiratory phase only, after the lockout (refractory tim
 the cycle:
 
 - pressure: the measured airway pressure falls more than ``pressure_trigger_mbar`` below PEEP;
-- flow: the *effort flow* exceeds ``flow_trigger_lpm`` (L/min) for ``trigger_samples``
-  consecutive samples. The patient flow q is the hose flow that
+- flow: the *effort flow* shows the onset of an effort. The patient flow q is the hose flow that
   :class:`hil.flow_estimate.FlowEstimator` estimates from the outlet pressure, the hose model and
   the measured pressure, minus the leak, which :class:`LeakEstimate` learns from the volume
   balance of each breath (what goes into the circuit and does not stay in the lung left through
-  the leak), low-passed over ``flow_filter_s``. The effort flow is q minus what a passive lung
-  would exhale: a passive lung obeys ``R q = p_aw - (V - V_rest)/C``, i.e. q is linear in the
-  volume V (here the integral of q since the breath's start) and the measured pressure y,
-  ``q = a V + c y + b`` (``a = -1/(R C)``, ``c = 1/R``); an effort adds Pmus/R to it. ``a`` and
-  ``c`` are the patient's: fitted by least squares, pooled over the last breaths (fixed effects:
-  each breath its own mean), on the expiratory samples from 0.25 s after the cycle to 0.4 s
-  before the next trigger (the patient passive). ``b`` holds the breath's start volume: fitted
-  per breath on the last 0.1 s of the lockout. The effort flow is ``q - (a V + c y + b)``
-  (the prediction held between the lockout's mean flow and 0), low-passed alike, about Pmus/R.
-  The trigger needs it above the threshold plus 5 % of |q|, for ``trigger_samples``, with the
-  flow risen by half the threshold in the last 0.1 s. A plain threshold on q misses the start
-  of an effort while
-  the lung still empties: on ``pediatric-effort-5`` (R C = 0.5 s) the flow is still -3 to -7
-  L/min when the next effort begins, and a +1 L/min threshold on q triggered about 0.22 s
-  (median) after the onset, where the effort flow at 2 L/min triggers after 0.17 s (the
-  half-sine rise of the effort reaches the 1.7 mbar that 2 L/min takes at R = 50 after about
-  0.12 s; the estimate's 12 ms lag, the 20 ms filter and the 6 ms persistence add the rest).
+  the leak). The effort flow is q minus what a passive lung would exhale: a passive lung obeys
+  ``R q = p_aw - (V - V_rest)/C``, i.e. q is linear in the volume V (here the integral of q
+  since the breath's start) and the measured pressure y, ``q = a V + c y + b`` (``a = -1/(R
+  C)``, ``c = 1/R``); an effort adds Pmus/R to it. ``a`` and ``c`` are the patient's: fitted by
+  least squares, pooled over the last breaths (fixed effects: each breath its own mean), on the
+  expiratory samples from 0.25 s after the cycle to 0.4 s before the next trigger (the patient
+  passive). ``b`` holds the breath's start volume: fitted per breath on the last 0.1 s of the
+  lockout. The effort flow is ``q - (a V + c y + b)`` (the prediction held between the
+  lockout's mean flow and 0), about Pmus/R.
 
-Which trigger is the default, and why: flow, at 2 L/min (``hil benchmark spontaneous`` sets 5
-L/min on ``adult``, whose expiratory flows are ten times larger: at 2 L/min the model error of the
-effort flow made half its breaths auto-triggers, at 5 none). In an open circuit with a blower that
-holds PEEP, an effort draws flow at almost constant pressure: on ``pediatric`` (R = 50 mbar s/L)
-a 1 mbar muscle pressure draws 0.02 L/s (1.2 L/min) while the airway pressure falls by about
-0.02 mbar, as much as the sensor's noise. The pressure trigger is off by default (0); it is the
-one a bench without a blower status has.
+Two detectors of the effort on that flow (``trigger_detector``):
+
+``ramp`` (default)
+    :class:`RampDetector`: each sample, the least-squares amplitude of a ramp over the last 80
+    ms against the mean of the 200 ms before it (the matched filter of an effort's onset on a
+    local baseline), from the lockout's end. It triggers when that exceeds ``trigger_sigmas``
+    (5) standard deviations of its noise, plus ``flow_trigger_fraction`` (5 %) of |q|, and at
+    least ``flow_trigger_lpm`` (1 L/min). The noise is measured, not set: the floor is the white
+    noise of the estimate (the start-up's sample-to-sample differences, 1 to 1.3 L/min per
+    sample on the shipped patients) times the detector's gain 0.31, raised 4-fold for the first
+    breaths (the lung fit of one or two breaths is poor; the factor decays by 0.7 per breath);
+    above it, the rms of the statistic over the quiet part of the last triggered expirations
+    (the median of its 50 ms chunks' mean squares, forgetting 0.7 per breath; an expiration that
+    ended in a backup breath is not used: an effort that did not trigger would raise the
+    threshold that missed it, and on ``pediatric-effort-5`` that locked 21 of 22 breaths into
+    backup breaths). One setting for every patient: the threshold is 1.5 to 1.8 L/min on the R =
+    50 patients and whatever the model error makes it on the adult.
+``level``
+    The former rule: the effort flow, low-passed over ``flow_filter_s``, above
+    ``flow_trigger_lpm`` plus 5 % of |q| for ``trigger_samples``, with the flow risen by half
+    the threshold in the last 0.1 s. It needed 5 L/min on ``adult`` and 2 on the others.
+
+Why a ramp on a baseline: the effort's muscle pressure rises as a raised cosine (slowly at
+first), and the white noise of the estimate (the sensor's 0.02 mbar over the hose's 1 mbar s/L)
+is 1.1 L/min per sample. No detector beats the matched filter that knows the onset: at 5
+sigma it cannot trigger a 5 mbar effort on ``pediatric`` (R = 50, rise 0.35 s) sooner than
+132 ms after the onset (the estimate's 12 ms lag included), a 10 mbar one sooner than 102 ms;
+``baby`` 98 and 76 ms, ``adult`` 82 and 66 ms
+(:func:`hil.benchmarks.spontaneous.onset_delay_bound`, at the measured noise 1.1, 0.95 and
+1.28 L/min). So the issue's 100 ms cannot be met on ``pediatric-effort-5`` by any detector on
+this bench's measurements. The ramp fit gets within about 6 ms of the bound on a constructed
+effort (``tests/test_trigger_detector.py``: 126 vs 120 ms and 96 vs 90 ms without the lag;
+the level rule at 2 L/min 152 and 110 ms), where a level on a 20 ms low-pass loses the
+filter's lag and the persistence, and its fixed threshold has to sit above the worst patient's
+model error. Closed-loop figures: ``hil benchmark spontaneous``.
+
+Which trigger is the default, and why: flow. In an open circuit with a blower that holds PEEP,
+an effort draws flow at almost constant pressure: on ``pediatric`` (R = 50 mbar s/L) a 1 mbar
+muscle pressure draws 0.02 L/s (1.2 L/min) while the airway pressure falls by about 0.02 mbar,
+as much as the sensor's noise (the flow estimate is that pressure drop over the hose: the two
+carry the same information, so an OR of the two triggers adds no sensitivity, only the
+pressure sensor's noise). The pressure trigger is off by default (0); it is the one a bench
+without a blower status has.
 
 Times are counted in samples of the run's Ts (2 ms); the event codes of :meth:`BreathCycler.update`
 are what the loop records (:data:`EVENT_KINDS`).
@@ -91,6 +118,20 @@ LUNG_FORGET = 0.7
 RISE_WINDOW_S = 0.1
 RISE_FRACTION = 0.5
 
+# The ramp detector (RampDetector, the default flow trigger): a template of RAMP_S, a baseline
+# of the BASELINE_S before it; the threshold is trigger_sigmas times the larger of the noise
+# floor (the start-up's white noise through the detector) and the rms of the statistic over the
+# quiet expirations of the last breaths (each weighing NOISE_FORGET times the one before; the
+# first breaths start from NOISE_PRIOR times the floor).
+RAMP_S = 0.08
+BASELINE_S = 0.2
+NOISE_FORGET = 0.7
+NOISE_PRIOR = 4.0
+# Before the first lung fit (the first breath) the ramp detector has no passive model to take
+# off the flow: the level rule on the patient flow triggers, at no less than this, L/min.
+FIRST_BREATH_LPM = 2.0
+DETECTORS = ("ramp", "level")
+
 # Pressure support cycles on flow only once the inspiratory flow has peaked above this, L/min.
 PSV_MIN_PEAK_LPM = 3.0
 
@@ -111,16 +152,29 @@ class VentilationMode:
         Pressure trigger sensitivity: a breath when the measured pressure falls this far below
         PEEP, mbar; 0 (default) turns it off.
     flow_trigger_lpm
-        Flow trigger: a breath when the estimated patient flow exceeds this, L/min (default 2);
-        0 turns it off. At least one trigger must be on in ``pc-ac`` and ``psv``.
+        Flow trigger: its lowest threshold on the effort flow, L/min (default 1); 0 turns the
+        flow trigger off. At least one trigger must be on in ``pc-ac`` and ``psv``. With the
+        ``ramp`` detector the threshold is the larger of this and ``trigger_sigmas`` times the
+        effort flow's measured noise (on the shipped patients 1.5 to 2.5 L/min, so this floor
+        does not bind); with ``level`` it is the threshold itself (2 was its default).
+    trigger_detector
+        ``"ramp"`` (default): :class:`RampDetector` on the effort flow with a noise-adaptive
+        threshold (module docstring); ``"level"``: the former rule, the low-passed effort flow
+        above ``flow_trigger_lpm`` plus ``flow_trigger_fraction`` of |q| for
+        ``trigger_samples``, having risen within 100 ms.
+    trigger_sigmas
+        The ramp detector's threshold in noise standard deviations (default 5): its statistic
+        is about Gaussian with the rms measured during the quiet expirations.
     trigger_samples
-        Consecutive samples the flow must exceed the threshold (default 3 = 6 ms): one noisy
-        sample of the estimate is no effort.
+        ``level``: consecutive samples the flow must exceed the threshold (default 3 = 6 ms):
+        one noisy sample of the estimate is no effort. (The ramp statistic is an 80 ms fit:
+        one sample moves it by 7 % of that sample; it needs no persistence.)
     flow_trigger_fraction
-        The flow trigger's threshold grows by this fraction of the expiratory flow's magnitude
-        (default 0.05): the passive-lung model's error grows with the flow (about 5 % of it on
-        the shipped patients, from the hose model and the estimate's lag), so early in a fast
-        expiration a fixed threshold is crossed by the model error alone (auto-triggers).
+        The flow trigger's threshold grows by this fraction of the expiratory flow's
+        magnitude (default 0.05; both detectors): the passive-lung model's error grows with
+        the flow (about 5 % of it on the shipped patients, from the hose model and the
+        estimate's lag), so early in a fast expiration a fixed threshold is crossed by the
+        model error alone (auto-triggers).
     flow_filter_s
         Time constant of the first-order low-pass on the estimated patient flow, s (default
         0.02): the estimate carries the sensor's noise divided by the hose resistance (0.02 mbar
@@ -146,7 +200,9 @@ class VentilationMode:
 
     mode: str = SEDATED
     pressure_trigger_mbar: float = 0.0
-    flow_trigger_lpm: float = 2.0
+    flow_trigger_lpm: float = 1.0
+    trigger_detector: str = "ramp"
+    trigger_sigmas: float = 5.0
     trigger_samples: int = 3
     flow_trigger_fraction: float = 0.05
     flow_filter_s: float = 0.02
@@ -159,6 +215,12 @@ class VentilationMode:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ConfigError(f"{self.mode!r}", where="--mode", accepted=", ".join(MODES))
+        if self.trigger_detector not in DETECTORS:
+            raise ConfigError(
+                f"{self.trigger_detector!r}",
+                where="--trigger-detector",
+                accepted=", ".join(DETECTORS),
+            )
 
         def check(name: str, value, lo: float, hi: float, unit: str, flag: str) -> None:
             if value is None:
@@ -170,6 +232,7 @@ class VentilationMode:
 
         check("pressure", self.pressure_trigger_mbar, 0, 20, "mbar", "--trigger-pressure")
         check("flow", self.flow_trigger_lpm, 0, 60, "L/min", "--trigger-flow")
+        check("sigmas", self.trigger_sigmas, 1, 20, "", "--trigger-sigmas")
         check("samples", self.trigger_samples, 1, 100, "samples", "trigger_samples")
         check("lockout", self.lockout_s, 0, 5, "s", "--trigger-lockout")
         check("filter", self.flow_filter_s, 0, 1, "s", "flow_filter_s")
@@ -259,6 +322,80 @@ class LeakEstimate:
         return 0.0 if k != k else k * self.g(p)
 
 
+class RampDetector:
+    """The onset of an effort in the effort flow: a matched filter for a ramp on a local baseline.
+
+    An effort's flow rises from 0 like its muscle pressure (a raised cosine: slowly at first);
+    the sample noise of the effort flow is white, about 1 to 1.3 L/min (the sensor's 0.02 mbar
+    over the hose). For a change of that kind the least-squares amplitude of a ramp that ends
+    now, fitted over the last ``w`` samples against the mean of the ``b`` samples before them,
+
+    ``a[k] = sum_i r_i (x[k-i] - m_b[k]) / sum_i r_i^2``,  ``r_i = (w - i) / w``, i = 0..w-1,
+
+    (``m_b[k]`` the mean of ``x[k-w-b+1 .. k-w]``) is the estimate of the effort flow now that
+    uses the samples best: its noise is ``sigma * g`` with ``g = sqrt(1/sum r^2 + (sum r)^2 /
+    (sum r^2)^2 / b)`` (0.31 at w = 40, b = 100), against 0.22 sigma for a 20 ms first-order
+    low-pass whose lag at a ramp is the full 20 ms, and the baseline takes off the passive
+    model's slow error (its mean over the last 200 ms), which a level threshold cannot. The
+    ramp is the first-order part of the onset (a raised cosine is quadratic for the first
+    tenth of its rise, then nearly linear); a quadratic template gave the same delays within
+    2 ms (measured, ``hil benchmark spontaneous``'s patients).
+
+    Parameters
+    ----------
+    w, b
+        Template and baseline lengths, samples (``RAMP_S``, ``BASELINE_S`` over Ts: 40 and 100
+        at 2 ms).
+
+    Attributes
+    ----------
+    gain
+        ``g`` above: the statistic's noise per unit of white sample noise.
+    """
+
+    __slots__ = ("_base", "_i", "_n", "_recent", "_ring", "_s", "_sw", "_sw2", "b", "gain", "w")
+
+    def __init__(self, w: int, b: int) -> None:
+        if w < 2 or b < 1:
+            raise ConfigError(f"w={w}, b={b}", where="RampDetector", accepted="w >= 2, b >= 1")
+        self.w, self.b = int(w), int(b)
+        r = np.arange(w, 0, -1) / w
+        self._sw = float(r.sum())
+        self._sw2 = float((r * r).sum())
+        self.gain = math.sqrt(1.0 / self._sw2 + self._sw**2 / self._sw2**2 / b)
+        self._ring = [0.0] * (w + b)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every sample (a new expiration)."""
+        self._ring[:] = [0.0] * len(self._ring)
+        self._i = 0
+        self._n = 0
+        self._s = self._recent = self._base = 0.0
+
+    def push(self, x: float) -> float:
+        """One sample of the effort flow (any unit); returns the statistic ``a`` (same unit), NaN
+        until ``w + b`` samples have come.
+
+        Running sums, O(1) per sample: ``S = sum r_i x[k-i]`` obeys ``S[k] = x[k] + S[k-1] -
+        R[k-1] / w`` with ``R`` the sum of the last w samples."""
+        ring, w = self._ring, self.w
+        size = len(ring)
+        i = self._i
+        oldest = ring[i]  # x[k - w - b]: leaves the baseline
+        j = i - w
+        mid = ring[j]  # x[k - w]: leaves the template, joins the baseline
+        self._s += x - self._recent / w
+        self._recent += x - mid
+        self._base += mid - oldest
+        ring[i] = x
+        self._i = i + 1 if i + 1 < size else 0
+        self._n += 1
+        if self._n < size:
+            return math.nan
+        return (self._s - self._sw * self._base / self.b) / self._sw2
+
+
 class BreathCycler:
     """The online breath logic of a triggered mode: one :meth:`update` per tick of a breath.
 
@@ -316,6 +453,17 @@ class BreathCycler:
         self.fit_from = max(self.n_f, round(FIT_FROM_S / profile.ts))
         self.intercept_from = max(self.fit_from, self.lockout - round(INTERCEPT_S / profile.ts))
         self.leak = LeakEstimate()
+        self.ramp = mode.trigger_detector == "ramp"
+        self.detector = RampDetector(round(RAMP_S / profile.ts), round(BASELINE_S / profile.ts))
+        self.sigmas = mode.trigger_sigmas
+        # the white noise of the flow estimate, L/s per sample (from the start-up's first
+        # differences; NaN until then) and the ramp statistic's mean square in quiet expirations
+        self.noise_white = math.nan
+        self.noise_m2 = math.nan
+        self.noise_breaths = 0
+        self._startup_last = math.nan
+        self._startup_d2 = 0.0
+        self._startup_n = 0
         self.q_filtered = 0.0
         self.a = self.b = self.c = 0.0  # the passive expiration q = a V + c y + b
         self.q_window = 0.0  # the mean flow of the lockout's passive window, L/s
@@ -348,6 +496,11 @@ class BreathCycler:
         self.chunks: list = []
         self.chunk = [0.0] * 9  # n, sums of V, y, q, VV, Vy, yy, Vq, yq
         self.effort_q = math.nan
+        # the ramp detector: this expiration's samples (from the lockout's end: the passive
+        # model's intercept is fitted there), and its statistic's square in chunks (sum, n)
+        self.detector.reset()
+        self.stat_chunks: list = []
+        self.stat_chunk = [0.0, 0]  # sum of a^2, samples
 
     def _psv_target(self, phase: int) -> float:
         if self.inspiring:
@@ -370,6 +523,66 @@ class BreathCycler:
             return
         self.a, self.c = self.lung
         self.b = (sq - self.a * sv - self.c * sy) / n
+
+    def _passive(self, volume: float, y: float) -> float:
+        """The passive expiration's flow at this volume and pressure, L/s, held inside the band
+        from the lockout's mean flow to 0 (an extrapolation outside it is the model's error,
+        not the patient's effort)."""
+        passive = self.a * volume + self.c * y + self.b
+        if passive > 0.0:
+            return 0.0
+        if passive < self.q_window:
+            return self.q_window
+        return passive
+
+    def noise_floor(self) -> float:
+        """The ramp statistic's noise from the white noise alone, L/s (NaN before the
+        start-up's estimate)."""
+        return self.detector.gain * self.noise_white
+
+    def ramp_threshold(self) -> float:
+        """The ramp detector's threshold now (before the flow term), L/s: ``trigger_sigmas``
+        times the larger of the noise floor, raised for the first breaths (``NOISE_PRIOR``
+        times it, decaying by ``NOISE_FORGET`` per breath: the lung model of one or two
+        breaths is poor), and the rms of the statistic over the quiet expirations; at least
+        ``flow_trigger_lpm``."""
+        sd = self.noise_floor()
+        if sd != sd:
+            return self.q_trigger
+        sd *= 1.0 + (NOISE_PRIOR - 1.0) * NOISE_FORGET**self.noise_breaths
+        m2 = self.noise_m2
+        if m2 == m2 and m2 > sd * sd:
+            sd = math.sqrt(m2)
+        return max(self.q_trigger, self.sigmas * sd)
+
+    def _learn_noise(self, triggered: bool) -> None:
+        """A breath ends. If it was triggered, the ramp statistic's mean square over its
+        expiration, but for the last :data:`EFFORT_GUARD_S` before the trigger, joins the
+        running estimate: the median over its 50 ms chunks, so that an effort inside the record
+        (one that began in the lockout of an auto-triggered breath: its flow swings by tens of
+        L/min) does not carry the threshold away (``adult-effort-10`` seed 1: the mean took it
+        to 70-90 L/min and the run to 95 % asynchrony). An expiration that ended in a backup
+        breath is not used: it may hold an effort that did not trigger, which would raise the
+        threshold that missed it (a weak patient then locks into backup breaths: measured on
+        ``pediatric-effort-5``, 21 of 22 breaths)."""
+        self.noise_breaths += 1
+        self._stat_chunk_end()
+        chunks = self.stat_chunks
+        self.stat_chunks = []
+        if not triggered:
+            return
+        keep = chunks[: max(0, len(chunks) - self.guard_chunks)]
+        squares = sorted(c[0] / c[1] for c in keep if c[1])
+        if len(squares) < 3:
+            return
+        m2 = squares[len(squares) // 2]
+        old = self.noise_m2
+        self.noise_m2 = m2 if old != old else NOISE_FORGET * old + (1.0 - NOISE_FORGET) * m2
+
+    def _stat_chunk_end(self) -> None:
+        if self.stat_chunk[1]:
+            self.stat_chunks.append(self.stat_chunk)
+        self.stat_chunk = [0.0, 0]
 
     def _chunk_end(self) -> None:
         """Close a chunk of the expiration's samples (kept for the lung fit, see
@@ -405,11 +618,64 @@ class BreathCycler:
             self.lung = (a, c)
 
     def observe_startup(self, y: float, q_hose: float) -> None:
-        """A tick of the start-up at PEEP: its flow is leak (after the lung filled)."""
+        """A tick of the start-up at PEEP: its flow is leak (after the lung filled), and its
+        sample-to-sample differences are the estimate's white noise."""
         self.leak.add(q_hose, y)
+        if q_hose == q_hose:
+            last = self._startup_last
+            if last == last:
+                d = q_hose - last
+                self._startup_d2 += d * d
+                self._startup_n += 1
+            self._startup_last = q_hose
 
     def end_startup(self) -> None:
+        """The start-up ends: the leak's first estimate and the noise floor (the rms of the
+        first differences over sqrt 2, the white part; a slow leak transient does not count)."""
         self.leak.close()
+        if self._startup_n >= 20:
+            self.noise_white = math.sqrt(self._startup_d2 / (2.0 * self._startup_n))
+
+    def _level_step(self, q_raw: float, q: float, y: float, q_before: float) -> bool:
+        """The ``level`` flow trigger (and the ramp's before the first lung fit): this tick's
+        low-passed effort flow; True when it has exceeded the threshold long enough."""
+        if q_raw == q_raw:
+            # the residual of the passive model, low-passed like the flow (the model and the
+            # flow must be filtered alike, or the lag of a fast expiration is an effort)
+            residual = q_raw - self._passive(self.volume, y)
+            if self.lung is None:
+                self.effort_q = q
+            else:
+                self.effort_q += self.alpha * (residual - self.effort_q)
+        q_trigger = self.q_trigger
+        if self.ramp:  # no lung model yet: the patient flow itself, not below FIRST_BREATH_LPM
+            q_trigger = max(q_trigger, FIRST_BREATH_LPM / 60.0)
+        # an effort makes the flow rise: a model that drifts under a flat flow is none
+        if (
+            self.effort_q > q_trigger + self.trigger_fraction * (q if q >= 0.0 else -q)
+            and q - q_before > RISE_FRACTION * q_trigger
+        ):
+            self.flow_count += 1
+        else:
+            self.flow_count = 0
+        return self.flow_count >= self.trigger_samples
+
+    def _ramp_step(self, q_raw: float, y: float) -> bool:
+        """The ``ramp`` flow trigger: this tick's effort flow into :class:`RampDetector`; True
+        when its statistic exceeds :meth:`ramp_threshold`. The statistic's square joins this
+        expiration's quiet record (:meth:`_learn_noise` keeps what came before the effort)."""
+        if q_raw != q_raw:
+            return False
+        a = self.effort_q = self.detector.push(q_raw - self._passive(self.volume, y))
+        if a != a:
+            return False
+        chunk = self.stat_chunk
+        chunk[0] += a * a
+        chunk[1] += 1
+        if chunk[1] == self.chunk_samples:
+            self._stat_chunk_end()
+        q = self.q_patient
+        return a > self.ramp_threshold() + self.trigger_fraction * (q if q >= 0.0 else -q)
 
     def update(self, y: float, q_hose: float) -> int:
         """Advance one tick: the measured pressure ``y`` (mbar) and estimated hose flow ``q_hose``
@@ -454,32 +720,11 @@ class BreathCycler:
             if phase - self.cycle_phase == self.lockout - 1:
                 self._fit_intercept()
         else:
-            if q_raw == q_raw:
-                # the residual of the passive model, low-passed like the flow (the model and
-                # the flow must be filtered alike, or the lag of a fast expiration is an effort)
-                # a passive expiration's flow rises from the lockout's towards 0: the model's
-                # prediction is held inside that band (an extrapolation outside it is the
-                # model's error, not the patient's effort)
-                passive = self.a * self.volume + self.c * y + self.b
-                if passive > 0.0:
-                    passive = 0.0
-                elif passive < self.q_window:
-                    passive = self.q_window
-                residual = q_raw - passive
-                if self.lung is None:
-                    self.effort_q = q
-                else:
-                    self.effort_q += self.alpha * (residual - self.effort_q)
-            effort_q = self.effort_q
-            # an effort makes the flow rise: a model that drifts under a flat flow is none
-            if (
-                effort_q > self.q_trigger + self.trigger_fraction * (q if q >= 0.0 else -q)
-                and q - q_before > RISE_FRACTION * self.q_trigger
-            ):
-                self.flow_count += 1
+            if self.ramp and self.lung is not None:
+                fired = self._ramp_step(q_raw, y)
             else:
-                self.flow_count = 0
-            if self.flow_count >= self.trigger_samples or y < self.p_trigger:
+                fired = self._level_step(q_raw, q, y, q_before)
+            if fired or y < self.p_trigger:
                 event = TRIGGER
             elif phase >= self.backup:
                 event = BACKUP
@@ -500,6 +745,8 @@ class BreathCycler:
         if event == TRIGGER or event == BACKUP:
             self._chunk_end()
             self._fit_lung()
+            if self.ramp:
+                self._learn_noise(event == TRIGGER)
             self.leak.close()
             self.start_breath(event)
         else:

@@ -3,24 +3,28 @@
 The paper's three patients (``adult``, ``pediatric``, ``baby``) with efforts of 5 and 10 mbar and a
 15 % coefficient of variation of the effort rate (the shipped ``<patient>-effort-<A>`` scenarios),
 ventilated in assist/control pressure control (``hil run --mode pc-ac``: triggered by the
-patient, time-cycled, the paper's target profile restarted at each breath's start). The
+patient, time-cycled, the paper's target profile restarted at each breath's start), with the
+default trigger settings on every patient (``--trigger-detector level``: the former rule at its
+per-patient thresholds, :data:`TRIGGER_LPM`, for comparison). The
 integral controller, the paper's fixed-period RC and the triggered RC
 (:class:`rc.TriggeredRepetitiveController`) run on the same patients and seeds.
 
-Reported per case (patient x effort x seed), per controller: the aligned error at the sensor and
-at the patient (:func:`hil.metrics.aligned_error`; "b30": the mean over breaths 26-30, one
-breath alone varies with its effort), the ratios integral / triggered RC and fixed RC /
-triggered RC, the asynchrony index and the trigger delay (median, from the effort's onset),
-and any safety fault (a run that faults is reported as such). The floor that the non-repeating
-part of the effort sets is given two ways: (1) *decomposition*: the integral loop's aligned error
-of breaths 10-30 split into its mean over the breaths (on the time-since-start axis: what repeats)
-and the rest; a controller that removed exactly the repeating part would leave the rest, whose
-aligned norm (median over the breaths) is the floor; (2) *zero variability*: the triggered RC on
-the same patient with the rate and amplitude variability set to 0 (every effort alike), which
-shows how much of its error the variability causes. A third, the *causal floor*: the error of a
-perfect controller that cannot act before the trigger (the pressure the target delayed by the
-loop's 12 samples on the rise, exact elsewhere; :func:`causal_floor`): the part of the error no
-memory indexed by the time since the trigger can remove, whatever the variability.
+Reported per case (patient x effort x seed), per controller: the aligned error at the sensor and at
+the patient (:func:`hil.metrics.aligned_error`; "b30": the mean over breaths 26-30, one breath
+alone varies with its effort), the ratios integral / triggered RC and fixed RC / triggered RC, the
+asynchrony index, the trigger delay (median, from the effort's onset to the trigger) and the rise
+delay (median, from the onset to the true airway pressure at PEEP + 10 % of the span: what the
+patient feels; the loop's 12 samples and the blower's rise after the trigger), and any safety fault
+(a run that faults is reported as such). The floor that the non-repeating part of the effort sets
+is given two ways: (1) *decomposition*: the integral loop's aligned error of breaths 10-30 split
+into its mean over the breaths (on the time-since-start axis: what repeats) and the rest; a
+controller that removed exactly the repeating part would leave the rest, whose aligned norm (median
+over the breaths) is the floor; (2) *zero variability*: the triggered RC on the same patient with
+the rate and amplitude variability set to 0 (every effort alike), which shows how much of its error
+the variability causes. A third, the *causal floor*: the error of a perfect controller that cannot
+act before the trigger (the pressure the target delayed by the loop's 12 samples on the rise, exact
+elsewhere; :func:`causal_floor`): the part of the error no memory indexed by the time since the
+trigger can remove, whatever the variability.
 
 Rise times (``--rise-times``): the scenarios' 50 ms and 100 ms. A triggered breath's rise cannot
 be anticipated (the breath starts when the patient triggers it): the loop's 12-sample delay
@@ -48,9 +52,12 @@ CONTROLLERS = ("integral", "rc", "triggered-rc")
 N_PERIODS = 34  # nominal periods per run: 38 to 46 breaths at the shipped effort rates
 B30 = (26, 30)  # breaths (from 1) whose mean is the "breath 30" figure
 FLOOR_BREATHS = (10, 30)
-# Flow trigger sensitivity per patient, L/min: 2 on the R = 50 mbar s/L patients; the adult's
-# flows are ten times larger (R = 5) and so is the model error of the effort flow (1 to 2
-# L/min of a 60 L/min expiration): at 2 L/min half its breaths were auto-triggers, at 5 none.
+# The ``level`` detector's flow trigger per patient, L/min (``--trigger-detector level``, the
+# former default, for comparison): 2 on the R = 50 mbar s/L patients; the adult's flows are ten
+# times larger (R = 5) and so is the model error of the effort flow (1 to 2 L/min of a 60
+# L/min expiration): at 2 L/min half its breaths were auto-triggers, at 5 none. The default
+# ``ramp`` detector runs the one default setting on every patient (its threshold adapts to the
+# noise it measures).
 TRIGGER_LPM = {"adult": 5.0, "pediatric": 2.0, "baby": 2.0}
 TARGET_VS_INTEGRAL = 3.0
 TARGET_VS_RC = 2.0
@@ -85,23 +92,38 @@ def register(subparsers) -> None:
         metavar="S,S",
         help="target rise times, s (default 0.05,0.1: the scenarios' 50 ms and 100 ms)",
     )
+    parser.add_argument(
+        "--trigger-detector",
+        choices=("ramp", "level"),
+        default="ramp",
+        help="flow trigger: ramp (default: the one default setting on every patient) or level "
+        "(the former rule, at 5 L/min on the adult and 2 on the others)",
+    )
     parser.add_argument("--no-floor", action="store_true", help="skip the zero-variability runs")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(handler=spontaneous_command)
 
 
-def _mode(patient: str):
+def _mode(patient: str, detector: str = "ramp"):
+    """The benchmark's ventilation: assist/control with the default trigger settings (the
+    ``level`` detector: its per-patient threshold, :data:`TRIGGER_LPM`)."""
     from hil.ventilation import VentilationMode
 
-    return VentilationMode(mode="pc-ac", flow_trigger_lpm=TRIGGER_LPM[patient])
+    if detector == "level":
+        return VentilationMode(
+            mode="pc-ac", trigger_detector="level", flow_trigger_lpm=TRIGGER_LPM[patient]
+        )
+    return VentilationMode(mode="pc-ac", trigger_detector=detector)
 
 
-def _run(scenario, patient, kind, design, seed, n_periods, keep=False, rise_time_s=None):
+def _run(
+    scenario, patient, kind, design, seed, n_periods, keep=False, rise_time_s=None, detector="ramp"
+):
     """One controller's run; (result, fault message or None)."""
     from drivers.errors import SafetyFault
     from hil.session import RunSpec, run_controller
 
-    spec = RunSpec(scenario, n_periods, seed, rise_time_s, ventilation=_mode(patient))
+    spec = RunSpec(scenario, n_periods, seed, rise_time_s, ventilation=_mode(patient, detector))
     try:
         return run_controller(spec, kind, design, keep_samples=keep), None
     except SafetyFault as exc:
@@ -112,6 +134,36 @@ def _b30(values: np.ndarray) -> float | None:
     lo, hi = B30
     part = values[lo - 1 : hi]
     return float(np.mean(part)) if part.size == hi - lo + 1 else None
+
+
+def onset_delay_bound(
+    amplitude_mbar: float,
+    rise_s: float,
+    resistance: float,
+    sigma_lps: float,
+    ts: float,
+    *,
+    sigmas: float = 5.0,
+    lag_s: float = 0.0,
+) -> float:
+    """The least delay (s) from an effort's onset at which any detector can see it at
+    ``sigmas`` standard deviations of white noise: the matched filter that knows the onset.
+
+    The effort's flow is ``Pmus / R`` with the raised-cosine rise ``Pmus(t) = A (1 - cos(pi t /
+    rise)) / 2`` (``resistance`` R in mbar s/L, the patient's plus the hose's); its energy
+    over the first T seconds in units of the sample noise, ``sqrt(sum f^2) / sigma`` (sigma in
+    L/s per sample of ``ts`` s), grows with T; the bound is the first T at which it reaches
+    ``sigmas``, plus ``lag_s`` (the flow estimate's lag, 12 ms on the bench).
+    """
+    n = 0
+    energy = 0.0
+    while True:
+        t = min(n * ts, rise_s)
+        f = amplitude_mbar * 0.5 * (1.0 - math.cos(math.pi * t / rise_s)) / resistance
+        energy += f * f
+        if math.sqrt(energy) / sigma_lps >= sigmas:
+            return n * ts + lag_s
+        n += 1
 
 
 def decomposition_floor(result, n_nominal: int) -> dict[str, float | None]:
@@ -161,7 +213,14 @@ def causal_floor(profile, delay_samples: int) -> float:
 
 
 def run_case(
-    patient: str, amplitude: int, seed: int, design, *, floor: bool = True, rise_time_s=None
+    patient: str,
+    amplitude: int,
+    seed: int,
+    design,
+    *,
+    floor: bool = True,
+    rise_time_s=None,
+    detector: str = "ramp",
 ) -> dict:
     from hil.metrics import asynchrony_summary
     from virtual_bench.scenarios import get_scenario, with_overrides
@@ -190,7 +249,7 @@ def run_case(
     }
     for kind in CONTROLLERS:
         result, fault = _run(
-            scenario, patient, kind, design, seed, N_PERIODS, kind == "integral", rise
+            scenario, patient, kind, design, seed, N_PERIODS, kind == "integral", rise, detector
         )
         e_s = result.metric("e2_aligned_sensor") if len(result.breaths) else np.empty(0)
         e_p = result.metric("e2_aligned_patient") if len(result.breaths) else np.empty(0)
@@ -205,6 +264,7 @@ def run_case(
             "asynchrony_index": summary.get("asynchrony_index"),
             "trigger_delay_median": summary.get("trigger_delay_median"),
             "trigger_delay_p95": summary.get("trigger_delay_p95"),
+            "rise_delay_median": summary.get("rise_delay_median"),
             "ineffective": summary.get("ineffective"),
             "auto_trigger": summary.get("auto_trigger"),
             "double_trigger": summary.get("double_trigger"),
@@ -216,7 +276,9 @@ def run_case(
             case["floor_decomposition"] = decomposition_floor(result, n_nominal)
     if floor:
         still = with_overrides(scenario, {"effort.rate_cv": 0.0, "effort.amplitude_cv": 0.0})
-        result, fault = _run(still, patient, "triggered-rc", design, seed, N_PERIODS, False, rise)
+        result, fault = _run(
+            still, patient, "triggered-rc", design, seed, N_PERIODS, False, rise, detector
+        )
         e_s = result.metric("e2_aligned_sensor") if len(result.breaths) else np.empty(0)
         e_p = result.metric("e2_aligned_patient") if len(result.breaths) else np.empty(0)
         case["floor_zero_variability"] = {
@@ -235,14 +297,22 @@ def run_case(
     return case
 
 
-def safety_case(patient: str, amplitude: int, kind: str, design, minutes: float, seed: int) -> dict:
+def safety_case(
+    patient: str,
+    amplitude: int,
+    kind: str,
+    design,
+    minutes: float,
+    seed: int,
+    detector: str = "ramp",
+) -> dict:
     from hil.metrics import asynchrony_summary
     from virtual_bench.scenarios import get_scenario
 
     scenario = get_scenario(f"{patient}-effort-{amplitude}")
     periods = max(1, round(minutes * 60.0 / scenario.ventilation.period_s))
     started = time.perf_counter()
-    result, fault = _run(scenario, patient, kind, design, seed, periods)
+    result, fault = _run(scenario, patient, kind, design, seed, periods, detector=detector)
     alarms = [
         {"kind": e.kind, "t": e.t, "message": e.message}
         for e in result.events
@@ -260,6 +330,8 @@ def safety_case(patient: str, amplitude: int, kind: str, design, minutes: float,
         "false_occlusion": sum(a["kind"] == "occlusion" for a in alarms),
         "apnoea": sum(a["kind"] == "apnoea" for a in alarms),
         "asynchrony_index": summary.get("asynchrony_index"),
+        "auto_trigger": summary.get("auto_trigger"),
+        "trigger_delay_median": summary.get("trigger_delay_median"),
         "speed_vs_real_time": (result.n_samples * result.ts) / (time.perf_counter() - started),
     }
 
@@ -333,6 +405,7 @@ def spontaneous_command(args: argparse.Namespace) -> int:
                                 design,
                                 floor=not args.no_floor,
                                 rise_time_s=rise,
+                                detector=args.trigger_detector,
                             )
                         )
                         bar.advance(1)
@@ -340,13 +413,20 @@ def spontaneous_command(args: argparse.Namespace) -> int:
                     for kind in ("integral", "triggered-rc"):
                         safety.append(
                             safety_case(
-                                patient, amplitude, kind, design, args.safety_minutes, seeds[0]
+                                patient,
+                                amplitude,
+                                kind,
+                                design,
+                                args.safety_minutes,
+                                seeds[0],
+                                args.trigger_detector,
                             )
                         )
                         bar.advance(1)
     out = {
         "design": args.design or "shipped default",
-        "mode": dataclasses.asdict(_mode("pediatric")) | {"flow_trigger_lpm": TRIGGER_LPM},
+        "mode": dataclasses.asdict(_mode("pediatric", args.trigger_detector))
+        | ({"flow_trigger_lpm": TRIGGER_LPM} if args.trigger_detector == "level" else {}),
         "b30": f"mean of breaths {B30[0]}-{B30[1]}",
         "error_definition": "aligned error: RMS over the breath of (target restarted at the "
         "breath's start - pressure) x sqrt(N nominal), mbar; at the sensor and at the patient",
@@ -379,7 +459,8 @@ def _print(out: dict) -> None:
     table = Table(
         title="Spontaneous breathing, assist/control PC: aligned error at the sensor, mean of "
         f"breaths {B30[0]}-{B30[1]}, mbar [at the patient]; asynchrony index %; trigger "
-        "delay median ms",
+        "delay median ms (effort onset to trigger; rise delay: onset to the airway pressure "
+        "at PEEP + 10 %)",
         title_justify="left",
     )
     for col in (
@@ -396,6 +477,7 @@ def _print(out: dict) -> None:
         "TRC b30, CV 0",
         "AI I / RC / TRC",
         "delay I / TRC",
+        "rise delay I / TRC",
         "faults",
     ):
         table.add_column(col, justify="right")
@@ -423,6 +505,13 @@ def _print(out: dict) -> None:
                 )
                 for x in (i, trc)
             ),
+            " / ".join(
+                _fmt(
+                    None if x.get("rise_delay_median") is None else 1000 * x["rise_delay_median"],
+                    0,
+                )
+                for x in (i, trc)
+            ),
             ", ".join(
                 f"{k}: {x['fault'].split(':')[0]}"
                 for k, x in (("RC", rc), ("I", i), ("TRC", trc))
@@ -445,6 +534,8 @@ def _print(out: dict) -> None:
             "apnoea",
             "other alarms",
             "AI %",
+            "auto-triggers",
+            "delay ms",
             "x real time",
         ):
             table.add_column(col, justify="right")
@@ -462,6 +553,11 @@ def _print(out: dict) -> None:
                 str(s["apnoea"]),
                 ", ".join(other) or "-",
                 _fmt(s["asynchrony_index"]),
+                str(s["auto_trigger"]),
+                _fmt(
+                    None if s["trigger_delay_median"] is None else 1000 * s["trigger_delay_median"],
+                    0,
+                ),
                 _fmt(s["speed_vs_real_time"], 0),
             )
         console.print(table)
