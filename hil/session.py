@@ -89,14 +89,8 @@ def make_controller(
                 "(hil identify + hil design at the run's ts)",
             )
         if kind == "triggered-rc":
-            try:
-                from rc import TriggeredRepetitiveController
-            except ImportError:  # pragma: no cover - until rc ships it
-                raise ConfigError(
-                    "the triggered RC is not in this build's rc package",
-                    where="--controller",
-                    accepted="integral, rc",
-                ) from None
+            from rc import TriggeredRepetitiveController
+
             return TriggeredRepetitiveController(
                 design,
                 memory_samples or profile.period_samples,
@@ -389,14 +383,8 @@ def spontaneous_breaths(run: RunSpec, profile: BreathProfile, outlet_pressure):
     cycler = BreathCycler(mode, run.scenario, profile)
     hose_flow = None
     if mode.flow_trigger_lpm > 0 or mode.mode == "psv":
-        try:
-            from hil.flow_estimate import FlowEstimator
-        except ImportError:  # pragma: no cover - until hil.flow_estimate lands
-            raise ConfigError(
-                "no flow estimate in this build (hil.flow_estimate)",
-                where="--trigger-flow",
-                accepted="--trigger-flow 0 with a pressure trigger, in mode pc-ac",
-            ) from None
+        from hil.flow_estimate import FlowEstimator
+
         # the hose flow: the leak is the breath logic's to learn (hil.ventilation.LeakEstimate)
         estimator = FlowEstimator.from_scenario(run.scenario, subtract_leak=False)
         step_estimate = estimator.step
