@@ -78,6 +78,19 @@ class Controller(Protocol):
         """Back to the initial state (command 0, memory empty)."""
 
 
+def check_memory_length(n: int, preview: int, p_q: int, name: str, symbol: str, what: str) -> None:
+    """Refuse a memory of ``n`` samples too short for the design (:class:`RCParameterError`
+    naming ``name``): n >= P + p_q, the FIR window needs s no later than k - P; n >= p_q + 1,
+    the memory loop z^-n Q must keep at least one sample of delay (no algebraic loop)."""
+    if preview + p_q > n or p_q + 1 > n:
+        raise RCParameterError(
+            name,
+            n,
+            f"{symbol} >= preview + p_q = {preview} + {p_q} = {preview + p_q} (and {symbol} > p_q)",
+            f"the {what} is too short for the preview of L plus the forward shift of Q",
+        )
+
+
 def _limits(u_min: float, u_max: float) -> tuple[float, float]:
     lo = float(u_min)
     hi = float(u_max)
@@ -297,16 +310,7 @@ class RepetitiveController:
 
     # -- configuration ---------------------------------------------------------------------------
     def _check_period(self, n: int) -> None:
-        # N >= P + p_q: the FIR window needs s no later than k - P. N >= p_q + 1: the memory loop
-        # z^-N Q must keep at least one sample of delay (no algebraic loop).
-        if self.preview + self.p_q > n or self.p_q + 1 > n:
-            raise RCParameterError(
-                "period_samples",
-                n,
-                f"N >= preview + p_q = {self.preview} + {self.p_q} = {self.preview + self.p_q}"
-                f" (and N > p_q)",
-                "the period is too short for the preview of L plus the forward shift of Q",
-            )
+        check_memory_length(n, self.preview, self.p_q, "period_samples", "N", "period")
 
     def _allocate(self, n: int) -> None:
         self._check_period(n)

@@ -25,6 +25,7 @@ from rc.controllers import (
     DEFAULT_U_MAX,
     DEFAULT_WINDUP_BAND,
     _configure_memory_loop,
+    check_memory_length,
 )
 from rc.errors import RCParameterError
 
@@ -186,14 +187,7 @@ class TriggeredRepetitiveController:
 
     # -- configuration ---------------------------------------------------------------------------
     def _check_memory(self, m: int) -> None:
-        if self.preview + self.p_q > m or self.p_q + 1 > m:
-            raise RCParameterError(
-                "memory_samples",
-                m,
-                f"M >= preview + p_q = {self.preview} + {self.p_q} = {self.preview + self.p_q}"
-                f" (and M > p_q)",
-                "the memory is too short for the preview of L plus the forward shift of Q",
-            )
+        check_memory_length(m, self.preview, self.p_q, "memory_samples", "M", "memory")
 
     def _allocate(self, m: int) -> None:
         self._check_memory(m)

@@ -40,6 +40,8 @@ from typing import Any
 
 import numpy as np
 
+from hil.commands._options import int_in_range
+
 DEFAULT_SPEC = "examples/campaigns/iso-population.toml"
 TARGET_RATIO = 20.0
 TARGET_SCALING = 1.7
@@ -56,43 +58,28 @@ def register(subparsers) -> None:
     )
     parser.add_argument("--spec", default=DEFAULT_SPEC, help=f"campaign spec ({DEFAULT_SPEC})")
     parser.add_argument(
-        "--cases", type=_count(1, 1000), default=8, help="cases timed per core (default 8)"
+        "--cases", type=int_in_range(1, 1000), default=8, help="cases timed per core (default 8)"
     )
     parser.add_argument(
-        "--breaths", type=_count(1, 1000), help="breaths per run (default: the spec's)"
+        "--breaths", type=int_in_range(1, 1000), help="breaths per run (default: the spec's)"
     )
     parser.add_argument(
-        "--repeats", type=_count(1, 100), default=3, help="interleaved repeats (default 3)"
+        "--repeats", type=int_in_range(1, 100), default=3, help="interleaved repeats (default 3)"
     )
     parser.add_argument(
         "--scaling-patients",
-        type=_count(0, 100_000),
+        type=int_in_range(0, 100_000),
         default=30,
         help="patients per base of the 1-vs-2-workers sub-campaign (default 30; 0: skip)",
     )
     parser.add_argument(
         "--scaling-repeats",
-        type=_count(1, 100),
+        type=int_in_range(1, 100),
         default=2,
         help="interleaved runs per worker count (default 2)",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(handler=campaign_command)
-
-
-def _count(low: int, high: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text, 10)
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"{text!r} is not an integer (accepted: {low} to {high})"
-            ) from None
-        if not low <= value <= high:
-            raise argparse.ArgumentTypeError(f"{value} is out of range (accepted: {low} to {high})")
-        return value
-
-    return parse
 
 
 def _load() -> list[float]:

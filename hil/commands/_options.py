@@ -23,6 +23,23 @@ if TYPE_CHECKING:
     from virtual_bench.scenarios import Scenario
 
 
+def int_in_range(low: int, high: int):
+    """An argparse type: a decimal integer in [low, high], else one line saying what is accepted."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text, 10)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{text!r} is not an integer (accepted: {low} to {high})"
+            ) from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"{value} is out of range (accepted: {low} to {high})")
+        return value
+
+    return parse
+
+
 def seed_value(text: str) -> int:
     """argparse ``type`` of a plant noise seed: an integer 0 .. 2**32 - 1 (what every rig takes,
     see :func:`drivers.config.check_seed`)."""

@@ -29,28 +29,13 @@ import argparse
 import json
 import sys
 
+from hil.commands._options import int_in_range
+
 HELP = "plan, run and report campaigns: designs judged across many virtual patients"
 
 
-def _int_in(low: int, high: int):
-    """An argparse type: a decimal integer in [low, high], else one line saying what is accepted."""
-
-    def parse(text: str) -> int:
-        try:
-            value = int(text, 10)
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"{text!r} is not an integer (accepted: {low} to {high})"
-            ) from None
-        if not low <= value <= high:
-            raise argparse.ArgumentTypeError(f"{value} is out of range (accepted: {low} to {high})")
-        return value
-
-    return parse
-
-
-_positive_int = _int_in(1, 1024)
-_retries = _int_in(0, 10)
+_positive_int = int_in_range(1, 1024)
+_retries = int_in_range(0, 10)
 
 
 def _scheduler(text: str) -> str:
