@@ -192,9 +192,7 @@ def scaling(spec, patients: int, repeats: int) -> dict[str, Any]:
     workers, both open; runs interleaved (1, 2, 1, 2, ...), medians."""
     import contextlib
 
-    from distributed import LocalCluster
-
-    from hil.campaign.execute import LOCALHOST, run_campaign
+    from hil.campaign.execute import local_cluster, run_campaign
 
     sub = dataclasses.replace(spec, patients_per_base=patients)
     warm = dataclasses.replace(spec, patients_per_base=1, breaths=2)
@@ -205,18 +203,7 @@ def scaling(spec, patients: int, repeats: int) -> dict[str, Any]:
         with contextlib.ExitStack() as stack:
             address = {}
             for workers in (1, 2):
-                cluster = stack.enter_context(
-                    LocalCluster(
-                        n_workers=workers,
-                        threads_per_worker=1,
-                        processes=True,
-                        host=LOCALHOST,
-                        dashboard_address=None,
-                        worker_dashboard_address=None,
-                        scheduler_kwargs={"dashboard_address": f"{LOCALHOST}:0"},
-                        silence_logs=50,
-                    )
-                )
+                cluster = stack.enter_context(local_cluster(workers))
                 address[workers] = cluster.scheduler_address
                 # imports and the kernel's cache on every worker before anything is timed
                 warm_dir = Path(tmp) / f"warm-{workers}"

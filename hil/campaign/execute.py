@@ -238,26 +238,13 @@ class CampaignRun:
         }
 
 
-def open_client(*, workers: int | None = None, scheduler: str | None = None):
-    """A Dask client: on ``scheduler`` (an existing cluster), else on an embedded LocalCluster
-    of ``workers`` processes (default one per core) bound to 127.0.0.1, no dashboard.
+def local_cluster(workers: int):
+    """The embedded Dask ``LocalCluster``: ``workers`` single-threaded worker processes, every
+    socket on 127.0.0.1 (no traffic leaves the machine), no dashboard."""
+    from distributed import LocalCluster
 
-    Returns ``(client, cluster)``; close both (cluster None for an existing scheduler).
-    """
-    from distributed import Client, LocalCluster
-
-    if scheduler is not None:
-        try:
-            return Client(scheduler, timeout="20s"), None
-        except (OSError, TimeoutError, ValueError) as exc:
-            raise ConfigError(
-                f"cannot reach the scheduler: {exc}",
-                where=f"--scheduler {scheduler}",
-                accepted="the address of a running Dask scheduler, tcp://HOST:PORT",
-            ) from None
-    n = default_workers() if workers is None else workers
-    cluster = LocalCluster(
-        n_workers=n,
+    return LocalCluster(
+        n_workers=workers,
         threads_per_worker=1,
         processes=True,
         host=LOCALHOST,
@@ -268,6 +255,26 @@ def open_client(*, workers: int | None = None, scheduler: str | None = None):
         scheduler_kwargs={"dashboard_address": f"{LOCALHOST}:0"},
         silence_logs=logging.ERROR,
     )
+
+
+def open_client(*, workers: int | None = None, scheduler: str | None = None):
+    """A Dask client: on ``scheduler`` (an existing cluster), else on an embedded LocalCluster
+    of ``workers`` processes (default one per core) bound to 127.0.0.1, no dashboard.
+
+    Returns ``(client, cluster)``; close both (cluster None for an existing scheduler).
+    """
+    from distributed import Client
+
+    if scheduler is not None:
+        try:
+            return Client(scheduler, timeout="20s"), None
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise ConfigError(
+                f"cannot reach the scheduler: {exc}",
+                where=f"--scheduler {scheduler}",
+                accepted="the address of a running Dask scheduler, tcp://HOST:PORT",
+            ) from None
+    cluster = local_cluster(default_workers() if workers is None else workers)
     try:
         return Client(cluster), cluster
     except BaseException:
