@@ -415,6 +415,10 @@ def derived_limits(scenario, limits: SafetyLimits | None = None) -> dict[str, fl
         q = step / r_total * math.exp(-t / tau) + leak
         return hose.resistance * q + hose.resistance_quadratic * q * q
 
+    effort = getattr(scenario, "effort", None)
+    if effort is not None and effort.enabled:
+        # a breathing patient's effort adds its own inspiratory flow to the inflation's
+        hose_drop = _effort_hose_drop(scenario, step / r_total, tau, leak)
     outlet_extra = max(0.0, hose_drop(lim.outlet_samples * ts) - lim.high_pressure_margin_mbar)
     return {
         "blower_delay_samples": blower.dead_time_samples,
@@ -424,6 +428,69 @@ def derived_limits(scenario, limits: SafetyLimits | None = None) -> dict[str, fl
         "outlet_allowance_mbar": OUTLET_ALLOWANCE_MBAR + outlet_extra,
         "outlet_hard_allowance_mbar": OUTLET_HARD_ALLOWANCE_MBAR + outlet_extra,
     }
+
+
+# An effort's peak muscle pressure is lognormal about its mean (virtual_bench.effort): the
+# derived thresholds allow for the peak this many standard deviations above it.
+EFFORT_PEAK_SIGMAS = 3.0
+ONSET_STEP = 4
+
+
+def _effort_hose_drop(scenario, q0: float, tau: float, leak: float):
+    """D(t) of :func:`derived_limits` for a patient who breathes: the least hose drop over the
+    ``t`` s that follow any moment of an inflation, at the worst timing of an effort.
+
+    The flow is the passive inflation's, ``q0 exp(-t / tau) + leak`` (L/s; q0 the step over R +
+    R_h), plus the flow the effort's muscle pressure drives through R + R_h into the lung
+    (linear lung, ``(R + R_h) q + V / C = Pmus``), for the scenario's effort shape at its mean
+    peak times ``exp(EFFORT_PEAK_SIGMAS s - s^2 / 2)`` (s^2 = ln(1 + amplitude_cv^2)), with the
+    effort's onset anywhere from a whole effort before the breath's start to the end of its
+    inspiration. A check persisting ``t`` s sees the least drop over ``t``: the returned
+    function is the worst (largest) such least drop over every timing and start.
+    """
+    import numpy as np
+    from scipy.ndimage import minimum_filter1d
+
+    from virtual_bench.effort import effort_shape
+
+    effort, patient, hose, ts = scenario.effort, scenario.patient, scenario.hose, scenario.ts
+    r_total = patient.resistance + hose.resistance
+    s = math.sqrt(math.log1p(effort.amplitude_cv**2))
+    peak = effort.amplitude_mbar * math.exp(EFFORT_PEAK_SIGMAS * s - 0.5 * s * s)
+    n_effort = math.ceil(effort.duration_s / ts) + 1
+    p_mus = peak * effort_shape(
+        np.arange(n_effort) * ts,
+        effort.rise_s,
+        effort.hold_s,
+        effort.release_s,
+        effort.rise_shape,
+        effort.release_shape,
+    )
+    # the effort's own flow: exact discretisation of tau dq/dt = -q + tau/R dPmus/dt
+    decay = math.exp(-ts / tau)
+    q_mus = np.zeros(n_effort)
+    for k in range(1, n_effort):
+        q_mus[k] = decay * q_mus[k - 1] + (p_mus[k] - p_mus[k - 1]) / r_total
+    n_insp = round(scenario.ventilation.inspiratory_time_s / ts)
+    t = np.arange(n_insp + n_effort)
+    passive = q0 * np.exp(-t * ts / tau) + leak
+    # onsets from n_effort before the start to the end of the inspiration, every
+    # ONSET_STEP samples (8 ms: the effort's flow moves by under 3 % of its peak in that time)
+    onsets = range(-n_effort, n_insp, ONSET_STEP)
+    total = np.tile(passive, (len(onsets), 1))
+    for row, onset in enumerate(onsets):
+        lo, hi = max(0, onset), min(t.size, onset + n_effort)
+        if hi > lo:
+            total[row, lo:hi] += q_mus[lo - onset : hi - onset]
+    drop = hose.resistance * total + hose.resistance_quadratic * total * np.abs(total)
+
+    def hose_drop(window_s: float) -> float:
+        w = min(max(1, round(window_s / ts)), t.size)
+        # minimum over every window of w samples lying wholly in the breath's samples
+        least = minimum_filter1d(drop, w, axis=1)[:, w // 2 : t.size - (w - 1) // 2]
+        return float(least.max())
+
+    return hose_drop
 
 
 # -- detectors -------------------------------------------------------------------------------------
