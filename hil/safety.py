@@ -135,6 +135,15 @@ scenarios, their 8 hose and leak variants, each with a blower twice as slow, a h
 (``tests/test_safety_variants.py``). On ``pediatric`` every detection time of ``hil benchmark
 faults`` is the same as with the fixed values.
 
+A patient who breathes (a scenario with an ``[effort]``) draws flow of their own through the
+hose on top of the inflation's: D(t) is then the largest least drop over ``t`` at the worst
+timing of an effort of the scenario's shape at its mean peak plus 3 standard deviations
+(:func:`_effort_hose_drop`). On ``adult-effort-10+long-hose`` the passive D gave an occlusion
+drop of 12.6 mbar, and a triggered breath pulled by a 12 mbar effort held the command 14.9 mbar
+above the reading for 200 ms (a false occlusion at 6.9 s in ``--mode pc-ac``); with the effort
+it is 24.8 mbar, and 12.5 / 8.9 / 8.0 mbar on ``adult`` / ``pediatric`` / ``baby-effort-10``
+(9.0 / 8.5 / 7.7 without effort). A sedated scenario's thresholds are what they were.
+
 Start-up: the disconnection check is armed when the measured pressure first reaches the
 reconnection pressure (pressurising from ambient is not a disconnection); not pressurised within
 ``startup_timeout_samples`` [500 = 1 s] is a disconnection. Learning is not frozen during the
