@@ -173,20 +173,59 @@ def whole_breaths(columns: Mapping[str, np.ndarray]) -> list[int]:
     return [i for i, c in enumerate(counts) if c == full]
 
 
+def triggered_nominal_samples(recording) -> int | None:
+    """N of the nominal breath of a triggered run (``hil run --mode pc-ac|psv``), samples; None
+    for a time-cycled (sedated) run, whose breaths are all N long."""
+    meta = recording.metadata
+    ventilation = meta.get("ventilation")
+    if not isinstance(ventilation, Mapping) or ventilation.get("mode", "pc") == "pc":
+        return None
+    profile = meta.get("profile") if isinstance(meta.get("profile"), Mapping) else {}
+    n = profile.get("period_samples")
+    return int(n) if n else None
+
+
+def _triggered_whole_breaths(recording, controller: str) -> list[int]:
+    """A triggered run's whole breaths: those whose end the run recorded (a breath message),
+    or, in a file without breath messages, every breath but the last (the run's end cut it)."""
+    b = recording.samples[controller]["breath"]
+    b = b[np.isfinite(b) & (b >= 0)].astype(int)
+    if b.size == 0:
+        return []
+    ended = len(recording.breaths.get(controller, ()))
+    last = int(b.max())
+    return list(range(min(ended, last + 1) if ended else last))
+
+
 def error_norms(recording, controller: str) -> dict[str, np.ndarray]:
     """Error 2-norm per whole breath, ``sqrt(sum e[k]^2)``, at the sensor and at the patient.
 
     From the recorded samples (so a file without breath messages still reports), breath by breath;
-    the breath numbers (0-based) are under ``"breath"``.
+    the breath numbers (0-based) are under ``"breath"``. In a triggered run, whose breaths differ
+    in length, the aligned error 2-norm (:func:`hil.metrics.aligned_error`: the RMS over the
+    breath times the square root of the nominal breath's samples), as ``hil run`` reports it.
     """
+    from hil.metrics import aligned_error
+
     columns = recording.samples[controller]
-    breaths = whole_breaths(columns)
+    n_nominal = triggered_nominal_samples(recording)
+    if n_nominal is None:
+        breaths = whole_breaths(columns)
+
+        def norm(e: np.ndarray) -> float:
+            return math.sqrt(float(np.sum(e**2)))
+    else:
+        breaths = _triggered_whole_breaths(recording, controller)
+
+        def norm(e: np.ndarray) -> float:
+            return aligned_error(e, n_nominal)
+
     sensor, patient = [], []
     for b in breaths:
         idx = breath_slice(columns, b)
-        sensor.append(math.sqrt(float(np.sum(columns["error"][idx] ** 2))))
+        sensor.append(norm(columns["error"][idx]))
         e_pat = columns["target"][idx] - columns["p_aw"][idx]
-        patient.append(math.sqrt(float(np.sum(e_pat**2))) if np.isfinite(e_pat).all() else math.nan)
+        patient.append(norm(e_pat) if np.isfinite(e_pat).all() else math.nan)
     return {
         "breath": np.asarray(breaths, dtype=int),
         "sensor": np.asarray(sensor),
@@ -201,7 +240,10 @@ def figure_breath(recording, breath: int | None = None):
     shown = {}
     for controller in recording.controllers:
         columns = recording.samples[controller]
-        breaths = whole_breaths(columns)
+        if triggered_nominal_samples(recording) is None:
+            breaths = whole_breaths(columns)
+        else:
+            breaths = _triggered_whole_breaths(recording, controller)
         if not breaths:
             continue
         b = breath if breath is not None else min(REPORT_BREATH - 1, breaths[-1])
@@ -249,8 +291,12 @@ def figure_error_norms(recording):
 
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("breath")
-    ax.set_ylabel("||e||_2 per breath (mbar)")
-    ax.set_title("Error 2-norm per breath: integral against RC")
+    if triggered_nominal_samples(recording) is None:
+        ax.set_ylabel("||e||_2 per breath (mbar)")
+        ax.set_title("Error 2-norm per breath: integral against RC")
+    else:
+        ax.set_ylabel("aligned ||e||_2 per breath (mbar)")
+        ax.set_title("Aligned error 2-norm per breath (breaths of varying length)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -288,6 +334,10 @@ def key_numbers(recording) -> dict[str, Any]:
         }
         if np.isfinite(norms["patient"]).all():
             entry["e2_patient_final"] = float(norms["patient"][-1])
+        if triggered_nominal_samples(recording) is not None and recording.breaths.get(controller):
+            from hil.metrics import asynchrony_summary
+
+            entry["spontaneous"] = asynchrony_summary(recording.breaths[controller])
         numbers[controller] = entry
         finals[controller] = entry
     if "integral" in finals and "rc" in finals:
@@ -388,13 +438,31 @@ def _summary_rows(recording, report: Report) -> list[tuple[str, str]]:
         if c in n:
             e = n[c]
             first_last = f"{_fmt(e['e2_sensor_first'])} / {_fmt(e['e2_sensor_final'])}"
+            e2 = "e2" if triggered_nominal_samples(recording) is None else "aligned e2"
             rows.append((f"{c}: breaths", _fmt(e["breaths"])))
-            rows.append((f"{c}: e2 at the sensor, first / last breath (mbar)", first_last))
+            rows.append((f"{c}: {e2} at the sensor, first / last breath (mbar)", first_last))
             if "e2_patient_final" in e:
-                label = f"{c}: e2 at the patient, last breath (mbar)"
+                label = f"{c}: {e2} at the patient, last breath (mbar)"
                 rows.append((label, _fmt(e["e2_patient_final"])))
             label = f"{c}: within 10% of its final error from breath"
             rows.append((label, _fmt(e["converged_breath"])))
+            a = e.get("spontaneous")
+            if a:
+                started = f"{a['triggered']} / {a['backup']}"
+                rows.append((f"{c}: breaths triggered / backup", started))
+                missed = (
+                    f"{a.get('ineffective', 'n/a')} / {a.get('auto_trigger', 'n/a')} / "
+                    f"{a.get('double_trigger', 'n/a')}"
+                )
+                rows.append((f"{c}: ineffective efforts / auto- / double triggers", missed))
+                rows.append((f"{c}: asynchrony index (%)", _fmt(a.get("asynchrony_index"))))
+                delay = a.get("trigger_delay_median")
+                rows.append(
+                    (
+                        f"{c}: trigger delay, median (ms)",
+                        _fmt(None if delay is None else 1000.0 * delay),
+                    )
+                )
     for key, where in (("ratio_final_sensor", "sensor"), ("ratio_final_patient", "patient")):
         if key in n:
             rows.append((f"integral / RC error 2-norm, last breath, {where}", _fmt(n[key])))
