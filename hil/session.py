@@ -172,6 +172,8 @@ class RunSpec:
             )
         if self.faults is not None and self.faults.fault:
             object.__setattr__(self, "virtual_options", (*self.virtual_options, "--fault/--faults"))
+        if self.ventilation.triggered:
+            self._check_breath_times()
         if self.ventilation.triggered and self.faults is not None:
             if any(f.kind == "rate" for f in self.faults.fault):
                 raise ConfigError(
@@ -179,6 +181,30 @@ class RunSpec:
                     where="--fault rate",
                     accepted="rate changes in the time-cycled mode (--mode pc)",
                 )
+
+    def _check_breath_times(self) -> None:
+        """A triggered mode's backup breath must come after the inspiration and the lockout
+        that follows it (earlier, the breath logic cannot start it, and every breath would be a
+        backup breath at Ti + lockout whatever the rate asked)."""
+        mode, v, ts = self.ventilation, self.scenario.ventilation, self.scenario.ts
+        inspiration = v.inspiratory_time_s
+        if mode.mode == "psv":
+            inspiration = max(inspiration, mode.max_inspiratory_samples(self.scenario) * ts)
+        backup_s = mode.backup_samples(self.scenario) * ts
+        shortest = inspiration + mode.lockout_s
+        if backup_s <= shortest:
+            raise ConfigError(
+                f"a backup period of {backup_s:g} s (60 / {60.0 / backup_s:g} per min) within "
+                f"the inspiration ({inspiration:g} s) and the lockout after it "
+                f"({mode.lockout_s:g} s) of scenario {self.scenario.name}",
+                where="--backup-rate/--trigger-lockout",
+                accepted=f"a backup rate below {60.0 / shortest:.3g} per min at this lockout"
+                + (
+                    f" (or a lockout below {backup_s - inspiration:.3g} s at this rate)"
+                    if backup_s > inspiration
+                    else ""
+                ),
+            )
 
     @property
     def profile(self) -> BreathProfile:

@@ -162,22 +162,40 @@ def resolve_ventilation(args: argparse.Namespace):
     """The :class:`hil.ventilation.VentilationMode` of the options given (the rest defaults)."""
     from hil.ventilation import VentilationMode
 
+    options = (
+        ("flow_trigger_lpm", "trigger_flow"),
+        ("trigger_detector", "trigger_detector"),
+        ("trigger_sigmas", "trigger_sigmas"),
+        ("pressure_trigger_mbar", "trigger_pressure"),
+        ("lockout_s", "trigger_lockout"),
+        ("backup_rate_per_min", "backup_rate"),
+        ("cycle_percent", "cycle_percent"),
+        ("max_inspiratory_s", "max_inspiratory_time"),
+        ("apnoea_s", "apnoea_time"),
+    )
     given = {
         field: getattr(args, option)
-        for field, option in (
-            ("flow_trigger_lpm", "trigger_flow"),
-            ("trigger_detector", "trigger_detector"),
-            ("trigger_sigmas", "trigger_sigmas"),
-            ("pressure_trigger_mbar", "trigger_pressure"),
-            ("lockout_s", "trigger_lockout"),
-            ("backup_rate_per_min", "backup_rate"),
-            ("cycle_percent", "cycle_percent"),
-            ("max_inspiratory_s", "max_inspiratory_time"),
-            ("apnoea_s", "apnoea_time"),
-        )
+        for field, option in options
         if getattr(args, option, None) is not None
     }
-    return VentilationMode(mode=getattr(args, "mode", "pc"), **given)
+    mode = getattr(args, "mode", "pc")
+    # a setting the mode never reads is refused, not silently ignored: none in the time-cycled
+    # mode, the flow cycle's in assist/control (time-cycled too)
+    psv_only = ("cycle_percent", "max_inspiratory_time")
+    unused = [
+        option
+        for field, option in options
+        if field in given and (mode == "pc" or (mode == "pc-ac" and option in psv_only))
+    ]
+    if unused:
+        them = "it" if len(unused) == 1 else "them"
+        raise ConfigError(
+            f"not used in mode {mode}",
+            where=", ".join("--" + o.replace("_", "-") for o in unused),
+            accepted=f"--mode {'psv' if mode == 'pc-ac' else 'pc-ac or psv'} with {them}, "
+            f"or leave {them} out",
+        )
+    return VentilationMode(mode=mode, **given)
 
 
 def add_fault_options(parser: argparse.ArgumentParser) -> None:

@@ -36,10 +36,12 @@ def register(subparsers) -> None:
     parser.add_argument(
         "--controller",
         choices=("both", "rc", "integral", "triggered-rc", "all"),
-        default="both",
-        help="which controller(s) to run: both (integral and the fixed-period RC, default), "
-        "rc, integral, triggered-rc (the RC's memory indexed by the time since each breath's "
-        "start), all (the three)",
+        default=None,
+        help="which controller(s) to run: both (integral and the fixed-period RC; the default "
+        "in --mode pc), rc, integral, triggered-rc (the RC's memory indexed by the time since "
+        "each breath's start), all (the three); default in a triggered mode: integral and "
+        "triggered-rc. The fixed-period RC cannot apply in --mode psv, whose breaths have no "
+        "period",
     )
     parser.add_argument(
         "--breaths",
@@ -135,6 +137,9 @@ def build_run_spec(args: argparse.Namespace):
         for name, given in (
             ("--set", any(not k.startswith("ventilation.") for k in plant_keys)),
             ("--plant", bool(args.plant)),
+            # a patient effort is the simulated lung's: a real patient (or the ASL 5000) makes
+            # its own, and a standalone rig simulates the one `hil bench serve` was given
+            (f"--scenario {args.scenario} (its [effort])", scenario.effort.enabled),
         )
         if given
     )
@@ -167,6 +172,32 @@ def build_run_spec(args: argparse.Namespace):
     return spec
 
 
+def run_controllers(choice: str | None, mode) -> tuple[str, ...]:
+    """The controllers of ``--controller choice`` (None: not given) in ventilation ``mode``.
+
+    Not given: the integral controller and the fixed-period RC in the time-cycled mode, the
+    integral controller and the triggered RC in a triggered one. The fixed-period RC replays its
+    memory every N samples; in pressure support the breaths have no period (cycled on flow, the
+    target held until then), so it is refused there by name.
+    """
+    from drivers.errors import ConfigError
+
+    if choice is None:
+        return ("integral", "triggered-rc") if mode.triggered else ("integral", "rc")
+    controllers = {
+        "both": ("integral", "rc"),
+        "all": ("integral", "rc", "triggered-rc"),
+    }.get(choice, (choice,))
+    if mode.mode == "psv" and "rc" in controllers:
+        raise ConfigError(
+            f"{choice!r} runs the fixed-period RC, which cannot apply in mode psv (breaths "
+            "cycled on the patient's flow have no period for its memory)",
+            where="--controller",
+            accepted="integral or triggered-rc in --mode psv (or leave --controller out: the two)",
+        )
+    return controllers
+
+
 def run_command(args: argparse.Namespace) -> int:
     from hil.design_plots import design_plot_data
     from hil.metrics import convergence_breath
@@ -177,10 +208,7 @@ def run_command(args: argparse.Namespace) -> int:
 
     spec = build_run_spec(args)
     scenario, profile, n_breaths = spec.scenario, spec.profile, spec.n_breaths
-    controllers = {
-        "both": ("integral", "rc"),
-        "all": ("integral", "rc", "triggered-rc"),
-    }.get(args.controller, (args.controller,))
+    controllers = run_controllers(args.controller, spec.ventilation)
     design_path = Path(args.design) if args.design else default_design_path()
     needs_design = any(k != "integral" for k in controllers)
     design = load_run_design(design_path) if needs_design else None
