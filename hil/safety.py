@@ -494,7 +494,8 @@ def _effort_hose_drop(scenario, q0: float, tau: float, leak: float):
     drop = hose.resistance * total + hose.resistance_quadratic * total * np.abs(total)
 
     def hose_drop(window_s: float) -> float:
-        w = min(max(1, round(window_s / ts)), t.size)
+        # the samples 0 .. window_s / Ts after a start (as the passive D(t), taken at t)
+        w = min(round(window_s / ts) + 1, t.size)
         # minimum over every window of w samples lying wholly in the breath's samples
         least = minimum_filter1d(drop, w, axis=1)[:, w // 2 : t.size - (w - 1) // 2]
         return float(least.max())
