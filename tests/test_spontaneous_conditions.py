@@ -125,7 +125,9 @@ def test_the_flow_estimate_is_that_of_the_hose_and_line_the_run_declares():
     hose_flow = spontaneous_breaths(spec, spec.profile, lambda: next(sample)).hose_flow
     run_estimate = np.array([hose_flow(v) for v in y.tolist()])
     nominal = FlowEstimator.from_scenario(base, subtract_leak=False)
-    shipped = np.array([nominal.step(a, b) for a, b in zip(p_out.tolist(), y.tolist())])
+    shipped = np.array(
+        [nominal.step(a, b) for a, b in zip(p_out.tolist(), y.tolist(), strict=True)]
+    )
     assert rms(run_estimate) < 0.015
     assert rms(shipped) > 0.1
 
@@ -211,8 +213,9 @@ def test_trigger_cycle_and_backup_events_are_in_the_record_and_the_report_reads_
 ):
     """A triggered run with an apnoea window (backup breaths, the apnoea alarm, the patient
     triggering again), recorded and read back: one trigger or backup event per breath after the
-    first (and the start that ended the last), one cycle per breath, the apnoea alarm; ``hil report`` gives the run's breaths and
-    aligned errors (it counted 1 breath: only those of the longest breath's length were whole)."""
+    first (and the start that ended the last), one cycle per breath, the apnoea alarm; ``hil
+    report`` gives the run's breaths and aligned errors (it counted 1 breath: only those of the
+    longest breath's length were whole)."""
     from hil.recording import read_run
     from hil.report import key_numbers
 
