@@ -56,6 +56,13 @@ class TriggeredRepetitiveController:
         instead of ``r[k] - y[k]``; the integral loop always acts on ``r[k] - y[k]``. Default:
         the design's preview P (= d + p, 13 samples for the shipped design). 0: the plain
         error.
+    anticipate_after_trigger
+        True (default): a breath whose start was learned against the late target (a triggered
+        one, D > 0) plays, in its last ``P + p_q`` positions, what the memory holds there (the
+        plain per-position update of the Notes). False: it plays 0 there (and keeps 0), since
+        a scheduled breath after it would get that anticipated rise on top of a start learned
+        for no anticipation (see "Scheduled after triggered" in the Notes); what
+        :func:`hil.session.make_controller` builds.
 
     Notes
     -----
@@ -120,6 +127,21 @@ class TriggeredRepetitiveController:
     target itself. Where scheduled and triggered breaths mix, the start of the memory is
     pulled towards two goals, each update a contraction: it stays bounded between them.
 
+    **Scheduled after triggered.** Backup breaths (M long, scheduled) learn a rise anticipated
+    in the memory's last ``P + p_q`` positions and a start that needs no more; a triggered
+    breath learns its start against the late target, a larger push. When a triggered breath
+    runs to M and a backup breath follows, the plain update plays both: the kept anticipation
+    at the end of the triggered breath, then the triggered start in full. On
+    ``pediatric-effort-10`` with 30 % missed efforts (``--set effort.p_missed=0.3``, seeds 0
+    and 2) and on ``pediatric-effort-5`` with four times the sensor noise (seeds 0 to 2) that
+    double push took the airway 12 mbar above IPAP into the safe state (memory output 137
+    mbar at the end of the triggered breath, 137 again at the backup's start, against 107 for
+    a backup after a backup). With ``anticipate_after_trigger=False`` a breath whose start was
+    learned late plays no anticipation: the same runs end with the airway at most 0.9 mbar
+    above IPAP, and a run where no triggered breath reaches M (every shipped benchmark case,
+    seeds 0 to 2) is unchanged sample for sample. The zeroed positions are a reset of kept
+    positions: their deviation is bounded by the goal's, which the argument below allows.
+
     **Stability and convergence for varying lengths.** Let ``W*`` be the memory that
     removes the part of the error that repeats on the time-since-trigger axis,
     ``W* = Q (W* + L e*)``. On a position breath j learns, the deviation ``X = W - W*``
@@ -171,6 +193,7 @@ class TriggeredRepetitiveController:
         first_period_gain: float = DEFAULT_FIRST_PERIOD_GAIN,
         min_trial_samples: int | None = None,
         dead_time_samples: int | None = None,
+        anticipate_after_trigger: bool = True,
     ):
         _configure_memory_loop(
             self, design, gain, u_min, u_max, initial_command, windup_band, first_period_gain
@@ -178,6 +201,9 @@ class TriggeredRepetitiveController:
         if dead_time_samples is None:  # P = d + p: how late a command reaches the measurement
             dead_time_samples = self.preview
         self.dead_time_samples = integer("dead_time_samples", dead_time_samples, minimum=0)
+        if not isinstance(anticipate_after_trigger, bool):
+            raise RCParameterError("anticipate_after_trigger", anticipate_after_trigger, "a bool")
+        self.anticipate_after_trigger = anticipate_after_trigger
         self._w_len = self.preview + 1
         self._clamp_len = self.preview + 2
         self._rt_len = self.preview + self.p_q + 1  # real-time s, for a new breath's prefix
@@ -201,6 +227,9 @@ class TriggeredRepetitiveController:
                 )
         self.min_trial_samples = min_trial
         self.period_samples = m
+        # the last P + p_q positions: what they learn across an M-long breath's end is the
+        # next (scheduled) breath's rise, anticipated (Notes)
+        self._anticipation_from = m - self.preview - self.p_q
         width = m + 2 * self.p_q  # positions -p_q .. M + p_q - 1 of one breath's s
         self._bufs = [np.zeros(width) for _ in range(3)]
         self._wmem = np.zeros(m)
@@ -239,6 +268,7 @@ class TriggeredRepetitiveController:
         self._k = 0
         self._r_hist = [0.0] * (self.dead_time_samples + 1)
         self._delayed = False  # the breath before counts as M long: this one was scheduled
+        self._start_delayed = False  # this breath's start learned against the late target
         self._changed = False
         self._flat = 0
         # Three breaths' s, oldest first: the one before the previous (its s at the same tau is
@@ -300,6 +330,7 @@ class TriggeredRepetitiveController:
         # period, when M is it): the breath before, learned across its end, anticipates its
         # rise, so it learns against the target itself (Notes).
         self._delayed = self.dead_time_samples > 0 and n != m
+        self._start_delayed = self._delayed and not self.anticipate_after_trigger
         # The new breath's s before its start (Q's left edge): contiguous real-time s. Those
         # already written (i < k - P) come from the real-time ring, the last P as they come.
         new[:] = 0.0
@@ -450,6 +481,12 @@ class TriggeredRepetitiveController:
     def _output(self, tau: int, m: int) -> float:
         """w at ``tau`` of this breath: Q s of the previous breath where it learned, else kept."""
         if tau >= m:
+            return 0.0
+        if self._start_delayed and tau >= self._anticipation_from:
+            # This breath's start is learned against the late target (it was triggered): a
+            # scheduled breath after it plays that start in full, so the rise anticipated
+            # here for a scheduled start would come twice (Notes).
+            self._wmem[tau] = 0.0
             return 0.0
         if tau < self._learned_below:
             w = float(np.dot(self._q_rev, self._buf_prev[tau : tau + 2 * self.p_q + 1]))

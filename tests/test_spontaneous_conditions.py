@@ -404,3 +404,67 @@ def test_a_triggered_mode_runs_the_integral_controller_and_the_triggered_rc_by_d
     assert list(json.loads(capsys.readouterr().out)["per_breath"]) == ["integral", "triggered-rc"]
     assert main(argv) == 0  # the sedated mode: as it always was
     assert list(json.loads(capsys.readouterr().out)["per_breath"]) == ["integral", "rc"]
+
+
+# ---- backup breaths among triggered ones ---------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("name", "overrides", "seed"),
+    [
+        ("pediatric-effort-10", {"effort.p_missed": 0.3}, 0),
+        ("pediatric-effort-10", {"effort.p_missed": 0.3}, 2),
+        ("pediatric-effort-5", {"sensor.noise_sigma_mbar": 0.08}, 1),
+    ],
+)
+def test_a_backup_breath_after_a_triggered_one_gets_no_double_push(name, overrides, seed):
+    """Missed efforts (30 %) or a noisy sensor (x4) mix backup breaths into the triggered ones:
+    the triggered RC played a kept anticipated rise at the end of a triggered breath and then
+    that breath's start in full, 12 mbar above IPAP (high_pressure, safe state at 40.7 s
+    on the noisy one). Now it stays within 1.5 mbar of IPAP and runs every breath."""
+    from hil.records import CHANNEL_INDEX
+
+    scenario = with_overrides(get_scenario(name), overrides)
+    spec = RunSpec(scenario, 34, seed=seed, ventilation=PC_AC)
+    result = run_controller(spec, "triggered-rc", load_run_design(None))
+    assert _alarms(result) in ([], [a for a in _alarms(result) if a.endswith("apnoea")])
+    backups = sum(1 - b["triggered"] for b in result.breaths)
+    assert backups >= 3 and len(result.breaths) >= 25
+    measured = result.data[CHANNEL_INDEX["measured"]]
+    assert measured.max() <= scenario.ventilation.ipap_mbar + 1.5
+
+
+def test_anticipate_after_trigger_only_silences_a_late_learned_breaths_last_positions():
+    """The controller two ways, on the same errors: with anticipate_after_trigger False the
+    output differs from the plain update only on the last P + p_q positions of breaths whose
+    start was learned against the late target (started n != M after the one before), where it
+    is 0; with every breath M long (scheduled) the two are identical."""
+    from rc import TriggeredRepetitiveController
+
+    design = load_run_design(None)
+    inf = float("inf")
+    m = 400
+    zone = m - design.preview - design.q_taps.size // 2
+    rng = np.random.default_rng(3)
+    e = rng.normal(size=6 * m)
+    for starts in ([m, 2 * m, 3 * m, 4 * m, 5 * m], [m, 2 * m, 2 * m + 300, 3 * m + 300]):
+        outputs = []
+        for anticipate in (True, False):
+            ctl = TriggeredRepetitiveController(
+                design, m, u_min=-inf, u_max=inf, anticipate_after_trigger=anticipate
+            )
+            w = []
+            for k, err in enumerate(e):
+                if k in starts:
+                    ctl.start_breath()
+                ctl.step(err, 0.0)
+                w.append(ctl.rc_output)
+            outputs.append(np.array(w))
+        plain, silent = outputs
+        if starts[2] == 3 * m:  # all M long: identical
+            np.testing.assert_array_equal(plain, silent)
+            continue
+        # the breath from 2m + 300 (after one of 300 samples: late-learned) reaches M
+        late = np.arange(2 * m + 300 + zone, 3 * m + 300)
+        assert np.all(silent[late] == 0.0) and np.abs(plain[late]).max() > 1e-3
+        np.testing.assert_array_equal(silent[: late[0]], plain[: late[0]])
