@@ -11,7 +11,7 @@ sample):
 ``flow/<ctrl>``          patient and leak flow, L/s (virtual rig)
 ``volume/<ctrl>``        lung volume above rest, L (virtual rig)
 ``timing/<ctrl>``        tick latency past the deadline, ms
-``breath_e2/<ctrl>``     error 2-norm per breath at the sensor and at the patient, mbar
+``breath_e2/<ctrl>``     error 2-norm per breath at sensor and patient, mbar (aligned if triggered)
 ``events``               alarms, faults, freezes (text log)
 ``design/...``           FRFs with their mean and the fit, and |Q(1 - T_i L)| (images), summary
 ``run/metadata``         the run's configuration (markdown)
@@ -253,9 +253,11 @@ class RerunLogger:
         if controller not in self._truth:
             return  # no samples yet: styles unknown
         breath = int(metrics.get("breath", 0))
-        values = [metrics.get("e2_sensor", math.nan)]
+        # a triggered mode's breaths differ in length: their aligned error, as hil run gives it
+        aligned = "e2_aligned_sensor" in metrics
+        values = [metrics.get("e2_aligned_sensor" if aligned else "e2_sensor", math.nan)]
         if self._truth[controller]:
-            values.append(metrics.get("e2_patient", math.nan))
+            values.append(metrics.get("e2_aligned_patient" if aligned else "e2_patient", math.nan))
         self.rec.set_time("time", duration=t)
         self.rec.set_time("breath", sequence=breath)
         self.rec.log(f"breath_e2/{controller}", rr.Scalars(np.asarray(values, dtype=float)))

@@ -215,7 +215,8 @@ def test_trigger_cycle_and_backup_events_are_in_the_record_and_the_report_reads_
     triggering again), recorded and read back: one trigger or backup event per breath after the
     first (and the start that ended the last), one cycle per breath, the apnoea alarm; ``hil
     report`` gives the run's breaths and aligned errors (it counted 1 breath: only those of the
-    longest breath's length were whole)."""
+    longest breath's length were whole); ``hil view`` a marker per event and the aligned error
+    per breath (it plotted the plain 2-norm, which grows with the breath's length)."""
     from hil.recording import read_run
     from hil.report import key_numbers
 
@@ -248,6 +249,18 @@ def test_trigger_cycle_and_backup_events_are_in_the_record_and_the_report_reads_
     summary = (tmp_path / "report" / "summary.md").read_text()
     assert f"| triggered-rc: breaths | {len(breaths)} |" in summary
     assert "breaths triggered / backup" in summary
+    # hil view: a marker per trigger, backup breath, cycle and apnoea; the aligned error per breath
+    pytest.importorskip("rerun")
+    from test_rerun import load_rrd
+
+    rrd = tmp_path / "trc.rrd"
+    assert main(["view", str(record), "--rrd", str(rrd)]) == 0
+    entities = load_rrd(rrd)
+    for kind in ("trigger", "backup_breath", "cycle", "apnoea"):
+        markers = entities[f"/pressure/triggered-rc/{kind}"]["scalars"]
+        assert markers.shape[0] == kinds.count(kind), kind
+    e2 = entities["/breath_e2/triggered-rc"]["scalars"]
+    np.testing.assert_allclose(e2[:, 0], [b["e2_aligned_sensor"] for b in breaths], rtol=1e-6)
 
 
 # ---- signals and two runs at once ----------------------------------------------------------------
@@ -427,7 +440,7 @@ def test_a_backup_breath_after_a_triggered_one_gets_no_double_push(name, overrid
     scenario = with_overrides(get_scenario(name), overrides)
     spec = RunSpec(scenario, 34, seed=seed, ventilation=PC_AC)
     result = run_controller(spec, "triggered-rc", load_run_design(None))
-    assert _alarms(result) in ([], [a for a in _alarms(result) if a.endswith("apnoea")])
+    assert all(a.endswith(" apnoea") for a in _alarms(result)), _alarms(result)
     backups = sum(1 - b["triggered"] for b in result.breaths)
     assert backups >= 3 and len(result.breaths) >= 25
     measured = result.data[CHANNEL_INDEX["measured"]]
