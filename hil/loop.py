@@ -587,6 +587,9 @@ def _triggered_tick(monitor, controller, log, breaths, peep, shift, startup_samp
     ts = log.ts
     record, step, end_breath = log.record, monitor.step, log.end_breath
     start_breath = getattr(controller, "start_breath", None)
+    # pressure support cycles on the patient's flow, at a time no memory can know: the
+    # triggered RC's trial ends at the cycle (rc.TriggeredRepetitiveController.end_inspiration)
+    end_inspiration = getattr(controller, "end_inspiration", None) if cycler.psv else None
     note_breath = getattr(monitor, "breath_started", None)
     apnoea_of = (lambda: monitor.apnoea) if hasattr(monitor, "apnoea") else (lambda: False)
     name = log.controller
@@ -665,6 +668,8 @@ def _triggered_tick(monitor, controller, log, breaths, peep, shift, startup_samp
                     breath += 1
                 elif code == CYCLE:
                     insp_samples[0] = cycler.phase
+                    if end_inspiration is not None:
+                        end_inspiration()
                     event(k, code, y)
             if code == TRIGGER or code == BACKUP:
                 current_kind[0] = code

@@ -241,6 +241,7 @@ class TriggeredRepetitiveController:
         self._delayed = False  # the breath before counts as M long: this one was scheduled
         self._changed = False
         self._flat = 0
+        self._trial_end = -1  # tau at which end_inspiration() ended this breath's trial (-1: none)
         # Three breaths' s, oldest first: the one before the previous (its s at the same tau is
         # what a clamped sample replays), the previous (what this breath's memory plays), this.
         self._buf_pp, self._buf_prev, self._buf_cur = self._bufs
@@ -276,14 +277,16 @@ class TriggeredRepetitiveController:
         if n <= 0:
             return
         m, p_q, preview = self.period_samples, self.p_q, self.preview
+        trial = self._trial_end if self._trial_end >= 0 else n
+        self._trial_end = -1
         if not self._cur_learnable:  # the memory was cleared during this breath
             learned = 0
-        elif n == m:
+        elif n == m and trial == n:
             learned = m  # learned across its end, as the fixed RC (Notes)
         elif n < self.min_trial_samples:
             learned = 0
         else:
-            learned = min(max(n - preview - p_q, 0), m)
+            learned = min(max(trial - preview - p_q, 0), m)
         if learned:
             new = self._buf_pp
             self._buf_pp, self._t_pp, self._n_pp = self._buf_prev, self._t_prev, self._n_prev
@@ -309,6 +312,24 @@ class TriggeredRepetitiveController:
         self._changed = False
         self._flat = 0
         self.breaths_started += 1
+
+    def end_inspiration(self) -> None:
+        """The breath's inspiration ends at the next :meth:`step`, at a time the memory could not
+        know (pressure support, cycled on the patient's flow): its trial ends there.
+
+        From that step to the next :meth:`start_breath` the memory outputs 0 (the integral loop
+        alone follows the fall and the expiration), and the breath teaches only the positions
+        whose learning window closed before it, ``tau < tau_c - P - p_q`` (``tau_c`` the time
+        since the start of that step); the rest of the memory is kept. Why: a memory that
+        learned the fall at one breath's cycle plays it at the same time since the trigger in
+        the next, before that breath's cycle; the pressure then drops early, the patient's flow
+        with it, and a flow-cycled breath cycles sooner (the next sooner still: measured on
+        ``adult-effort-10`` in ``psv``, 28 to 81 % asynchrony and inspirations down to 0.24
+        s, against 0 to 9 % with the integral controller). A second call in the same breath
+        does nothing.
+        """
+        if self._trial_end < 0:
+            self._trial_end = self._k - self._t_cur
 
     def set_period(self, period_samples: int, policy: Literal["clear", "keep"] = "clear") -> None:
         """A new memory length M (the backup rate or the expected breath changed).
@@ -449,7 +470,7 @@ class TriggeredRepetitiveController:
 
     def _output(self, tau: int, m: int) -> float:
         """w at ``tau`` of this breath: Q s of the previous breath where it learned, else kept."""
-        if tau >= m:
+        if tau >= m or self._trial_end >= 0:
             return 0.0
         if tau < self._learned_below:
             w = float(np.dot(self._q_rev, self._buf_prev[tau : tau + 2 * self.p_q + 1]))
