@@ -391,3 +391,96 @@ def asynchrony_from_samples(
         else math.nan,
         "trigger_delays": np.array(delays),
     }
+
+
+def cycle_timing(
+    p_mus: np.ndarray,
+    onset: np.ndarray,
+    triggers: np.ndarray,
+    cycles: np.ndarray,
+    ts: float,
+) -> dict:
+    """When each triggered breath's inspiration ended, against the patient's effort (the truth).
+
+    For every synchronous trigger (the first inside an effort, as :class:`AsynchronyTracker`
+    counts them) the first cycle after it is judged against that effort's *neural end*, the
+    last sample at its peak muscle pressure (where the muscle starts to relax: the end of the
+    neural inspiration), and its *end*, the first sample after the peak with Pmus back at 0
+    (<= :data:`EFFORT_ACTIVE_MBAR`), or the next effort's onset.
+
+    - ``premature``: the cycle came before the neural end (the patient still pulling at the
+      peak: the effort goes on into the expiration, where it can trigger again);
+    - ``delayed``: the cycle came after the effort's end (the patient has stopped, the
+      ventilator still inflates);
+    - in between (during the relaxation) the cycle is synchronous.
+
+    Parameters
+    ----------
+    p_mus, onset
+        Muscle pressure (mbar) and effort-onset indicator (1 at an onset) per tick, shape (n,).
+    triggers, cycles
+        Tick indices at which triggered breaths start and inspirations end (the cycle events).
+    ts
+        Sample time, s.
+
+    Returns
+    -------
+    dict
+        ``judged`` (synchronous triggers with a cycle), ``premature``, ``delayed``,
+        ``cycling_asynchrony`` ((premature + delayed) / judged x 100, %; None if none judged),
+        ``cycle_delays`` (s, cycle minus neural end, one per judged breath: > 0 late),
+        ``cycle_to_effort_end`` (s, cycle minus the effort's end), and the median, 5th and
+        95th percentiles of ``cycle_delays`` (``cycle_delay_median``, ``_p05``, ``_p95``).
+    """
+    p_mus = np.asarray(p_mus, dtype=float)
+    n = p_mus.size
+    onsets = np.flatnonzero(np.asarray(onset) > 0.5)
+    cycles = np.sort(np.asarray(cycles, dtype=int))
+    delays, to_end = [], []
+    premature = delayed = 0
+    seen: set[int] = set()
+    for t in np.sort(np.asarray(triggers, dtype=int)):
+        i = int(np.searchsorted(onsets, t, side="right")) - 1
+        if i < 0 or i in seen:
+            continue  # before every effort, or a double trigger
+        o = int(onsets[i])
+        nxt = int(onsets[i + 1]) if i + 1 < onsets.size else n
+        seg = p_mus[o:nxt]
+        peak = float(seg.max()) if seg.size else 0.0
+        if not peak > EFFORT_ACTIVE_MBAR:
+            continue
+        # the last sample at the peak (to rounding: the hold's last sample may be the
+        # release's first, 1 - 1e-16 of it)
+        top = int(np.flatnonzero(seg >= peak * (1.0 - 1e-9))[-1])
+        rest = np.flatnonzero(~(seg[top:] > EFFORT_ACTIVE_MBAR))
+        if rest.size:
+            end = o + top + int(rest[0])
+        elif nxt < n:
+            end = nxt
+        else:
+            continue  # the effort runs past the record
+        if t >= end:
+            continue  # an auto-trigger
+        seen.add(i)
+        j = int(np.searchsorted(cycles, t, side="right"))
+        if j == cycles.size:
+            continue
+        c = int(cycles[j])
+        neural_end = o + top
+        delays.append((c - neural_end) * ts)
+        to_end.append((c - end) * ts)
+        premature += c < neural_end
+        delayed += c > end
+    d = np.array(delays)
+    judged = int(d.size)
+    return {
+        "judged": judged,
+        "premature": int(premature),
+        "delayed": int(delayed),
+        "cycling_asynchrony": 100.0 * (premature + delayed) / judged if judged else None,
+        "cycle_delays": d,
+        "cycle_to_effort_end": np.array(to_end),
+        "cycle_delay_median": float(np.median(d)) if judged else None,
+        "cycle_delay_p05": float(np.percentile(d, 5)) if judged else None,
+        "cycle_delay_p95": float(np.percentile(d, 95)) if judged else None,
+    }

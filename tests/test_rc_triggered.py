@@ -303,6 +303,36 @@ def test_a_short_breath_keeps_the_memory_it_did_not_reach():
     assert np.abs(w_next[:edge] - w_short[:edge]).max() > 1e-3  # learned from the short one
 
 
+def test_a_breath_cycled_early_teaches_what_it_had_before_its_cycle():
+    """Pressure support: ``end_inspiration()`` at tau_c silences the memory for the rest of the
+    breath, and the breath teaches exactly what a breath of tau_c samples would have (the
+    positions whose learning window closed before the cycle; the rest kept)."""
+    rng = np.random.default_rng(5)
+    m, tau_c, n = 300, 200, 280
+    warm = rng.normal(size=4 * m)
+    breath, after = rng.normal(size=n), rng.normal(size=m)
+    ws, w_cycled = [], None
+    for cycled in (False, True):
+        ctl = TriggeredRepetitiveController(DESIGN, m, u_min=-INF, u_max=INF)
+        drive(ctl, warm, [m, 2 * m, 3 * m])
+        ctl.start_breath()
+        if cycled:  # n samples, the inspiration ended at tau_c
+            _, w1, _ = drive(ctl, breath[:tau_c])
+            ctl.end_inspiration()
+            _, w2, _ = drive(ctl, breath[tau_c:])
+            ctl.end_inspiration()  # a second call in the same breath does nothing
+            w_cycled = np.concatenate([w1, w2])
+        else:  # a breath of tau_c samples
+            _, w_short, _ = drive(ctl, breath[:tau_c])
+        ctl.start_breath()
+        assert ctl.breaths_learned == 5
+        _, w, _ = drive(ctl, after)
+        ws.append(w)
+    np.testing.assert_array_equal(w_cycled[:tau_c], w_short)  # the same up to the cycle
+    assert np.all(w_cycled[tau_c:] == 0.0) and np.abs(w_short).max() > 0.1  # then silent
+    np.testing.assert_array_equal(ws[0], ws[1])  # and the next breath plays the same
+
+
 def test_beyond_the_memory_the_integral_loop_acts_alone():
     m = 100
     ctl = TriggeredRepetitiveController(DESIGN, m, u_min=-INF, u_max=INF)

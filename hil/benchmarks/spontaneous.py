@@ -59,6 +59,7 @@ FLOOR_BREATHS = (10, 30)
 # ``ramp`` detector runs the one default setting on every patient (its threshold adapts to the
 # noise it measures).
 TRIGGER_LPM = {"adult": 5.0, "pediatric": 2.0, "baby": 2.0}
+_MODE_TITLE = {"pc-ac": "assist/control PC", "psv": "pressure support"}
 TARGET_VS_INTEGRAL = 3.0
 TARGET_VS_RC = 2.0
 TARGET_DELAY_S = 0.1
@@ -99,35 +100,116 @@ def register(subparsers) -> None:
         help="flow trigger: ramp (default: the one default setting on every patient) or level "
         "(the former rule, at 5 L/min on the adult and 2 on the others)",
     )
+    parser.add_argument(
+        "--mode",
+        choices=("pc-ac", "psv"),
+        default="pc-ac",
+        help="pc-ac (default: assist/control, time-cycled) or psv (pressure support, cycled on "
+        "flow; adds the cycle timing against the effort truth)",
+    )
+    parser.add_argument(
+        "--cycle-percent",
+        type=float,
+        default=None,
+        metavar="P",
+        help="psv: cycle off at P %% of peak flow (default: the mode's, 25)",
+    )
     parser.add_argument("--no-floor", action="store_true", help="skip the zero-variability runs")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(handler=spontaneous_command)
 
 
-def _mode(patient: str, detector: str = "ramp"):
-    """The benchmark's ventilation: assist/control with the default trigger settings (the
-    ``level`` detector: its per-patient threshold, :data:`TRIGGER_LPM`)."""
+def _mode(patient: str, detector: str = "ramp", mode: str = "pc-ac", cycle_percent=None):
+    """The benchmark's ventilation: assist/control (or pressure support, ``mode="psv"``, cycled
+    at ``cycle_percent`` of peak flow, None: the mode's default) with the default trigger
+    settings (the ``level`` detector: its per-patient threshold, :data:`TRIGGER_LPM`)."""
     from hil.ventilation import VentilationMode
 
+    extra = {} if cycle_percent is None else {"cycle_percent": cycle_percent}
     if detector == "level":
         return VentilationMode(
-            mode="pc-ac", trigger_detector="level", flow_trigger_lpm=TRIGGER_LPM[patient]
+            mode=mode,
+            trigger_detector="level",
+            flow_trigger_lpm=TRIGGER_LPM[patient],
+            **extra,
         )
-    return VentilationMode(mode="pc-ac", trigger_detector=detector)
+    return VentilationMode(mode=mode, trigger_detector=detector, **extra)
 
 
 def _run(
-    scenario, patient, kind, design, seed, n_periods, keep=False, rise_time_s=None, detector="ramp"
+    scenario,
+    patient,
+    kind,
+    design,
+    seed,
+    n_periods,
+    keep=False,
+    rise_time_s=None,
+    detector="ramp",
+    ventilation=None,
 ):
-    """One controller's run; (result, fault message or None)."""
+    """One controller's run; (result, fault message or None). ``ventilation``: the mode
+    (default :func:`_mode` of the patient and detector)."""
     from drivers.errors import SafetyFault
     from hil.session import RunSpec, run_controller
 
-    spec = RunSpec(scenario, n_periods, seed, rise_time_s, ventilation=_mode(patient, detector))
+    mode = _mode(patient, detector) if ventilation is None else ventilation
+    spec = RunSpec(scenario, n_periods, seed, rise_time_s, ventilation=mode)
     try:
         return run_controller(spec, kind, design, keep_samples=keep), None
     except SafetyFault as exc:
         return exc.run_result, str(exc)
+
+
+def max_periods(scenario, mode, breaths: int = B30[1]) -> int:
+    """The nominal periods within which a run that does not fault completes ``breaths``
+    breaths: every breath starts at most one backup period after the one before (a trigger,
+    or the backup breath), so ``breaths`` of them end within ``breaths`` backup periods; plus
+    one period for the start-up's share. The cap of :func:`_run_until`."""
+    backup = mode.backup_samples(scenario)
+    return math.ceil(breaths * backup / scenario.samples_per_breath) + 1
+
+
+def _run_until(scenario, patient, kind, design, seed, keep, rise, detector, ventilation):
+    """A run of :data:`N_PERIODS` nominal periods; if it completes fewer than the breath-30
+    window's breaths without a fault, the run again for :func:`max_periods` (the same seed:
+    the same patient, the first periods unchanged), so that it has 30 breaths or has faulted,
+    and cannot go on for ever. Returns (result, fault, periods run)."""
+    result, fault = _run(
+        scenario, patient, kind, design, seed, N_PERIODS, keep, rise, detector, ventilation
+    )
+    periods = N_PERIODS
+    if fault is None and len(result.breaths) < B30[1]:
+        periods = max_periods(scenario, ventilation)
+        result, fault = _run(
+            scenario, patient, kind, design, seed, periods, keep, rise, detector, ventilation
+        )
+    return result, fault, periods
+
+
+def _fault_breath(result, fault) -> int | None:
+    """The breath (from 1) in which a faulted run faulted: the one after its last complete one."""
+    return None if fault is None else len(result.breaths) + 1
+
+
+def compared_breaths(n_completed: int, fault: bool) -> tuple[int, int] | None:
+    """The breaths (from 1, inclusive) on which the fixed-period RC is compared with the
+    triggered RC: the breath-30 window :data:`B30` for a run that completed it; for a run that
+    faulted, its last completed breaths that learned (breath 1 is the integral loop alone in
+    both RCs), at most as many as the B30 window holds; None if it faulted before it
+    completed one (in breath 1 or 2)."""
+    lo, hi = B30
+    if not fault and n_completed >= hi:
+        return (lo, hi)
+    if n_completed < 2:
+        return None
+    return (max(2, n_completed - (hi - lo)), n_completed)
+
+
+def _mean_over(values, breaths) -> float | None:
+    if breaths is None or len(values) < breaths[1]:
+        return None
+    return float(np.mean(values[breaths[0] - 1 : breaths[1]]))
 
 
 def _b30(values: np.ndarray) -> float | None:
@@ -221,6 +303,8 @@ def run_case(
     floor: bool = True,
     rise_time_s=None,
     detector: str = "ramp",
+    mode: str = "pc-ac",
+    cycle_percent: float | None = None,
 ) -> dict:
     from hil.metrics import asynchrony_summary
     from virtual_bench.scenarios import get_scenario, with_overrides
@@ -235,7 +319,11 @@ def run_case(
         "amplitude_mbar": amplitude,
         "seed": seed,
         "rise_time_s": rise,
+        "mode": mode,
     }
+    ventilation = _mode(patient, detector, mode, cycle_percent)
+    if mode == "psv":
+        case["cycle_percent"] = ventilation.cycle_percent
     from hil.session import profile_for
 
     profile = profile_for(scenario, rise)
@@ -247,15 +335,26 @@ def run_case(
             profile, scenario.blower.dead_time_samples + scenario.hose.delay_samples + 1
         ),
     }
+    psv = mode == "psv"
     for kind in CONTROLLERS:
-        result, fault = _run(
-            scenario, patient, kind, design, seed, N_PERIODS, kind == "integral", rise, detector
+        result, fault, periods = _run_until(
+            scenario,
+            patient,
+            kind,
+            design,
+            seed,
+            kind == "integral" or psv,
+            rise,
+            detector,
+            ventilation,
         )
         e_s = result.metric("e2_aligned_sensor") if len(result.breaths) else np.empty(0)
         e_p = result.metric("e2_aligned_patient") if len(result.breaths) else np.empty(0)
         summary = asynchrony_summary(result.breaths)
         case[kind] = {
             "fault": fault,
+            "fault_breath": _fault_breath(result, fault),
+            "periods": periods,
             "breaths": len(result.breaths),
             "e2_aligned_sensor": e_s.tolist(),
             "e2_aligned_patient": e_p.tolist(),
@@ -272,12 +371,23 @@ def run_case(
             "ptp_trigger_median": summary.get("ptp_trigger_median"),
             "alarms": sorted({e.kind for e in result.events if e.severity != "info"}),
         }
+        if psv:
+            case[kind].update(_cycling(result))
         if kind == "integral":
             case["floor_decomposition"] = decomposition_floor(result, n_nominal)
     if floor:
         still = with_overrides(scenario, {"effort.rate_cv": 0.0, "effort.amplitude_cv": 0.0})
         result, fault = _run(
-            still, patient, "triggered-rc", design, seed, N_PERIODS, False, rise, detector
+            still,
+            patient,
+            "triggered-rc",
+            design,
+            seed,
+            N_PERIODS,
+            False,
+            rise,
+            detector,
+            ventilation,
         )
         e_s = result.metric("e2_aligned_sensor") if len(result.breaths) else np.empty(0)
         e_p = result.metric("e2_aligned_patient") if len(result.breaths) else np.empty(0)
@@ -294,7 +404,48 @@ def run_case(
     case["ratio_integral_trc"] = ratio(i["b30_sensor"], trc["b30_sensor"])
     case["ratio_rc_trc"] = ratio(rc["b30_sensor"], trc["b30_sensor"])
     case["ratio_integral_trc_patient"] = ratio(i["b30_patient"], trc["b30_patient"])
+    # the fixed RC against the triggered RC on the same breaths: breaths 26-30, or, where the
+    # fixed RC faulted, its last completed learned breaths (compared_breaths)
+    window = compared_breaths(rc["breaths"], rc["fault"] is not None)
+    case["rc_compared_breaths"] = list(window) if window else None
+    for where in ("sensor", "patient"):
+        rc[f"compared_{where}"] = _mean_over(rc[f"e2_aligned_{where}"], window)
+        trc[f"compared_{where}"] = _mean_over(trc[f"e2_aligned_{where}"], window)
+    case["ratio_rc_trc_compared"] = ratio(rc["compared_sensor"], trc["compared_sensor"])
     return case
+
+
+def _cycling(result) -> dict:
+    """Pressure support's cycle timing against the effort truth (:func:`hil.metrics.cycle_timing`),
+    from a run's kept samples and its trigger and cycle events; delays in s."""
+    from hil.metrics import cycle_timing
+
+    ts = result.ts
+    ticks = {
+        kind: np.array([round(e.t / ts) for e in result.events if e.kind == kind], dtype=int)
+        for kind in ("trigger", "cycle")
+    }
+    timing = cycle_timing(
+        result.channel("p_mus"),
+        result.channel("effort_onset"),
+        ticks["trigger"],
+        ticks["cycle"],
+        ts,
+    )
+    to_end = timing["cycle_to_effort_end"]
+    return {
+        "cycling_judged": timing["judged"],
+        "cycling_premature": timing["premature"],
+        "cycling_delayed": timing["delayed"],
+        "cycling_asynchrony": timing["cycling_asynchrony"],
+        "cycle_delay_median": timing["cycle_delay_median"],
+        "cycle_delay_p05": timing["cycle_delay_p05"],
+        "cycle_delay_p95": timing["cycle_delay_p95"],
+        "cycle_to_effort_end_median": float(np.median(to_end)) if to_end.size else None,
+        "inspiratory_s_median": (
+            float(np.median(result.metric("inspiratory_s"))) if len(result.breaths) else None
+        ),
+    }
 
 
 def safety_case(
@@ -336,6 +487,22 @@ def safety_case(
     }
 
 
+def _beats_fixed_rc(case: dict) -> bool:
+    """The 2x line against the fixed-period RC, for one case. A fixed RC that completed 30
+    breaths: its mean aligned error over breaths 26-30 at least :data:`TARGET_VS_RC` times the
+    triggered RC's. One that faulted (the safe state: the blower off, the patient without
+    support): the same ratio over its last completed learned breaths against the triggered
+    RC's same breaths (:func:`compared_breaths`); a fault before it completed a learned breath
+    leaves nothing to compare and counts as beaten (the triggered RC ran the same patient
+    through breath 30 without one: a safe state is worse than any error)."""
+    rc = case["rc"]
+    if rc["fault"] is None:
+        return (case["ratio_rc_trc"] or 0) >= TARGET_VS_RC
+    if case["rc_compared_breaths"] is None:
+        return case["triggered-rc"]["fault"] is None
+    return (case["ratio_rc_trc_compared"] or 0) >= TARGET_VS_RC
+
+
 def _targets(cases: list[dict]) -> dict:
     ok = [c for c in cases if not any(c[k]["fault"] for k in CONTROLLERS if k != "rc")]
 
@@ -347,9 +514,7 @@ def _targets(cases: list[dict]) -> dict:
         "triggered_rc_3x_below_integral_b30": all_of(
             lambda c: (c["ratio_integral_trc"] or 0) >= TARGET_VS_INTEGRAL
         ),
-        "triggered_rc_2x_below_fixed_rc_b30": all_of(
-            lambda c: c["rc"]["fault"] is not None or (c["ratio_rc_trc"] or 0) >= TARGET_VS_RC
-        ),
+        "triggered_rc_2x_below_fixed_rc_b30": all_of(_beats_fixed_rc),
         "asynchrony_no_worse_than_integral": all_of(
             lambda c: (
                 (c["triggered-rc"]["asynchrony_index"] or 0)
@@ -386,6 +551,13 @@ def spontaneous_command(args: argparse.Namespace) -> int:
         raise ConfigError(
             f"{args.rise_times!r}", where="--rise-times", accepted="comma-separated s, 0 to 0.5"
         )
+    if args.cycle_percent is not None and args.mode != "psv":
+        raise ConfigError(
+            f"{args.cycle_percent:g} % in mode {args.mode}",
+            where="--cycle-percent",
+            accepted="a cycle percentage with --mode psv",
+        )
+    _mode(patients[0], args.trigger_detector, args.mode, args.cycle_percent)  # refuses by name
     design = load_run_design(args.design)
     seeds = [args.seed0 + i for i in range(args.seeds)]
     started = time.perf_counter()
@@ -406,6 +578,8 @@ def spontaneous_command(args: argparse.Namespace) -> int:
                                 floor=not args.no_floor,
                                 rise_time_s=rise,
                                 detector=args.trigger_detector,
+                                mode=args.mode,
+                                cycle_percent=args.cycle_percent,
                             )
                         )
                         bar.advance(1)
@@ -425,11 +599,19 @@ def spontaneous_command(args: argparse.Namespace) -> int:
                         bar.advance(1)
     out = {
         "design": args.design or "shipped default",
-        "mode": dataclasses.asdict(_mode("pediatric", args.trigger_detector))
+        "mode": dataclasses.asdict(
+            _mode("pediatric", args.trigger_detector, args.mode, args.cycle_percent)
+        )
         | ({"flow_trigger_lpm": TRIGGER_LPM} if args.trigger_detector == "level" else {}),
         "b30": f"mean of breaths {B30[0]}-{B30[1]}",
         "error_definition": "aligned error: RMS over the breath of (target restarted at the "
         "breath's start - pressure) x sqrt(N nominal), mbar; at the sensor and at the patient",
+        "run_length": f"{N_PERIODS} nominal periods; a run with fewer than {B30[1]} breaths "
+        "and no fault is run again until it has them (at most max_periods: "
+        f"{B30[1]} backup periods)",
+        "fixed_rc_comparison": "breaths 26-30; where the fixed RC faulted, its last completed "
+        "learned breaths against the triggered RC's same breaths (rc_compared_breaths); a fault "
+        "before any learned breath completed counts as the triggered RC 2x below",
         "seconds": time.perf_counter() - started,
         "targets": {
             f"rise {1000 * r:g} ms": _targets([c for c in cases if c["rise_time_s"] == r])
@@ -449,18 +631,87 @@ def _fmt(value, digits: int = 1) -> str:
     return "-" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
 
 
+def _rc_ratio_text(case: dict) -> str:
+    """The fixed RC / triggered RC column: over breaths 26-30, or over the breaths a faulted
+    fixed RC completed (named), or "-" where there were none."""
+    window = case.get("rc_compared_breaths")
+    if case["rc"]["fault"] is None:
+        return _fmt(case["ratio_rc_trc"], 2)
+    if window is None:
+        return "-"
+    return f"{_fmt(case['ratio_rc_trc_compared'], 2)} (b{window[0]}-{window[1]})"
+
+
+def _print_cycling(console, cases: list[dict]) -> None:
+    from rich.markup import escape
+    from rich.table import Table
+
+    table = Table(
+        title=escape(
+            "Pressure support cycling against the effort truth, integral / triggered RC: "
+            "cycle delay = cycle - the effort's neural end (its last sample at peak Pmus), ms, "
+            "median [p5, p95]; premature: before the neural end; delayed: after Pmus is back "
+            "at 0"
+        ),
+        title_justify="left",
+    )
+    for col in (
+        "scenario",
+        "seed",
+        "cycle %",
+        "judged",
+        "premature",
+        "delayed",
+        "cycling async. %",
+        "cycle delay I",
+        "cycle delay TRC",
+        "to effort end I / TRC",
+        "Ti median s",
+    ):
+        table.add_column(col, justify="right")
+
+    def ms(x, key):
+        v = x.get(key)
+        return _fmt(None if v is None else 1000 * v, 0)
+
+    for c in cases:
+        i, trc = c["integral"], c["triggered-rc"]
+        both = (i, trc)
+        table.add_row(
+            c["scenario"],
+            str(c["seed"]),
+            _fmt(c.get("cycle_percent"), 0),
+            " / ".join(str(x.get("cycling_judged", "-")) for x in both),
+            " / ".join(str(x.get("cycling_premature", "-")) for x in both),
+            " / ".join(str(x.get("cycling_delayed", "-")) for x in both),
+            " / ".join(_fmt(x.get("cycling_asynchrony")) for x in both),
+            *(
+                f"{ms(x, 'cycle_delay_median')} [{ms(x, 'cycle_delay_p05')}, "
+                f"{ms(x, 'cycle_delay_p95')}]"
+                for x in both
+            ),
+            " / ".join(ms(x, "cycle_to_effort_end_median") for x in both),
+            " / ".join(_fmt(x.get("inspiratory_s_median"), 2) for x in both),
+        )
+    console.print(table)
+
+
 def _print(out: dict) -> None:
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
     console = Console()
     if not console.is_terminal:
         console = Console(width=200)
     table = Table(
-        title="Spontaneous breathing, assist/control PC: aligned error at the sensor, mean of "
-        f"breaths {B30[0]}-{B30[1]}, mbar [at the patient]; asynchrony index %; trigger "
-        "delay median ms (effort onset to trigger; rise delay: onset to the airway pressure "
-        "at PEEP + 10 %)",
+        title=escape(
+            f"Spontaneous breathing, {_MODE_TITLE[out['mode']['mode']]}: aligned error at the "
+            f"sensor, mean of breaths {B30[0]}-{B30[1]}, mbar [at the patient]; the fixed RC "
+            "that faulted: the breath it faulted in, and RC/TRC over the learned breaths it "
+            "completed (bA-B); asynchrony index %; trigger delay median ms (effort onset to "
+            "trigger; rise delay: onset to the airway pressure at PEEP + 10 %)"
+        ),
         title_justify="left",
     )
     for col in (
@@ -490,10 +741,12 @@ def _print(out: dict) -> None:
             f"{1000 * c['rise_time_s']:g}",
             str(c["seed"]),
             f"{_fmt(i['b30_sensor'])} [{_fmt(i['b30_patient'])}]",
-            "fault" if rc["fault"] else f"{_fmt(rc['b30_sensor'])} [{_fmt(rc['b30_patient'])}]",
+            f"fault in b{rc['fault_breath']}"
+            if rc["fault"]
+            else f"{_fmt(rc['b30_sensor'])} [{_fmt(rc['b30_patient'])}]",
             f"{_fmt(trc['b30_sensor'])} [{_fmt(trc['b30_patient'])}]",
             _fmt(c["ratio_integral_trc"], 2),
-            "-" if rc["fault"] else _fmt(c["ratio_rc_trc"], 2),
+            _rc_ratio_text(c),
             f"{_fmt(fd['sensor'])} [{_fmt(fd['patient'])}]",
             f"{_fmt(c['floor_causal']['sensor'])} [{_fmt(c['floor_causal']['patient'])}]",
             f"{_fmt(fz.get('b30_sensor'))} [{_fmt(fz.get('b30_patient'))}]" if fz else "-",
@@ -520,6 +773,8 @@ def _print(out: dict) -> None:
             or "-",
         )
     console.print(table)
+    if any(c.get("mode") == "psv" for c in out["cases"]):
+        _print_cycling(console, out["cases"])
     if out["safety"]:
         table = Table(
             title="Long runs: alarms (a disconnection or occlusion is false)", title_justify="left"
