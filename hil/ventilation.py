@@ -17,6 +17,14 @@ Three modes, chosen once per run (:class:`VentilationMode`, ``hil run --mode``):
     (the expiratory trigger), or the maximum inspiratory time passes; then it falls to PEEP over
     the fall time. No trigger within the backup period is a backup breath (time-cycled, as
     ``pc-ac``), and after an apnoea alarm every breath is one until the patient triggers again.
+    The cycle comes at a time no memory can know: at every cycle the loop ends the triggered
+    RC's trial (:meth:`rc.TriggeredRepetitiveController.end_inspiration`: its memory silent to
+    the next breath, learning only what came before the cycle). A memory that learned the fall
+    at one breath's cycle and played it before the next one's made the flow fall early and the
+    breath cycle sooner, breath after breath (``adult-effort-10``: 28 to 81 % asynchrony over
+    seeds 0 to 4, against 0 to 9 % with the integral loop; with the trial ended, 0 to 11 %).
+    Cycle timing against the effort truth: :func:`hil.metrics.cycle_timing`, ``hil benchmark
+    spontaneous --mode psv``.
 
 Triggering, from what the bench measures (a pilot-line pressure sensor and the blower's status;
 no flow sensor), in the expiratory phase only, after the lockout (refractory time) that follows

@@ -9,6 +9,34 @@ per-patient thresholds, :data:`TRIGGER_LPM`, for comparison). The
 integral controller, the paper's fixed-period RC and the triggered RC
 (:class:`rc.TriggeredRepetitiveController`) run on the same patients and seeds.
 
+Run length: :data:`N_PERIODS` nominal periods. A run that completes fewer than 30 breaths without
+a fault (the fixed-period RC on ``adult-effort-10``: its misplaced memory makes efforts
+ineffective, and backup breaths come at 2/3 of the rate) is run again, same seed, for
+:func:`max_periods` (46 on the shipped scenarios): every breath starts at most one backup period
+after the one before, so that many periods hold 30 breaths; a run cannot go on for ever. The
+first periods of the longer run are the shorter one's (tested), so the runs that had 30 breaths
+keep every figure. ``periods`` in each controller's JSON says which length ran.
+
+The fixed-period RC against the triggered RC (``ratio_rc_trc``: breaths 26-30). A fixed RC that
+trips a safety limit (the safe state: blower off) reports the breath it faulted in
+(``fault_breath``) and is compared on what it completed: the mean aligned error of its last
+completed *learned* breaths (from breath 2; breath 1 is the integral loop alone in both RCs),
+at most five, against the triggered RC's same breaths (``rc_compared_breaths``,
+``ratio_rc_trc_compared``; for a run that completed 30 breaths these are breaths 26-30 and the
+two ratios agree). "2x below" (``triggered_rc_2x_below_fixed_rc_b30``) then means: the ratio
+over breaths 26-30 at least 2 where the fixed RC ran 30 breaths; where it faulted, the ratio over
+its completed learned breaths at least 2; and where it faulted before completing one (in breath
+1 or 2) there is nothing to compare: it counts as beaten if the triggered RC ran the same
+patient without a fault (a safe state is a worse outcome than any tracking error). The count of
+cases judged each way is in ``fixed_rc_comparisons``.
+
+Pressure support (``--mode psv``, ``--cycle-percent``): the same cases in ``psv`` (triggered as
+``pc-ac``, the target held at IPAP until the estimated flow falls below the cycle percentage of
+its peak), with the cycle timing of every synchronous breath against the effort truth
+(:func:`hil.metrics.cycle_timing`): the cycle delay from the effort's neural end (its last sample
+at peak muscle pressure), premature cycles (before it) and delayed ones (after the muscle
+pressure is back at 0), per controller.
+
 Reported per case (patient x effort x seed), per controller: the aligned error at the sensor and at
 the patient (:func:`hil.metrics.aligned_error`; "b30": the mean over breaths 26-30, one breath
 alone varies with its effort), the ratios integral / triggered RC and fixed RC / triggered RC, the
@@ -503,6 +531,21 @@ def _beats_fixed_rc(case: dict) -> bool:
     return (case["ratio_rc_trc_compared"] or 0) >= TARGET_VS_RC
 
 
+def _comparisons(cases: list[dict]) -> dict[str, int]:
+    """How many cases the fixed RC was compared with the triggered RC on each footing."""
+    on_b30 = sum(c["rc"]["fault"] is None for c in cases)
+    before_fault = sum(
+        c["rc"]["fault"] is not None and c["rc_compared_breaths"] is not None for c in cases
+    )
+    return {
+        "breaths_26_30": on_b30,
+        "completed_learned_breaths_before_a_fault": before_fault,
+        "fault_before_a_learned_breath": len(cases) - on_b30 - before_fault,
+        "ratio_at_least_2": sum(_beats_fixed_rc(c) for c in cases),
+        "cases": len(cases),
+    }
+
+
 def _targets(cases: list[dict]) -> dict:
     ok = [c for c in cases if not any(c[k]["fault"] for k in CONTROLLERS if k != "rc")]
 
@@ -615,6 +658,10 @@ def spontaneous_command(args: argparse.Namespace) -> int:
         "seconds": time.perf_counter() - started,
         "targets": {
             f"rise {1000 * r:g} ms": _targets([c for c in cases if c["rise_time_s"] == r])
+            for r in rises
+        },
+        "fixed_rc_comparisons": {
+            f"rise {1000 * r:g} ms": _comparisons([c for c in cases if c["rise_time_s"] == r])
             for r in rises
         },
         "cases": cases,
@@ -820,5 +867,13 @@ def _print(out: dict) -> None:
         console.print(
             f"targets at {rise}: "
             + ", ".join(f"{k} {'PASS' if v else 'FAIL'}" for k, v in targets.items())
+        )
+        how = out["fixed_rc_comparisons"][rise]
+        console.print(
+            f"fixed RC at {rise}: compared on breaths 26-30 in {how['breaths_26_30']} cases, on "
+            f"its completed learned breaths before a fault in "
+            f"{how['completed_learned_breaths_before_a_fault']}, faulted before a learned "
+            f"breath in {how['fault_before_a_learned_breath']} (counted as beaten); the "
+            f"triggered RC 2x below in {how['ratio_at_least_2']} of {how['cases']}"
         )
     console.print(f"{out['seconds']:.0f} s")
