@@ -198,7 +198,17 @@ class VentilationMode:
         60/rate s of the last start. None: 2/3 of the scenario's rate.
     cycle_percent
         Pressure support's expiratory trigger: inspiration ends when the patient flow falls
-        below this percentage of its peak in the breath (default 25 %).
+        below this percentage of its peak in the breath (default 35 %; ventilators ship 25 to
+        30 and clinicians raise it for a long time constant). Measured against the effort truth
+        (``hil benchmark spontaneous --mode psv --seeds 5``, the six ``*-effort-*`` scenarios,
+        integral and triggered RC): at 25 % every pediatric breath (R C = 0.51 s) cycles after
+        the patient's effort has ended, and 32 to 37 of 40 on ``baby-effort-5`` with the
+        integral loop; at 35 % no breath cycles before the effort's neural end (adult: 34 ms
+        after it at the 5th percentile), the triggered RC's delayed cycles on
+        ``pediatric-effort-10`` fall from 37-41 to 1-3 of 40 and the integral loop's on
+        ``baby-effort-5`` to 7-16; at 50 % the triggered RC cycles before the neural end on
+        ``adult-effort-5`` (median 22 ms). ``pediatric-effort-5`` stays late at any of them
+        with the integral loop (still 110 ms after the effort's end at 50 %).
     max_inspiratory_s
         Pressure support's longest inspiration, s. None: 1.5 times the scenario's Ti.
     apnoea_s
@@ -216,7 +226,7 @@ class VentilationMode:
     flow_filter_s: float = 0.02
     lockout_s: float = 0.45
     backup_rate_per_min: float | None = None
-    cycle_percent: float = 25.0
+    cycle_percent: float = 35.0
     max_inspiratory_s: float | None = None
     apnoea_s: float = 20.0
 
