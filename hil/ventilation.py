@@ -19,10 +19,13 @@ Three modes, chosen once per run (:class:`VentilationMode`, ``hil run --mode``):
     ``pc-ac``), and after an apnoea alarm every breath is one until the patient triggers again.
     The cycle comes at a time no memory can know: at every cycle the loop ends the triggered
     RC's trial (:meth:`rc.TriggeredRepetitiveController.end_inspiration`: its memory silent to
-    the next breath, learning only what came before the cycle). A memory that learned the fall
-    at one breath's cycle and played it before the next one's made the flow fall early and the
-    breath cycle sooner, breath after breath (``adult-effort-10``: 28 to 81 % asynchrony over
-    seeds 0 to 4, against 0 to 9 % with the integral loop; with the trial ended, 0 to 11 %).
+    the next breath, learning only what came before the cycle). A memory that learned one
+    breath's fall and expiration played them at the wrong time in the next, whose cycle came
+    elsewhere: the expiratory flow it disturbed auto-triggered breaths, each of which taught
+    the memory another timing (``adult-effort-10``, seeds 0 to 4: 13 to 78 auto-triggers, 28 to
+    81 % asynchrony, against 0 to 9 % with the integral loop; with the trial ended, 0 to 11 %
+    but for seed 3, whose cascade is the trigger's lung fit, in both controllers and in
+    ``pc-ac``).
     Cycle timing against the effort truth: :func:`hil.metrics.cycle_timing`, ``hil benchmark
     spontaneous --mode psv``.
 

@@ -321,12 +321,15 @@ class TriggeredRepetitiveController:
         alone follows the fall and the expiration), and the breath teaches only the positions
         whose learning window closed before it, ``tau < tau_c - P - p_q`` (``tau_c`` the time
         since the start of that step); the rest of the memory is kept. Why: a memory that
-        learned the fall at one breath's cycle plays it at the same time since the trigger in
-        the next, before that breath's cycle; the pressure then drops early, the patient's flow
-        with it, and a flow-cycled breath cycles sooner (the next sooner still: measured on
-        ``adult-effort-10`` in ``psv``, 28 to 81 % asynchrony and inspirations down to 0.24
-        s, against 0 to 9 % with the integral controller). A second call in the same breath
-        does nothing.
+        learned one breath's fall and expiration plays them at the same time since the trigger
+        in the next, whose cycle came at another time (a fall played on its plateau, a plateau
+        correction on its fall and into its expiration). On ``adult-effort-10`` in ``psv``
+        that disturbance of the expiratory flow auto-triggered 13 to 78 breaths per run over
+        seeds 0 to 4 (28 to 81 % asynchrony, against 0 to 9 % for the integral controller;
+        each auto-triggered breath, no effort behind it and cycled after 0.24 to 0.31 s,
+        taught the memory yet another timing); with the trial ended at the cycle, 0 to 11 %
+        (seed 3 aside: the trigger's lung fit, both controllers). A second call in the same
+        breath does nothing.
         """
         if self._trial_end < 0:
             self._trial_end = self._k - self._t_cur

@@ -68,12 +68,13 @@ def test_cycle_timing_on_constructed_efforts():
     assert again["judged"] == 3
 
 
-def test_triggered_rc_in_psv_has_no_premature_cycling_cascade(design):
-    """adult-effort-10, seed 0, pressure support: the triggered RC's memory learned the fall at
-    one breath's cycle and played it before the next one's, so each breath cycled sooner (28 %
-    asynchrony, inspirations down to 0.31 s, against 0 % for the integral loop). With the
-    memory silent from the cycle on: no asynchrony, no premature cycle, and the memory's output
-    is 0 from every cycle to the next breath."""
+def test_triggered_rc_in_psv_has_no_auto_trigger_cascade(design):
+    """adult-effort-10, seed 0, pressure support: the triggered RC's memory played one breath's
+    fall and expiration at the wrong time in the next (its cycle elsewhere), and the disturbed
+    expiratory flow auto-triggered breaths (on main: 28 % asynchrony, 13 auto-triggers,
+    auto-triggered inspirations of 0.31 s, against 0 % for the integral loop). With the memory
+    silent from the cycle on: no asynchrony, no premature cycle, and the memory's output is 0
+    from every cycle to the next breath."""
     scenario = get_scenario("adult-effort-10")
     mode = VentilationMode(mode="psv")
     result = run_controller(
