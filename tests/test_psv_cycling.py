@@ -71,10 +71,10 @@ def test_cycle_timing_on_constructed_efforts():
 def test_triggered_rc_in_psv_has_no_auto_trigger_cascade(design):
     """adult-effort-10, seed 0, pressure support: the triggered RC's memory played one breath's
     fall and expiration at the wrong time in the next (its cycle elsewhere), and the disturbed
-    expiratory flow auto-triggered breaths (on main: 28 % asynchrony, 13 auto-triggers,
-    auto-triggered inspirations of 0.31 s, against 0 % for the integral loop). With the memory
-    silent from the cycle on: no asynchrony, no premature cycle, and the memory's output is 0
-    from every cycle to the next breath."""
+    expiratory flow auto-triggered breaths (main, at its 25 % cycle: 28 % asynchrony, 13
+    auto-triggers, auto-triggered inspirations of 0.31 s, against 0 % for the integral loop).
+    With the memory silent from the cycle on: no asynchrony, no premature cycle, and the
+    memory's output is 0 from every cycle to the next breath."""
     scenario = get_scenario("adult-effort-10")
     mode = VentilationMode(mode="psv")
     result = run_controller(

@@ -484,6 +484,8 @@ def safety_case(
     minutes: float,
     seed: int,
     detector: str = "ramp",
+    mode: str = "pc-ac",
+    cycle_percent: float | None = None,
 ) -> dict:
     from hil.metrics import asynchrony_summary
     from virtual_bench.scenarios import get_scenario
@@ -491,7 +493,10 @@ def safety_case(
     scenario = get_scenario(f"{patient}-effort-{amplitude}")
     periods = max(1, round(minutes * 60.0 / scenario.ventilation.period_s))
     started = time.perf_counter()
-    result, fault = _run(scenario, patient, kind, design, seed, periods, detector=detector)
+    ventilation = _mode(patient, detector, mode, cycle_percent)
+    result, fault = _run(
+        scenario, patient, kind, design, seed, periods, detector=detector, ventilation=ventilation
+    )
     alarms = [
         {"kind": e.kind, "t": e.t, "message": e.message}
         for e in result.events
@@ -637,6 +642,8 @@ def spontaneous_command(args: argparse.Namespace) -> int:
                                 args.safety_minutes,
                                 seeds[0],
                                 args.trigger_detector,
+                                args.mode,
+                                args.cycle_percent,
                             )
                         )
                         bar.advance(1)
