@@ -14,9 +14,16 @@ Three modes, chosen once per run (:class:`VentilationMode`, ``hil run --mode``):
 ``psv``
     Pressure support: triggered as ``pc-ac``, the target rises to IPAP (PEEP + support) and holds
     until the estimated patient flow falls below ``cycle_percent`` of its peak in this breath
-    (the expiratory trigger), or the maximum inspiratory time passes; then it falls to PEEP over
-    the fall time. No trigger within the backup period is a backup breath (time-cycled, as
-    ``pc-ac``), and after an apnoea alarm every breath is one until the patient triggers again.
+    (the expiratory trigger), the patient's muscle pressure estimated from the flow has fallen
+    ``release_mbar`` from its peak (the muscle relaxes: :meth:`BreathCycler._released`), or the
+    maximum inspiratory time passes; then it falls to PEEP over the fall time. Why the second
+    rule: a flow percentage cycles about ``R C ln(100 / cycle_percent)`` after the flow's peak
+    whatever the effort, so on ``pediatric`` (R C = 0.51 s) every breath at 25 % cycled 0.25 to
+    0.5 s after the patient's effort had ended (at 35 % still every one on
+    ``pediatric-effort-5``; at 50 % the triggered RC then cycled before the effort's peak on
+    ``adult-effort-5``), while the neural inspiration is 0.3 to 0.6 s on the shipped patients.
+    No trigger within the backup period is a backup breath (time-cycled, as ``pc-ac``), and
+    after an apnoea alarm every breath is one until the patient triggers again.
     The cycle comes at a time no memory can know: at every cycle the loop ends the triggered
     RC's trial (:meth:`rc.TriggeredRepetitiveController.end_inspiration`: its memory silent to
     the next breath, learning only what came before the cycle). A memory that learned one
@@ -145,6 +152,11 @@ DETECTORS = ("ramp", "level")
 
 # Pressure support cycles on flow only once the inspiratory flow has peaked above this, L/min.
 PSV_MIN_PEAK_LPM = 3.0
+# Pressure support's release detector (BreathCycler, VentilationMode.release_mbar): the muscle
+# pressure estimated relative to its value RELEASE_REF_S after the target's rise, and the
+# estimate below its running maximum by release_mbar for RELEASE_SAMPLES ticks (20 ms).
+RELEASE_REF_S = 0.08
+RELEASE_SAMPLES = 10
 
 # Event codes of BreathCycler.update (0: nothing happened this tick).
 NONE, TRIGGER, BACKUP, CYCLE = 0, 1, 2, 3
@@ -201,17 +213,14 @@ class VentilationMode:
         60/rate s of the last start. None: 2/3 of the scenario's rate.
     cycle_percent
         Pressure support's expiratory trigger: inspiration ends when the patient flow falls
-        below this percentage of its peak in the breath (default 35 %; ventilators ship 25 to
-        30 and clinicians raise it for a long time constant). Measured against the effort truth
-        (``hil benchmark spontaneous --mode psv --seeds 5``, the six ``*-effort-*`` scenarios,
-        integral and triggered RC): at 25 % every pediatric breath (R C = 0.51 s) cycles after
-        the patient's effort has ended, and 32 to 37 of 40 on ``baby-effort-5`` with the
-        integral loop; at 35 % no breath cycles before the effort's neural end (adult: 34 ms
-        after it at the 5th percentile), the triggered RC's delayed cycles on
-        ``pediatric-effort-10`` fall from 37-41 to 1-3 of 40 and the integral loop's on
-        ``baby-effort-5`` to 7-16; at 50 % the triggered RC cycles before the neural end on
-        ``adult-effort-5`` (median 22 ms). ``pediatric-effort-5`` stays late at any of them
-        with the integral loop (still 110 ms after the effort's end at 50 %).
+        below this percentage of its peak in the breath (default 25 %, as ventilators ship;
+        ``release_mbar`` usually ends it sooner).
+    release_mbar
+        Pressure support's second expiratory trigger: inspiration also ends when the patient's
+        muscle pressure, estimated from the flow, the volume and the pressure with the
+        passive-lung fit of the expirations (:meth:`BreathCycler._released`), has fallen this
+        far below its peak in the breath for 20 ms (default 1 mbar): the muscle relaxes, the
+        neural inspiration is over. 0 turns it off (the flow percentage alone).
     max_inspiratory_s
         Pressure support's longest inspiration, s. None: 1.5 times the scenario's Ti.
     apnoea_s
@@ -229,7 +238,8 @@ class VentilationMode:
     flow_filter_s: float = 0.02
     lockout_s: float = 0.45
     backup_rate_per_min: float | None = None
-    cycle_percent: float = 35.0
+    cycle_percent: float = 25.0
+    release_mbar: float = 1.0
     max_inspiratory_s: float | None = None
     apnoea_s: float = 20.0
 
@@ -260,6 +270,7 @@ class VentilationMode:
         check("fraction", self.flow_trigger_fraction, 0, 1, "", "flow_trigger_fraction")
         check("backup", self.backup_rate_per_min, 1, 150, "1/min", "--backup-rate")
         check("cycle", self.cycle_percent, 1, 90, "%", "--cycle-percent")
+        check("release", self.release_mbar, 0, 20, "mbar", "release_mbar")
         check("max ti", self.max_inspiratory_s, 0.1, 10, "s", "--max-inspiratory-time")
         check("apnoea", self.apnoea_s, 0, 120, "s", "--apnoea-time")
         if not isinstance(self.trigger_samples, int):
@@ -466,6 +477,8 @@ class BreathCycler:
         self.trigger_samples = mode.trigger_samples
         self.trigger_fraction = mode.flow_trigger_fraction
         self.cycle_fraction = mode.cycle_percent / 100.0
+        self.release_mbar = mode.release_mbar
+        self.release_from = profile.rise_samples + round(RELEASE_REF_S / profile.ts)
         tau = mode.flow_filter_s
         self.alpha = 1.0 - math.exp(-profile.ts / tau) if tau > 0 else 1.0
         self.ts = profile.ts
@@ -508,6 +521,11 @@ class BreathCycler:
         self.flow_count = 0
         self.peak_q = 0.0
         self.psv_breath = self.psv and kind == TRIGGER and not self.apnoea
+        # the release detector: (q, V, y) at its reference tick, the estimate's running
+        # maximum, and the ticks it has been release_mbar below it
+        self.release_ref: tuple[float, float, float] | None = None
+        self.release_peak = -math.inf
+        self.release_count = 0
         self.level = self.peep  # PSV: target at the cycle, from which it falls
         self.target = self.profile[0]
         self.volume = 0.0  # integral of the patient flow since the start, L
@@ -522,6 +540,42 @@ class BreathCycler:
         self.detector.reset()
         self.stat_chunks: list = []
         self.stat_chunk = [0.0, 0]  # sum of a^2, samples
+
+    def _released(self, phase: int, q: float, y: float) -> bool:
+        """Pressure support's release detector, one tick of an inspiration: True when the
+        patient's muscle has relaxed by :attr:`VentilationMode.release_mbar` from its peak.
+
+        The lung's equation of motion, ``R q = y + Pmus - V/C - p0``, in the passive-lung fit's
+        terms (``a = -1/(R C)``, ``c = 1/R``, from the expirations: :meth:`_fit_lung`): the
+        change of the muscle pressure since a reference tick is ``dPmus = (dq - a dV) / c -
+        dy``, mbar, with no intercept (the start volume cancels). The reference is
+        :data:`RELEASE_REF_S` after the target's rise (the rise's transient and the flow
+        estimate's lag past); the effort is still rising there on the shipped patients (it is
+        triggered 70 to 150 ms into a 0.25 to 0.5 s rise). The estimate's running maximum is
+        the effort's peak; the relaxation has begun once the estimate has stayed
+        ``release_mbar`` below it for :data:`RELEASE_SAMPLES` ticks (a few ticks of noise or
+        of the memory's ripple are none: without the persistence the triggered RC cycled
+        before the effort's peak in 5 to 19 of 40 breaths on ``baby-effort-10``, with 1 to 2 mbar
+        and no persistence; with it, 0 or 1). Off (False) before the first lung fit and with
+        ``release_mbar`` 0.
+        """
+        if self.release_mbar <= 0.0 or self.lung is None:
+            return False
+        if phase == self.release_from:
+            self.release_ref = (q, self.volume, y)
+            return False
+        if phase < self.release_from or self.release_ref is None:
+            return False
+        a, c = self.lung
+        q0, v0, y0 = self.release_ref
+        p_mus = ((q - q0) - a * (self.volume - v0)) / c - (y - y0)
+        if p_mus > self.release_peak:
+            self.release_peak = p_mus
+        if p_mus < self.release_peak - self.release_mbar:
+            self.release_count += 1
+        else:
+            self.release_count = 0
+        return self.release_count >= RELEASE_SAMPLES
 
     def _psv_target(self, phase: int) -> float:
         if self.inspiring:
@@ -721,8 +775,11 @@ class BreathCycler:
                 # the flow must have risen to an inspiratory peak first (at the trigger it can
                 # still be negative, the lung emptying): then it falls below the fraction
                 peaked = self.peak_q > PSV_MIN_PEAK_LPM / 60.0
-                if phase >= self.max_ti or (
-                    peaked and phase > self.n_r and q < self.cycle_fraction * self.peak_q
+                released = self._released(phase, q, y)
+                if (
+                    phase >= self.max_ti
+                    or released
+                    or (peaked and phase > self.n_r and q < self.cycle_fraction * self.peak_q)
                 ):
                     self.level = self._psv_target(phase - 1)
                     self.inspiring = False

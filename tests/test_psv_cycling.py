@@ -83,7 +83,7 @@ def test_triggered_rc_in_psv_has_no_auto_trigger_cascade(design):
     summary = asynchrony_summary(result.breaths)
     assert summary["asynchrony_index"] == 0.0
     ti = result.metric("inspiratory_s")[1:]  # breath 1 is the backup (time-cycled) breath
-    assert ti.min() > 0.5  # neural inspiration 0.6 s, the trigger 70 ms into it
+    assert ti.min() > 0.4  # neural inspiration 0.6 s, the trigger 70 to 150 ms into it
     ticks = {
         k: np.array([round(e.t / TS) for e in result.events if e.kind == k])
         for k in ("trigger", "cycle")
@@ -163,3 +163,48 @@ def test_faulted_fixed_rc_is_compared_on_the_breaths_it_completed(design):
     )
     assert case["ratio_rc_trc_compared"] > 2.0
     assert trc["fault"] is None and trc["periods"] == N_PERIODS and trc["breaths"] >= 30
+
+
+@pytest.mark.parametrize("release", [1.0, 0.0])
+def test_psv_cycles_when_the_muscle_relaxes(release):
+    """A constructed pediatric breath (R = 50 mbar s/L, C = 10 mL/mbar, the passive fit exact):
+    an effort of 5 mbar (rise 0.35 s, hold 0.05 s, release 0.3 s) triggered 0.14 s after its
+    onset, the pressure support's target as the airway pressure. The release rule cycles 20 ms
+    after the muscle pressure first falls 1 mbar below its peak (the truth: a few ms either
+    way, from the volume's half-sample); the flow percentage alone (release off) cycles much
+    later, after the effort has ended, as measured on ``pediatric-effort-*`` at 25 %."""
+    from hil.ventilation import CYCLE, TRIGGER, BreathCycler
+
+    scenario = get_scenario("pediatric")
+    from hil.session import profile_for
+
+    mode = VentilationMode(mode="psv", flow_filter_s=0.0, apnoea_s=0, release_mbar=release)
+    cycler = BreathCycler(mode, scenario, profile_for(scenario))
+    cycler.leak.k = 0.0
+    r, c = 50.0, 0.01
+    cycler.lung = (-1.0 / (r * c), 1.0 / r)
+    cycler.start_breath(TRIGGER)
+    t_trigger = 0.14
+    volume, cycled = 0.0, None
+    p_mus_at = []
+    for k in range(1, 1000):
+        y = cycler._psv_target(k)  # the target as the airway pressure
+        p_mus = 5.0 * float(effort_shape(t_trigger + k * TS, 0.35, 0.05, 0.3))
+        p_mus_at.append(p_mus)
+        q = (y - cycler.peep + p_mus - volume / c) / r
+        volume += q * TS
+        if cycler.update(y, q) == CYCLE:
+            cycled = k
+            break
+    assert cycled is not None
+    p_mus_at = np.array(p_mus_at)
+    neural_end = round((0.4 - t_trigger) / TS)  # the last tick at the peak
+    if release:
+        peak = int(np.flatnonzero(p_mus_at >= 5.0 * (1 - 1e-9))[-1])
+        assert peak + 1 == neural_end  # ticks count from 1
+        first_below = peak + int(np.flatnonzero(p_mus_at[peak:] < 5.0 - 1.0)[0]) + 1
+        assert abs(cycled - (first_below + 9)) <= 3
+        assert 0 < (cycled - neural_end) * TS < 0.05
+    else:
+        effort_end = round((0.7 - t_trigger) / TS)
+        assert cycled > effort_end

@@ -140,7 +140,7 @@ def register(subparsers) -> None:
         type=float,
         default=None,
         metavar="P",
-        help="psv: cycle off at P %% of peak flow (default: the mode's, 35)",
+        help="psv: cycle off at P %% of peak flow (default: the mode's, 25)",
     )
     parser.add_argument("--no-floor", action="store_true", help="skip the zero-variability runs")
     parser.add_argument("--json", action="store_true", help="print one JSON object")

@@ -142,7 +142,7 @@ def add_ventilation_options(parser: argparse.ArgumentParser) -> None:
         "--cycle-percent",
         type=float,
         metavar="PCT",
-        help="psv: end inspiration when the flow falls below this %% of its peak (default 35)",
+        help="psv: end inspiration when the flow falls below this %% of its peak (default 25)",
     )
     group.add_argument(
         "--max-inspiratory-time",
