@@ -32,7 +32,8 @@ cases judged each way is in ``fixed_rc_comparisons``.
 
 Pressure support (``--mode psv``, ``--cycle-percent``): the same cases in ``psv`` (triggered as
 ``pc-ac``, the target held at IPAP until the estimated flow falls below the cycle percentage of
-its peak), with the cycle timing of every synchronous breath against the effort truth
+its peak or the estimated muscle pressure has relaxed from its peak: :mod:`hil.ventilation`),
+with the cycle timing of every synchronous breath against the effort truth
 (:func:`hil.metrics.cycle_timing`): the cycle delay from the effort's neural end (its last sample
 at peak muscle pressure), premature cycles (before it) and delayed ones (after the muscle
 pressure is back at 0), per controller.
