@@ -23,9 +23,10 @@ Three modes, chosen once per run (:class:`VentilationMode`, ``hil run --mode``):
     ``pediatric-effort-5``; at 50 % the triggered RC then cycled before the effort's peak on
     ``adult-effort-5``), while the neural inspiration is 0.3 to 0.6 s on the shipped patients.
     With the release rule (1 mbar for 20 ms), seeds 0 to 4, integral and triggered RC: median
-    cycle 22 to 80 ms after the effort's peak on all six ``*-effort-*`` scenarios, no breath
-    cycled after the effort's end on pediatric (all of them did at 25 % alone), 0 to 6
-    premature cycles in 40 (the triggered RC on baby; 0 on pediatric and adult). It uses the
+    cycle 22 to 80 ms after the effort's peak on all six ``*-effort-*`` scenarios; cycles after
+    the effort's end 0 or 1 in 40 (all of them on pediatric at 25 % alone), but 8 with the
+    integral loop on ``baby-effort-5`` seed 4; cycles before the effort's peak at most 1 in 40
+    on adult and pediatric, 0 to 6 in 41 with the triggered RC on baby. It uses the
     trigger's passive-lung fit: where that fit is wrong (``adult-effort-*`` seed 3, R fitted 5
     to 9 times too high, already in an auto-trigger cascade) 7 to 21 of its 30 breaths cycle
     early. No trigger within the backup period is a backup breath (time-cycled, as ``pc-ac``), and
