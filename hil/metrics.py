@@ -484,3 +484,38 @@ def cycle_timing(
         "cycle_delay_p05": float(np.percentile(d, 5)) if judged else None,
         "cycle_delay_p95": float(np.percentile(d, 95)) if judged else None,
     }
+
+
+def run_cycle_timing(result) -> dict:
+    """:func:`cycle_timing` of one run (a :class:`hil.loop.RunResult` that kept its samples),
+    from its ``trigger`` and ``cycle`` events and its effort truth, with the median
+    inspiratory time; delays in s. Empty when the run kept no samples or has no effort truth
+    (hardware)."""
+    ts = result.ts
+    data = result.data
+    if data.shape[-1] == 0:
+        return {}
+    p_mus = result.channel("p_mus")
+    if not np.isfinite(p_mus).any():
+        return {}
+    ticks = {
+        kind: np.array([round(e.t / ts) for e in result.events if e.kind == kind], dtype=int)
+        for kind in ("trigger", "cycle")
+    }
+    timing = cycle_timing(
+        p_mus, result.channel("effort_onset"), ticks["trigger"], ticks["cycle"], ts
+    )
+    to_end = timing["cycle_to_effort_end"]
+    return {
+        "cycling_judged": timing["judged"],
+        "cycling_premature": timing["premature"],
+        "cycling_delayed": timing["delayed"],
+        "cycling_asynchrony": timing["cycling_asynchrony"],
+        "cycle_delay_median": timing["cycle_delay_median"],
+        "cycle_delay_p05": timing["cycle_delay_p05"],
+        "cycle_delay_p95": timing["cycle_delay_p95"],
+        "cycle_to_effort_end_median": float(np.median(to_end)) if to_end.size else None,
+        "inspiratory_s_median": (
+            float(np.median(result.metric("inspiratory_s"))) if len(result.breaths) else None
+        ),
+    }

@@ -335,7 +335,7 @@ def run_case(
     mode: str = "pc-ac",
     cycle_percent: float | None = None,
 ) -> dict:
-    from hil.metrics import asynchrony_summary
+    from hil.metrics import asynchrony_summary, run_cycle_timing
     from virtual_bench.scenarios import get_scenario, with_overrides
 
     name = f"{patient}-effort-{amplitude}"
@@ -401,7 +401,7 @@ def run_case(
             "alarms": sorted({e.kind for e in result.events if e.severity != "info"}),
         }
         if psv:
-            case[kind].update(_cycling(result))
+            case[kind].update(run_cycle_timing(result))
         if kind == "integral":
             case["floor_decomposition"] = decomposition_floor(result, n_nominal)
     if floor:
@@ -442,39 +442,6 @@ def run_case(
         trc[f"compared_{where}"] = _mean_over(trc[f"e2_aligned_{where}"], window)
     case["ratio_rc_trc_compared"] = ratio(rc["compared_sensor"], trc["compared_sensor"])
     return case
-
-
-def _cycling(result) -> dict:
-    """Pressure support's cycle timing against the effort truth (:func:`hil.metrics.cycle_timing`),
-    from a run's kept samples and its trigger and cycle events; delays in s."""
-    from hil.metrics import cycle_timing
-
-    ts = result.ts
-    ticks = {
-        kind: np.array([round(e.t / ts) for e in result.events if e.kind == kind], dtype=int)
-        for kind in ("trigger", "cycle")
-    }
-    timing = cycle_timing(
-        result.channel("p_mus"),
-        result.channel("effort_onset"),
-        ticks["trigger"],
-        ticks["cycle"],
-        ts,
-    )
-    to_end = timing["cycle_to_effort_end"]
-    return {
-        "cycling_judged": timing["judged"],
-        "cycling_premature": timing["premature"],
-        "cycling_delayed": timing["delayed"],
-        "cycling_asynchrony": timing["cycling_asynchrony"],
-        "cycle_delay_median": timing["cycle_delay_median"],
-        "cycle_delay_p05": timing["cycle_delay_p05"],
-        "cycle_delay_p95": timing["cycle_delay_p95"],
-        "cycle_to_effort_end_median": float(np.median(to_end)) if to_end.size else None,
-        "inspiratory_s_median": (
-            float(np.median(result.metric("inspiratory_s"))) if len(result.breaths) else None
-        ),
-    }
 
 
 def safety_case(
