@@ -208,3 +208,16 @@ def test_psv_cycles_when_the_muscle_relaxes(release):
     else:
         effort_end = round((0.7 - t_trigger) / TS)
         assert cycled > effort_end
+
+
+def test_benchmark_options_refused_by_name(capsys):
+    from drivers.errors import ConfigError
+    from hil.cli import main
+
+    with pytest.raises(ConfigError, match="release_mbar"):
+        VentilationMode(mode="psv", release_mbar=-1.0)
+    argv = ["benchmark", "spontaneous", "--seeds", "1", "--patients", "baby", "--no-floor"]
+    assert main([*argv, "--cycle-percent", "30"]) == 2  # only with --mode psv
+    assert "--cycle-percent" in capsys.readouterr().err
+    assert main([*argv, "--mode", "psv", "--cycle-percent", "95"]) == 2
+    assert "--cycle-percent" in capsys.readouterr().err
