@@ -271,6 +271,7 @@ class TriggeredRepetitiveController:
         self._start_delayed = False  # this breath's start learned against the late target
         self._changed = False
         self._flat = 0
+        self._trial_end = -1  # tau at which end_inspiration() ended this breath's trial (-1: none)
         # Three breaths' s, oldest first: the one before the previous (its s at the same tau is
         # what a clamped sample replays), the previous (what this breath's memory plays), this.
         self._buf_pp, self._buf_prev, self._buf_cur = self._bufs
@@ -306,14 +307,16 @@ class TriggeredRepetitiveController:
         if n <= 0:
             return
         m, p_q, preview = self.period_samples, self.p_q, self.preview
+        trial = self._trial_end if self._trial_end >= 0 else n
+        self._trial_end = -1
         if not self._cur_learnable:  # the memory was cleared during this breath
             learned = 0
-        elif n == m:
+        elif n == m and trial == n:
             learned = m  # learned across its end, as the fixed RC (Notes)
         elif n < self.min_trial_samples:
             learned = 0
         else:
-            learned = min(max(n - preview - p_q, 0), m)
+            learned = min(max(trial - preview - p_q, 0), m)
         if learned:
             new = self._buf_pp
             self._buf_pp, self._t_pp, self._n_pp = self._buf_prev, self._t_prev, self._n_prev
@@ -340,6 +343,27 @@ class TriggeredRepetitiveController:
         self._changed = False
         self._flat = 0
         self.breaths_started += 1
+
+    def end_inspiration(self) -> None:
+        """The breath's inspiration ends at the next :meth:`step`, at a time the memory could not
+        know (pressure support, cycled on the patient's flow): its trial ends there.
+
+        From that step to the next :meth:`start_breath` the memory outputs 0 (the integral loop
+        alone follows the fall and the expiration), and the breath teaches only the positions
+        whose learning window closed before it, ``tau < tau_c - P - p_q`` (``tau_c`` the time
+        since the start of that step); the rest of the memory is kept. Why: a memory that
+        learned one breath's fall and expiration plays them at the same time since the trigger
+        in the next, whose cycle came at another time (a fall played on its plateau, a plateau
+        correction on its fall and into its expiration). On ``adult-effort-10`` in ``psv``
+        that disturbance of the expiratory flow auto-triggered 13 to 78 breaths per run over
+        seeds 0 to 4 (28 to 81 % asynchrony, against 0 to 9 % for the integral controller;
+        each auto-triggered breath, no effort behind it and cycled after 0.24 to 0.31 s,
+        taught the memory yet another timing); with the trial ended at the cycle, 0 to 11 %
+        (seed 3 aside: the trigger's lung fit, both controllers). A second call in the same
+        breath does nothing.
+        """
+        if self._trial_end < 0:
+            self._trial_end = self._k - self._t_cur
 
     def set_period(self, period_samples: int, policy: Literal["clear", "keep"] = "clear") -> None:
         """A new memory length M (the backup rate or the expected breath changed).
@@ -480,7 +504,7 @@ class TriggeredRepetitiveController:
 
     def _output(self, tau: int, m: int) -> float:
         """w at ``tau`` of this breath: Q s of the previous breath where it learned, else kept."""
-        if tau >= m:
+        if tau >= m or self._trial_end >= 0:
             return 0.0
         if self._start_delayed and tau >= self._anticipation_from:
             # This breath's start is learned against the late target (it was triggered): a
