@@ -106,7 +106,12 @@ MAX_TI_FACTOR = 1.5
 # EFFORT_GUARD_S before a trigger are left out (the effort that triggered had begun); each
 # breath's evidence weighs LUNG_FORGET times the one before.
 CHUNK_S = 0.05
-FIT_FROM_S = 0.25
+FIT_FROM_S = 0.0
+# A breath's expiration joins the lung fit if its residual rms, under its own fit and under the
+# model so far, is at most PASSIVE_RMS times the reference (BreathCycler._was_passive: the white
+# noise of the estimate, or the median own residual of the last FIT_RMS_BREATHS breaths).
+PASSIVE_RMS = 2.0
+FIT_RMS_BREATHS = 5
 INTERCEPT_S = 0.1
 EFFORT_GUARD_S = 0.4
 LUNG_FORGET = 0.7
@@ -274,6 +279,12 @@ class VentilationMode:
 SEDATED_MODE = VentilationMode()
 
 
+def _is_lung(a: float, c: float) -> bool:
+    """``q = a V + c y + b`` is a lung's: R = 1/c in 0.5 to 500 mbar s/L, R C = -1/a in 10 ms
+    to 10 s."""
+    return 0.002 < c < 2.0 and a < 0.0 and 0.01 < -1.0 / a < 10.0
+
+
 class LeakEstimate:
     """The leak of the circuit as an orifice, ``Q_leak = k p / sqrt(|p| + p_laminar)``, with
     ``k`` learned from the volume balance of each breath.
@@ -292,13 +303,14 @@ class LeakEstimate:
         Weight of the newest breath's estimate (0.3).
     """
 
-    __slots__ = ("_sum_g", "_sum_q", "alpha", "k", "p_laminar")
+    __slots__ = ("_ratios", "_sum_g", "_sum_q", "alpha", "k", "p_laminar")
 
     def __init__(self, p_laminar: float = 0.5, alpha: float = 0.3) -> None:
         self.p_laminar = p_laminar
         self.alpha = alpha
         self.k = math.nan
         self._sum_q = self._sum_g = 0.0
+        self._ratios: list[float] = []
 
     def g(self, p: float) -> float:
         return p / math.sqrt((p if p >= 0.0 else -p) + self.p_laminar)
@@ -309,8 +321,26 @@ class LeakEstimate:
             self._sum_q += q_hose
             self._sum_g += self.g(p)
 
+    def add_startup(self, q_hose: float, p: float) -> None:
+        """One sample of the start-up at PEEP (L/s, mbar), once the lung has filled: its
+        ``Q_hose / g(p)`` joins the start-up's estimate (:meth:`close_startup`)."""
+        if q_hose == q_hose and p > 0.0:
+            self._ratios.append(q_hose / self.g(p))
+
+    def close_startup(self) -> None:
+        """The start-up ends: ``k`` is the median of its samples' ``Q_hose / g(p)``. Not their
+        volume balance: a patient who breathes in the start-up leaves the lung exhaling (or
+        filling) at its end, and on ``adult-effort-10`` that balance put ``k`` at 0.05 to 0.15
+        (true 0.1) over seeds 0 to 9, the median at 0.090 to 0.098. A ``k`` 40 % low is a
+        patient-flow offset of 5 L/min and a volume drift that the lung model turns into a
+        rising effort flow (seeds 6 and 9: auto-trigger cascades)."""
+        if self._ratios:
+            self.k = max(0.0, float(np.median(self._ratios)))
+        self._ratios = []
+        self._sum_q = self._sum_g = 0.0
+
     def close(self) -> None:
-        """A balance period ends (a breath start, the end of the start-up): update ``k``."""
+        """A balance period ends (a breath start): update ``k``."""
         if self._sum_g > 0.0:
             k = max(0.0, self._sum_q / self._sum_g)
             self.k = k if self.k != self.k else (1.0 - self.alpha) * self.k + self.alpha * k
@@ -450,7 +480,7 @@ class BreathCycler:
         self.ts = profile.ts
         # the lung fit from FIT_FROM_S after the cycle (the fall's transient left out), each
         # breath's intercept over the last INTERCEPT_S of the lockout
-        self.fit_from = max(self.n_f, round(FIT_FROM_S / profile.ts))
+        self.fit_from = round(FIT_FROM_S / profile.ts)
         self.intercept_from = max(self.fit_from, self.lockout - round(INTERCEPT_S / profile.ts))
         self.leak = LeakEstimate()
         self.ramp = mode.trigger_detector == "ramp"
@@ -472,6 +502,8 @@ class BreathCycler:
         self.lung: tuple[float, float] | None = None  # (a, c) pooled over the breaths
         self.lung_m = np.zeros((2, 2))
         self.lung_r = np.zeros(2)
+        self.fit_rms: list[float] = []  # the last breaths' own residual rms, L/s
+        self.lung_aside = None  # a passive breath the model did not fit: (m, r, its own fit)
         self.chunk_samples = max(1, round(CHUNK_S / profile.ts))
         self.guard_chunks = math.ceil(EFFORT_GUARD_S / CHUNK_S)
         self.apnoea = False
@@ -494,7 +526,7 @@ class BreathCycler:
         self.win_n = 0
         self.win_v = self.win_y = self.win_q = 0.0
         self.chunks: list = []
-        self.chunk = [0.0] * 9  # n, sums of V, y, q, VV, Vy, yy, Vq, yq
+        self.chunk = [0.0] * 10  # n, sums of V, y, q, VV, Vy, yy, Vq, yq, qq
         self.effort_q = math.nan
         # the ramp detector: this expiration's samples (from the lockout's end: the passive
         # model's intercept is fitted there), and its statistic's square in chunks (sum, n)
@@ -589,38 +621,103 @@ class BreathCycler:
         :meth:`_fit_lung`)."""
         if self.chunk[0]:
             self.chunks.append(self.chunk)
-        self.chunk = [0.0] * 9
+        self.chunk = [0.0] * 10
 
     def _fit_lung(self) -> None:
-        """A breath ends: its expiration's samples, but for the last :data:`EFFORT_GUARD_S`
-        before the trigger (the effort that triggered had begun), join the pooled fixed-effects
-        least squares of ``q - mean = a (V - mean) + c (y - mean)`` over the last breaths
-        (forgetting factor :data:`LUNG_FORGET`). ``a = -1/(R C)``, ``c = 1/R``: a result
-        that is no lung's (R outside 0.5 to 500 mbar s/L, R C outside 10 ms to 10 s) is not
-        used."""
+        """A breath ends: its expiration's samples, from the cycle but for the last
+        :data:`EFFORT_GUARD_S` before the trigger (the effort that triggered had begun), join
+        the pooled fixed-effects least squares of ``q - mean = a (V - mean) + c (y - mean)``
+        over the last breaths (forgetting factor :data:`LUNG_FORGET`) if the patient was
+        passive in them (:meth:`_was_passive`). ``a = -1/(R C)``, ``c = 1/R``: a result that is
+        no lung's (R outside 0.5 to 500 mbar s/L, R C outside 10 ms to 10 s) is not used.
+
+        Why from the cycle: the fall from IPAP to PEEP is what moves the pressure
+        independently of the volume. Without it (the fit from 0.25 s after the cycle, as
+        before) the blower sits at PEEP or at 0 and ``y`` follows the flow through the hose,
+        so ``V`` and ``y`` are nearly collinear: one breath's fit from 0.25 s gave R = -19 to
+        +6 mbar s/L on ``adult-effort-10`` (true 5; condition number 22 to 41), from the cycle
+        4.8 to 5.2 (condition 5 to 12), and 48 to 51 on ``pediatric`` and ``baby`` (R = 50).
+        """
         keep = self.chunks[: max(0, len(self.chunks) - self.guard_chunks)]
         self.chunks = []
         if not keep:
             return
-        n, sv, sy, sq, svv, svy, syy, svq, syq = np.sum(keep, axis=0)
+        n, sv, sy, sq, svv, svy, syy, svq, syq, sqq = np.sum(keep, axis=0)
         if n < 20:
             return
         sx = np.array([sv, sy])
-        sxx = np.array([[svv, svy], [svy, syy]])
-        sxq = np.array([svq, syq])
-        self.lung_m = LUNG_FORGET * self.lung_m + (sxx - np.outer(sx, sx) / n)
-        self.lung_r = LUNG_FORGET * self.lung_r + (sxq - sx * sq / n)
+        m = np.array([[svv, svy], [svy, syy]]) - np.outer(sx, sx) / n
+        r = np.array([svq, syq]) - sx * sq / n
+        qq = sqq - sq * sq / n
+        if not self._was_passive(m, r, qq, n):
+            return
+        self.lung_m = LUNG_FORGET * self.lung_m + m
+        self.lung_r = LUNG_FORGET * self.lung_r + r
         try:
             a, c = (float(v) for v in np.linalg.solve(self.lung_m, self.lung_r))
         except np.linalg.LinAlgError:
             return
-        if 0.002 < c < 2.0 and a < 0.0 and 0.01 < -1.0 / a < 10.0:
+        if _is_lung(a, c):
             self.lung = (a, c)
+
+    def _was_passive(self, m: np.ndarray, r: np.ndarray, qq: float, n: float) -> bool:
+        """Whether a breath's expiration (its centred normal equations ``m = X'X``, ``r =
+        X'q``, ``qq = q'q``, ``n`` samples) was passive: its residual rms, under its own fit
+        and under the lung model so far (with the breath's own mean: the held-out test), is
+        at most :data:`PASSIVE_RMS` times the reference, the white noise of the flow
+        estimate (or the median of the last breaths' own residuals if larger: a lung that the
+        one-compartment model fits less well is not refused for it). A breath that fits
+        itself but not the model is kept aside; when the next one does the same and fits the
+        first, the two replace the model (it was learned from a breath that misled it).
+
+        Why: an effort in the expiration bends the fit. One that came in the inspiration and
+        did not trigger reaches into the expiration with its release; one that began in the
+        lockout runs through the short expiration of the breath it auto-triggers. On
+        ``adult-effort-10`` seed 3 the first breath's fit was R = 4.0, C = 0.30 L/mbar (true
+        0.05), whose effort flow then auto-triggered every breath at the detector's first
+        sample (a cascade, 77 % asynchrony). Such a breath's own residual is 6 to 22 L/min rms
+        against the estimate's white noise of 1.1 (1.0 to 1.7 on passive breaths); an effort
+        that rises through a short expiration is absorbed by its own fit (1.7 L/min), not by
+        the model's (15 L/min)."""
+        ref = self.noise_white
+        if ref != ref:
+            return True  # no start-up: nothing to judge by
+        try:
+            own = np.linalg.solve(m, r)
+        except np.linalg.LinAlgError:
+            return False
+        rms_own = math.sqrt(max(0.0, qq - float(r @ own)) / max(1.0, n - 3.0))
+        history = self.fit_rms
+        if history:
+            typical = sorted(history)[len(history) // 2]
+            ref = max(ref, typical)
+        history.append(rms_own)
+        del history[:-FIT_RMS_BREATHS]
+        limit = PASSIVE_RMS * ref
+        if rms_own > limit:
+            return False
+
+        def fits(theta: np.ndarray) -> bool:
+            ss = qq - 2.0 * float(r @ theta) + float(theta @ m @ theta)
+            return math.sqrt(max(0.0, ss) / max(1.0, n - 1.0)) <= limit
+
+        if self.lung is None or fits(np.array(self.lung)):
+            self.lung_aside = None
+            return True
+        aside = self.lung_aside
+        self.lung_aside = (m, r, own)
+        if aside is None or not fits(aside[2]):
+            return False
+        # two breaths agree with each other and not with the model: start it again from them
+        self.lung_aside = None
+        self.lung_m = LUNG_FORGET * aside[0]
+        self.lung_r = LUNG_FORGET * aside[1]
+        return True
 
     def observe_startup(self, y: float, q_hose: float) -> None:
         """A tick of the start-up at PEEP: its flow is leak (after the lung filled), and its
         sample-to-sample differences are the estimate's white noise."""
-        self.leak.add(q_hose, y)
+        self.leak.add_startup(q_hose, y)
         if q_hose == q_hose:
             last = self._startup_last
             if last == last:
@@ -632,7 +729,7 @@ class BreathCycler:
     def end_startup(self) -> None:
         """The start-up ends: the leak's first estimate and the noise floor (the rms of the
         first differences over sqrt 2, the white part; a slow leak transient does not count)."""
-        self.leak.close()
+        self.leak.close_startup()
         if self._startup_n >= 20:
             self.noise_white = math.sqrt(self._startup_d2 / (2.0 * self._startup_n))
 
@@ -740,6 +837,7 @@ class BreathCycler:
             chunk[6] += y * y
             chunk[7] += v * q_raw
             chunk[8] += y * q_raw
+            chunk[9] += q_raw * q_raw
             if chunk[0] == self.chunk_samples:
                 self._chunk_end()
         if event == TRIGGER or event == BACKUP:
