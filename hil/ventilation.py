@@ -485,6 +485,7 @@ class BreathCycler:
         self.leak = LeakEstimate()
         self.ramp = mode.trigger_detector == "ramp"
         self.detector = RampDetector(round(RAMP_S / profile.ts), round(BASELINE_S / profile.ts))
+        self.replay_from = self.lockout - (self.detector.w + self.detector.b)
         self.sigmas = mode.trigger_sigmas
         # the white noise of the flow estimate, L/s per sample (from the start-up's first
         # differences; NaN until then) and the ramp statistic's mean square in quiet expirations
@@ -525,6 +526,7 @@ class BreathCycler:
         # this breath's passive window (the lockout): samples, sums of (V, y) and of q
         self.win_n = 0
         self.win_v = self.win_y = self.win_q = 0.0
+        self.lockout_tail: list = []  # the lockout's last (q, V, y), for the ramp detector
         self.chunks: list = []
         self.chunk = [0.0] * 10  # n, sums of V, y, q, VV, Vy, yy, Vq, yq, qq
         self.effort_q = math.nan
@@ -555,6 +557,15 @@ class BreathCycler:
             return
         self.a, self.c = self.lung
         self.b = (sq - self.a * sv - self.c * sy) / n
+        if self.ramp:
+            # the detector's template and baseline from the lockout's last samples: it can
+            # trigger from the lockout's first sample on (a ramp against a baseline does not
+            # see the intercept; the passive flow is not held to the band here, as the band is
+            # the lockout's own mean)
+            a, b, c, push = self.a, self.b, self.c, self.detector.push
+            for q, v, y in self.lockout_tail:
+                push(q - (a * v + c * y + b))
+        self.lockout_tail = []
 
     def _passive(self, volume: float, y: float) -> float:
         """The passive expiration's flow at this volume and pressure, L/s, held inside the band
@@ -602,6 +613,13 @@ class BreathCycler:
         chunks = self.stat_chunks
         self.stat_chunks = []
         if not triggered:
+            # no evidence: the estimate relaxes towards the floor, so that one noisy record
+            # cannot hold the threshold above every effort (baby-effort-10 seed 9: 11.7 L/min
+            # from its second breath, then 32 ineffective efforts and backup breaths)
+            old = self.noise_m2
+            if old == old:
+                floor = self.noise_floor()
+                self.noise_m2 = NOISE_FORGET * old + (1.0 - NOISE_FORGET) * floor * floor
             return
         keep = chunks[: max(0, len(chunks) - self.guard_chunks)]
         squares = sorted(c[0] / c[1] for c in keep if c[1])
@@ -814,6 +832,8 @@ class BreathCycler:
                 self.win_v += self.volume
                 self.win_y += y
                 self.win_q += q_raw
+            if phase - self.cycle_phase >= self.replay_from and q_raw == q_raw:
+                self.lockout_tail.append((q_raw, self.volume, y))
             if phase - self.cycle_phase == self.lockout - 1:
                 self._fit_intercept()
         else:
