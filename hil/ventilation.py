@@ -111,6 +111,10 @@ FIT_FROM_S = 0.0
 # model so far, is at most PASSIVE_RMS times the reference (BreathCycler._was_passive: the white
 # noise of the estimate, or the median own residual of the last FIT_RMS_BREATHS breaths).
 PASSIVE_RMS = 2.0
+# An expiration shorter than this (after the guard) says too little to judge it passive or to
+# fit it: the fall alone fits anything (baby-effort-10 seed 9: breaths auto-triggered at the
+# lockout's end taught R C = 0.3 s, true 0.15).
+FIT_MIN_S = 0.2
 FIT_RMS_BREATHS = 5
 INTERCEPT_S = 0.1
 EFFORT_GUARD_S = 0.4
@@ -131,7 +135,7 @@ RISE_FRACTION = 0.5
 RAMP_S = 0.08
 BASELINE_S = 0.2
 NOISE_FORGET = 0.7
-NOISE_PRIOR = 4.0
+NOISE_PRIOR = 2.0
 # Before the first lung fit (the first breath) the ramp detector has no passive model to take
 # off the flow: the level rule on the patient flow triggers, at no less than this, L/min.
 FIRST_BREATH_LPM = 2.0
@@ -481,6 +485,7 @@ class BreathCycler:
         # the lung fit from FIT_FROM_S after the cycle (the fall's transient left out), each
         # breath's intercept over the last INTERCEPT_S of the lockout
         self.fit_from = round(FIT_FROM_S / profile.ts)
+        self.fit_min_samples = round(FIT_MIN_S / profile.ts)
         self.intercept_from = max(self.fit_from, self.lockout - round(INTERCEPT_S / profile.ts))
         self.leak = LeakEstimate()
         self.ramp = mode.trigger_detector == "ramp"
@@ -661,7 +666,7 @@ class BreathCycler:
         if not keep:
             return
         n, sv, sy, sq, svv, svy, syy, svq, syq, sqq = np.sum(keep, axis=0)
-        if n < 20:
+        if n < self.fit_min_samples:
             return
         sx = np.array([sv, sy])
         m = np.array([[svv, svy], [svy, syy]]) - np.outer(sx, sx) / n
