@@ -20,6 +20,7 @@ from hil.session import profile_for
 from hil.ventilation import (
     BACKUP,
     CYCLE,
+    NOISE_PRIOR,
     TRIGGER,
     BreathCycler,
     RampDetector,
@@ -142,6 +143,7 @@ def test_ramp_no_trigger_in_the_first_breaths_on_noise():
     quiet expiration of 20 s triggers nothing either."""
     cycler, rng = _cycler("ramp", 3)
     cycler.noise_breaths = 0
-    assert cycler.ramp_threshold() > 3.5 * cycler.sigmas * cycler.noise_floor()
+    # NOISE_PRIOR times the floor (it was 4 when the first breaths' lung fits were poor)
+    assert cycler.ramp_threshold() > 0.875 * NOISE_PRIOR * cycler.sigmas * cycler.noise_floor()
     at, _ = _breath(cycler, rng, None, 0.0, 20.0)
     assert at is None

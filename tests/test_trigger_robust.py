@@ -1,0 +1,137 @@
+"""The flow trigger's passive-lung model on fresh seeds: the fit from the cycle, breaths that
+were not passive kept out of it, the start-up's leak from the median of its samples, and the
+closed-loop cases that fell into auto-trigger cascades before (``adult-effort-10`` seed 3 with
+the integral controller: 76.5 % asynchrony; seed 9 with the triggered RC: 86.4 %).
+
+The constructed breaths are a one-compartment lung under a perfect pressure controller (the
+measured pressure is the target through a 10 ms lag), the flow estimate's white noise (1.1
+L/min per sample) and, where stated, an effort's release reaching into the expiration.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from hil.metrics import asynchrony_summary
+from hil.session import RunSpec, load_run_design, profile_for, run_controller
+from hil.ventilation import BACKUP, CYCLE, TRIGGER, BreathCycler, LeakEstimate, VentilationMode
+from virtual_bench.scenarios import get_scenario
+
+TS = 0.002
+SIGMA = 1.1 / 60.0  # white noise of the flow estimate, L/s per sample
+R, C = 5.0, 0.05  # the adult patient, mbar s/L and L/mbar
+
+
+def _lung_cycler(seed: int, **kw) -> tuple[BreathCycler, np.random.Generator]:
+    scenario = get_scenario("adult")
+    mode = VentilationMode(mode="pc-ac", backup_rate_per_min=10, **kw)  # 6 s breaths
+    cycler = BreathCycler(mode, scenario, profile_for(scenario))
+    rng = np.random.default_rng(seed)
+    for _ in range(1000):  # start-up at PEEP: no leak, the white noise
+        cycler.observe_startup(5.0, float(rng.normal(0.0, SIGMA)))
+    cycler.end_startup()
+    cycler.leak.k = 0.0
+    return cycler, rng
+
+
+def _breaths(cycler, rng, n_breaths: int, effort_mbar: float = 0.0) -> None:
+    """``n_breaths`` backup breaths of the lung (R, C) at the cycler's target; with
+    ``effort_mbar``, an effort whose exponential release (0.4 s, from ``effort_mbar``) starts at
+    the cycle, as one that came in the inspiration and did not trigger."""
+    y = v = 0.0
+    alpha = 1.0 - math.exp(-TS / 0.01)
+    breaths = 0
+    release = None
+    while breaths < n_breaths:
+        y += alpha * (cycler.target - y)
+        p_mus = 0.0
+        if release is not None:
+            x = release * TS / 0.4
+            p_mus = effort_mbar * max(0.0, (math.exp(-3 * x) - math.exp(-3)) / (1 - math.exp(-3)))
+            release += 1
+        q = (y - 5.0 - v / C + p_mus) / R
+        v += q * TS
+        event = cycler.update(y, q + float(rng.normal(0.0, SIGMA)))
+        if event == CYCLE and effort_mbar:
+            release = 0
+        if event in (TRIGGER, BACKUP):
+            breaths += 1
+            release = None
+
+
+def test_lung_fit_from_one_passive_breath_within_5_percent():
+    """One passive breath gives R and C within 5 % (the fit from 0.25 s after the cycle, as
+    before, was ill-conditioned: R = -19 to +6 on the adult's breaths, one at a time)."""
+    for seed in range(3):
+        cycler, rng = _lung_cycler(seed)
+        _breaths(cycler, rng, 1)
+        assert cycler.lung is not None
+        a, c = cycler.lung
+        assert 1.0 / c == pytest.approx(R, rel=0.05), seed
+        assert -c / a == pytest.approx(C, rel=0.05), seed
+
+
+def test_a_breath_with_an_effort_in_its_expiration_is_kept_out_of_the_fit():
+    """An effort's release in the expiration: the breath is not passive and teaches nothing
+    (the unguarded least squares gives R about 3 and C about 0.2 here); the passive breaths
+    after it give the lung within 5 %."""
+    cycler, rng = _lung_cycler(0)
+    _breaths(cycler, rng, 1, effort_mbar=10.0)
+    assert cycler.lung is None
+    assert cycler.fit_rms[-1] > 3.0 * cycler.noise_white
+    _breaths(cycler, rng, 2)
+    a, c = cycler.lung
+    assert 1.0 / c == pytest.approx(R, rel=0.05)
+    assert -c / a == pytest.approx(C, rel=0.05)
+
+
+def test_a_misled_model_is_replaced_by_two_breaths_that_agree():
+    """A model that is no longer the patient's (here: set wrong) is replaced once two passive
+    breaths in a row fit each other and not it."""
+    # the flow trigger off (a wrong model auto-triggers; this is about the fit alone)
+    cycler, rng = _lung_cycler(1, flow_trigger_lpm=0.0, pressure_trigger_mbar=3.0)
+    cycler.lung = (-1.0 / (2.0 * 0.2), 1.0 / 2.0)  # R = 2, C = 0.2
+    _breaths(cycler, rng, 3)
+    a, c = cycler.lung
+    assert 1.0 / c == pytest.approx(R, rel=0.05)
+    assert -c / a == pytest.approx(C, rel=0.05)
+
+
+def test_startup_leak_from_the_median_not_the_balance():
+    """A start-up whose lung exhales an effort's volume (0.3 L over tau = 0.2 s) at its
+    beginning: the volume balance puts k 71 % low, the median of the samples 10 % low."""
+    k, p = 0.1, 5.0
+    leak = LeakEstimate()
+    rng = np.random.default_rng(0)
+    t = np.arange(1000) * TS
+    q_hose = k * leak.g(p) - 0.3 / 0.2 * np.exp(-t / 0.2) + rng.normal(0.0, SIGMA, t.size)
+    for q in q_hose:
+        leak.add_startup(float(q), p)
+    leak.close_startup()
+    balance = float(np.sum(q_hose)) / (t.size * leak.g(p))
+    assert balance < 0.5 * k
+    assert leak.k == pytest.approx(k, rel=0.12)
+
+
+@pytest.fixture(scope="module")
+def design():
+    return load_run_design(None)
+
+
+@pytest.mark.parametrize(
+    ("kind", "seed"),
+    [("integral", 3), ("triggered-rc", 9)],
+)
+def test_adult_effort_10_no_auto_trigger_cascade(kind, seed, design):
+    """``adult-effort-10`` in assist/control at 50 ms rise: on main the integral controller's
+    seed 3 ran at 76.5 % asynchrony (40 auto-triggers) and the triggered RC's seed 9 at 86.4 %
+    (46), from a lung fit of R = 27 to 470 against 5 and a start-up leak 40 % low."""
+    scenario = get_scenario("adult-effort-10")
+    spec = RunSpec(scenario, 34, seed, 0.05, ventilation=VentilationMode(mode="pc-ac"))
+    summary = asynchrony_summary(run_controller(spec, kind, design).breaths)
+    assert summary["asynchrony_index"] <= 8.0, summary
+    assert summary["auto_trigger"] <= 1, summary
+    assert summary["trigger_delay_median"] <= 0.08, summary
