@@ -25,40 +25,40 @@ the cycle:
 - pressure: the measured airway pressure falls more than ``pressure_trigger_mbar`` below PEEP;
 - flow: the *effort flow* shows the onset of an effort. The patient flow q is the hose flow that
   :class:`hil.flow_estimate.FlowEstimator` estimates from the outlet pressure, the hose model and
-  the measured pressure, minus the leak, which :class:`LeakEstimate` learns from the volume
-  balance of each breath (what goes into the circuit and does not stay in the lung left through
-  the leak), starting from the median of the start-up's samples. The effort flow is q minus what a passive lung would exhale: a passive lung obeys
-  ``R q = p_aw - (V - V_rest)/C``, i.e. q is linear in the volume V (here the integral of q
-  since the breath's start) and the measured pressure y, ``q = a V + c y + b`` (``a = -1/(R
-  C)``, ``c = 1/R``); an effort adds Pmus/R to it. ``a`` and ``c`` are the patient's: fitted by
-  least squares, pooled over the last breaths (fixed effects: each breath its own mean), on the
-  expiratory samples from the cycle (the fall moves y apart from V: the fit is well conditioned)
-  to 0.4 s before the next trigger, from the breaths in which the patient was passive (the
-  breath's residual, under its own fit and under the model so far, within twice the estimate's
-  white noise: :meth:`BreathCycler._was_passive`). ``b`` holds the breath's start volume: fitted per breath on the last 0.1 s of the
-  lockout. The effort flow is ``q - (a V + c y + b)`` (the prediction held between the
-  lockout's mean flow and 0), about Pmus/R.
+  the measured pressure, minus the leak, which :class:`LeakEstimate` learns from the volume balance
+  of each breath (what goes into the circuit and does not stay in the lung left through the leak),
+  starting from the median of the start-up's samples. The effort flow is q minus what a passive lung
+  would exhale: a passive lung obeys ``R q = p_aw - (V - V_rest)/C``, i.e. q is linear in the volume
+  V (here the integral of q since the breath's start) and the measured pressure y, ``q = a V + c y +
+  b`` (``a = -1/(R C)``, ``c = 1/R``); an effort adds Pmus/R to it. ``a`` and ``c`` are the
+  patient's: fitted by least squares, pooled over the last breaths (fixed effects: each breath its
+  own mean), on the expiratory samples from the cycle (the fall moves y apart from V: the fit is
+  well conditioned) to 0.4 s before the next trigger, from the breaths in which the patient was
+  passive (the breath's residual, under its own fit and under the model so far, within twice the
+  estimate's white noise: :meth:`BreathCycler._was_passive`). ``b`` holds the breath's start volume:
+  fitted per breath on the last 0.1 s of the lockout. The effort flow is ``q - (a V + c y + b)``
+  (the prediction held between the lockout's mean flow and 0), about Pmus/R.
 
 Two detectors of the effort on that flow (``trigger_detector``):
 
 ``ramp`` (default)
     :class:`RampDetector`: each sample, the least-squares amplitude of a ramp over the last 80
     ms against the mean of the 200 ms before it (the matched filter of an effort's onset on a
-    local baseline), from the lockout's end (its template and baseline filled with the
-    lockout's last 280 ms, so that it can trigger at once). It triggers when that exceeds ``trigger_sigmas``
-    (5) standard deviations of its noise, plus ``flow_trigger_fraction`` (5 %) of |q|, and at
-    least ``flow_trigger_lpm`` (1 L/min). The noise is measured, not set: the floor is the white
-    noise of the estimate (the start-up's sample-to-sample differences, 1 to 1.3 L/min per
-    sample on the shipped patients) times the detector's gain 0.31, doubled for the first
-    breaths (the factor decays by 0.7 per breath; it was 4 while the first breaths' lung fits
-    were poor, which held 5 mbar efforts on ``baby`` below the threshold);
-    above it, the rms of the statistic over the quiet part of the last triggered expirations
-    (the median of its 50 ms chunks' mean squares, forgetting 0.7 per breath; an expiration that
-    ended in a backup breath is not used: an effort that did not trigger would raise the
-    threshold that missed it, and on ``pediatric-effort-5`` that locked 21 of 22 breaths into
-    backup breaths; instead a backup breath relaxes the estimate towards the floor by 0.7).
-    One setting for every patient: the threshold is 1.5 to 1.8 L/min on the R =
-    50 patients and whatever the model error makes it on the adult.
+    local baseline), from the lockout's end (its template and baseline filled with the lockout's
+    last 280 ms, so that it can trigger at once). It triggers when that exceeds
+    ``trigger_sigmas`` (5) standard deviations of its noise, plus ``flow_trigger_fraction`` (5 %)
+    of |q|, and at least ``flow_trigger_lpm`` (1 L/min). The noise is measured, not set: the
+    floor is the white noise of the estimate (the start-up's sample-to-sample differences, 1 to
+    1.3 L/min per sample on the shipped patients) times the detector's gain 0.31, doubled for
+    the first breaths (the factor decays by 0.7 per breath; it was 4 while the first breaths'
+    lung fits were poor, which held 5 mbar efforts on ``baby`` below the threshold); above it,
+    the rms of the statistic over the quiet part of the last triggered expirations (the median
+    of its 50 ms chunks' mean squares, forgetting 0.7 per breath; an expiration that ended in a
+    backup breath is not used: an effort that did not trigger would raise the threshold that
+    missed it, and on ``pediatric-effort-5`` that locked 21 of 22 breaths into backup breaths;
+    instead a backup breath relaxes the estimate towards the floor by 0.7). One setting for
+    every patient: the threshold is 1.5 to 1.8 L/min on the R = 50 patients and whatever the
+    model error makes it on the adult.
 ``level``
     The former rule: the effort flow, low-passed over ``flow_filter_s``, above
     ``flow_trigger_lpm`` plus 5 % of |q| for ``trigger_samples``, with the flow risen by half
