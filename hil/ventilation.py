@@ -144,6 +144,10 @@ NOISE_PRIOR = 2.0
 # Before the first lung fit (the first breath) the ramp detector has no passive model to take
 # off the flow: the level rule on the patient flow triggers, at no less than this, L/min.
 FIRST_BREATH_LPM = 2.0
+# ... if the low-passed pressure has not risen by more than this over RISE_WINDOW_S and is not
+# this far above PEEP, mbar: a blower that drives 2 L/min into a lung of R >= 3 mbar s/L raises
+# it by 0.1 mbar or more, an effort lowers it.
+FIRST_BREATH_RISE_MBAR = 0.1
 DETECTORS = ("ramp", "level")
 
 # Pressure support cycles on flow only once the inspiratory flow has peaked above this, L/min.
@@ -496,6 +500,7 @@ class BreathCycler:
         self.ramp = mode.trigger_detector == "ramp"
         self.detector = RampDetector(round(RAMP_S / profile.ts), round(BASELINE_S / profile.ts))
         self.replay_from = self.lockout - (self.detector.w + self.detector.b)
+        self.r_hose = float(scenario.hose.resistance)  # the hose law's slope at no flow
         self.sigmas = mode.trigger_sigmas
         # the white noise of the flow estimate, L/s per sample (from the start-up's first
         # differences; NaN until then) and the ramp statistic's mean square in quiet expirations
@@ -537,6 +542,10 @@ class BreathCycler:
         self.win_n = 0
         self.win_v = self.win_y = self.win_q = 0.0
         self.lockout_tail: list = []  # the lockout's last (q, V, y), for the ramp detector
+        # the first-breath rule: the low-passed pressure over the last RISE_WINDOW_S
+        self.y_ring: list = []
+        self.y_ring_i = 0
+        self.y_filtered = 0.0
         self.chunks: list = []
         self.chunk = [0.0] * 10  # n, sums of V, y, q, VV, Vy, yy, Vq, yq, qq
         self.effort_q = math.nan
@@ -590,8 +599,13 @@ class BreathCycler:
 
     def noise_floor(self) -> float:
         """The ramp statistic's noise from the white noise alone, L/s (NaN before the
-        start-up's estimate)."""
-        return self.detector.gain * self.noise_white
+        start-up's estimate). The white noise of the flow estimate is the pressure sensor's
+        over the hose resistance R_h (the estimate is the pressure drop over the hose); the
+        effort flow takes ``c y`` off it, whose noise is the same sensor's, so its white noise
+        is the estimate's times ``1 + c R_h`` (1.2 on ``adult``, where c = 1/R = 0.2 L/s/mbar:
+        a threshold of 5 times the estimate's noise was 4.2 of the effort flow's)."""
+        c = self.lung[1] if self.lung is not None else 0.0
+        return self.detector.gain * self.noise_white * (1.0 + c * self.r_hose)
 
     def ramp_threshold(self) -> float:
         """The ramp detector's threshold now (before the flow term), L/s: ``trigger_sigmas``
@@ -773,12 +787,30 @@ class BreathCycler:
             else:
                 self.effort_q += self.alpha * (residual - self.effort_q)
         q_trigger = self.q_trigger
+        pushed = False
         if self.ramp:  # no lung model yet: the patient flow itself, not below FIRST_BREATH_LPM
             q_trigger = max(q_trigger, FIRST_BREATH_LPM / 60.0)
+            # and no c y to take off it: a flow that rises with the pressure, or comes while
+            # the pressure is above PEEP, is the blower's (adult-effort-10 seed 3: the
+            # triggered RC's memory of a first breath with an effort in it swung the second's
+            # expiration from 3.7 to 5.4 mbar, whose flow auto-triggered); an effort draws
+            # flow while the pressure falls or holds
+            ring, i = self.y_ring, self.y_ring_i
+            if not ring:
+                self.y_filtered = y
+                ring.extend([y] * len(self.q_ring))
+            self.y_filtered += self.alpha * (y - self.y_filtered)
+            pushed = (
+                self.y_filtered - ring[i] > FIRST_BREATH_RISE_MBAR
+                or self.y_filtered > self.peep + FIRST_BREATH_RISE_MBAR
+            )
+            ring[i] = self.y_filtered
+            self.y_ring_i = i + 1 if i + 1 < len(ring) else 0
         # an effort makes the flow rise: a model that drifts under a flat flow is none
         if (
             self.effort_q > q_trigger + self.trigger_fraction * (q if q >= 0.0 else -q)
             and q - q_before > RISE_FRACTION * q_trigger
+            and not pushed
         ):
             self.flow_count += 1
         else:

@@ -135,3 +135,26 @@ def test_adult_effort_10_no_auto_trigger_cascade(kind, seed, design):
     assert summary["asynchrony_index"] <= 8.0, summary
     assert summary["auto_trigger"] <= 1, summary
     assert summary["trigger_delay_median"] <= 0.08, summary
+
+
+def test_first_breath_rule_ignores_flow_the_blower_drives():
+    """Before the first lung fit the flow trigger is the patient flow itself: a flow of 3 L/min
+    that comes with the pressure rising 0.5 mbar above PEEP (the blower's, a lung of R = 10) does
+    not trigger; the same flow at PEEP (an effort) does."""
+    for pushed in (True, False):
+        cycler, rng = _lung_cycler(2)
+        assert cycler.lung is None
+        while cycler.update(5.0, 0.0) != CYCLE:
+            pass
+        fired = None
+        for j in range(1, round(2.5 / TS)):
+            ramp = min(max(j * TS - 1.0, 0.0) / 0.2, 1.0)  # from 1 s after the cycle, 0.2 s
+            y = 5.0 + (0.5 * ramp if pushed else 0.0)
+            q = 3.0 / 60.0 * ramp + float(rng.normal(0.0, SIGMA))
+            if cycler.update(y, q) == TRIGGER:
+                fired = j * TS
+                break
+        if pushed:
+            assert fired is None
+        else:
+            assert fired is not None and 1.0 < fired < 1.3, fired
