@@ -49,7 +49,8 @@ Two detectors of the effort on that flow (``trigger_detector``):
     ``trigger_sigmas`` (5) standard deviations of its noise, plus ``flow_trigger_fraction`` (5 %)
     of |q|, and at least ``flow_trigger_lpm`` (1 L/min). The noise is measured, not set: the
     floor is the white noise of the estimate (the start-up's sample-to-sample differences, 1 to
-    1.3 L/min per sample on the shipped patients) times the detector's gain 0.31, doubled for
+    1.3 L/min per sample on the shipped patients) times the detector's gain 0.31 and by ``1 + c
+    R_h`` (the ``c y`` taken off carries the same sensor noise; R_h the hose's), doubled for
     the first breaths (the factor decays by 0.7 per breath; it was 4 while the first breaths'
     lung fits were poor, which held 5 mbar efforts on ``baby`` below the threshold); above it,
     the rms of the statistic over the quiet part of the last triggered expirations (the median
@@ -631,7 +632,9 @@ class BreathCycler:
         to 70-90 L/min and the run to 95 % asynchrony). An expiration that ended in a backup
         breath is not used: it may hold an effort that did not trigger, which would raise the
         threshold that missed it (a weak patient then locks into backup breaths: measured on
-        ``pediatric-effort-5``, 21 of 22 breaths)."""
+        ``pediatric-effort-5``, 21 of 22 breaths); it relaxes the estimate towards the floor
+        (by :data:`NOISE_FORGET`), so that a threshold raised by one noisy record comes down
+        again when no breath triggers."""
         self.noise_breaths += 1
         self._stat_chunk_end()
         chunks = self.stat_chunks
