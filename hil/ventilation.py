@@ -58,8 +58,8 @@ Two detectors of the effort on that flow (``trigger_detector``):
     backup breath is not used: an effort that did not trigger would raise the threshold that
     missed it, and on ``pediatric-effort-5`` that locked 21 of 22 breaths into backup breaths;
     instead a backup breath relaxes the estimate towards the floor by 0.7). One setting for
-    every patient: the threshold is 1.5 to 1.8 L/min on the R = 50 patients and whatever the
-    model error makes it on the adult.
+    every patient: the threshold settles at 1.4 to 1.6 L/min on the R = 50 patients and 1.8 on
+    the adult (seed 0, breath 30; the lung fitted within 1 % of R and C).
 ``level``
     The former rule: the effort flow, low-passed over ``flow_filter_s``, above
     ``flow_trigger_lpm`` plus 5 % of |q| for ``trigger_samples``, with the flow risen by half
