@@ -73,8 +73,8 @@ sigma it cannot trigger a 5 mbar effort on ``pediatric`` (R = 50, rise 0.35 s) s
 ``baby`` 98 and 76 ms, ``adult`` 82 and 66 ms
 (:func:`hil.benchmarks.spontaneous.onset_delay_bound`, at the measured noise 1.1, 0.95 and
 1.28 L/min). So the issue's 100 ms cannot be met on ``pediatric-effort-5`` by any detector on
-this bench's measurements. The ramp fit gets within about 6 ms of the bound on a constructed
-effort (``tests/test_trigger_detector.py``: 126 vs 120 ms and 96 vs 90 ms without the lag;
+this bench's measurements. The ramp fit gets within 6 to 10 ms of the bound on a constructed
+effort (``tests/test_trigger_detector.py``: 130 vs 120 ms and 96 vs 90 ms without the lag;
 the level rule at 2 L/min 152 and 110 ms), where a level on a 20 ms low-pass loses the
 filter's lag and the persistence, and its fixed threshold has to sit above the worst patient's
 model error. Closed-loop figures: ``hil benchmark spontaneous``.

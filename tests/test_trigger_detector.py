@@ -107,11 +107,11 @@ def _breath(cycler, rng, onset_s: float | None, amplitude: float, expiration_s: 
 
 def test_ramp_trigger_delay_on_a_constructed_effort():
     """5 and 10 mbar efforts 1.2 s after the cycle, 20 seeds: the ramp detector's median delay
-    from the onset is at most 135 ms (5 mbar; measured 126) and 105 ms (10 mbar; 96), at least
+    from the onset is at most 135 ms (5 mbar; measured 130) and 105 ms (10 mbar; 96), at least
     15 and 8 ms before the level rule at its former default of 2 L/min (measured 152 and 110).
     The bench's estimate adds its 12 ms lag to both. The bound of any detector at this noise
     (a matched filter that knows the onset, at 5 sigma) is 120 and 90 ms: the ramp is within
-    6 ms of it."""
+    10 ms of it."""
     from hil.benchmarks.spontaneous import onset_delay_bound
 
     for amplitude, bound, gain in ((5.0, 0.135, 0.015), (10.0, 0.105, 0.008)):
