@@ -35,8 +35,9 @@ the cycle:
   own mean), on the expiratory samples from the cycle (the fall moves y apart from V: the fit is
   well conditioned) to 0.4 s before the next trigger, from the breaths in which the patient was
   passive (the breath's residual, under its own fit and under the model so far, within twice the
-  estimate's white noise: :meth:`BreathCycler._was_passive`). ``b`` holds the breath's start volume:
-  fitted per breath on the last 0.1 s of the lockout. The effort flow is ``q - (a V + c y + b)``
+  estimate's white noise; the first model from two breaths that agree:
+  :meth:`BreathCycler._was_passive`). ``b`` holds the breath's start volume: fitted per breath on
+  the last 0.1 s of the lockout. The effort flow is ``q - (a V + c y + b)``
   (the prediction held between the lockout's mean flow and 0), about Pmus/R.
 
 Two detectors of the effort on that flow (``trigger_detector``):
@@ -114,14 +115,14 @@ MAX_TI_FACTOR = 1.5
 CHUNK_S = 0.05
 FIT_FROM_S = 0.0
 # A breath's expiration joins the lung fit if its residual rms, under its own fit and under the
-# model so far, is at most PASSIVE_RMS times the reference (BreathCycler._was_passive: the white
-# noise of the estimate, or the median own residual of the last FIT_RMS_BREATHS breaths).
+# model so far, is at most PASSIVE_RMS times the white noise of the estimate
+# (BreathCycler._was_passive); the first model comes from two breaths that agree.
 PASSIVE_RMS = 2.0
 # An expiration shorter than this (after the guard) says too little to judge it passive or to
 # fit it: the fall alone fits anything (baby-effort-10 seed 9: breaths auto-triggered at the
 # lockout's end taught R C = 0.3 s, true 0.15).
 FIT_MIN_S = 0.2
-FIT_RMS_BREATHS = 5
+FIT_RMS_BREATHS = 5  # the own residuals kept (BreathCycler.fit_rms, for inspection)
 INTERCEPT_S = 0.1
 EFFORT_GUARD_S = 0.4
 LUNG_FORGET = 0.7
@@ -709,11 +710,21 @@ class BreathCycler:
         """Whether a breath's expiration (its centred normal equations ``m = X'X``, ``r =
         X'q``, ``qq = q'q``, ``n`` samples) was passive: its residual rms, under its own fit
         and under the lung model so far (with the breath's own mean: the held-out test), is
-        at most :data:`PASSIVE_RMS` times the reference, the white noise of the flow
-        estimate (or the median of the last breaths' own residuals if larger: a lung that the
-        one-compartment model fits less well is not refused for it). A breath that fits
-        itself but not the model is kept aside; when the next one does the same and fits the
-        first, the two replace the model (it was learned from a breath that misled it).
+        at most :data:`PASSIVE_RMS` times the white noise of the flow estimate. With no
+        model yet, or one the breath does not fit, a breath that fits itself is kept aside;
+        when the next one does the same and fits the first, the two start the model (again:
+        it was learned from a breath that misled it). The first model thus comes from two
+        breaths that agree, not from one: a first breath whose effort its own fit absorbed
+        (``baby-effort-5`` seed 7: R = 96 against 50, at 1.6 L/min rms) would otherwise
+        hold the later, passive breaths out of it.
+
+        A reference that followed the breaths' residuals (their median, for lungs the
+        one-compartment model fits less well) let pressure support's expirations in, which
+        all begin while the effort still releases: on ``adult-effort-10`` the lung came out
+        at R = 3.9, C = 0.061 and the threshold at 5 L/min (seed 0: median trigger delay 106
+        ms, against 80 ms with this test; the triggered RC's asynchrony 42 and 40 %, 0 and 0
+        % with it, seeds 0 and 1). A lung that no breath fits within twice the noise keeps
+        the first-breath rule (:data:`FIRST_BREATH_LPM`).
 
         Why: an effort in the expiration bends the fit. One that came in the inspiration and
         did not trigger reaches into the expiration with its release; one that began in the
@@ -732,12 +743,8 @@ class BreathCycler:
         except np.linalg.LinAlgError:
             return False
         rms_own = math.sqrt(max(0.0, qq - float(r @ own)) / max(1.0, n - 3.0))
-        history = self.fit_rms
-        if history:
-            typical = sorted(history)[len(history) // 2]
-            ref = max(ref, typical)
-        history.append(rms_own)
-        del history[:-FIT_RMS_BREATHS]
+        self.fit_rms.append(rms_own)
+        del self.fit_rms[:-FIT_RMS_BREATHS]
         limit = PASSIVE_RMS * ref
         if rms_own > limit:
             return False
@@ -746,9 +753,11 @@ class BreathCycler:
             ss = qq - 2.0 * float(r @ theta) + float(theta @ m @ theta)
             return math.sqrt(max(0.0, ss) / max(1.0, n - 1.0)) <= limit
 
-        if self.lung is None or fits(np.array(self.lung)):
+        if self.lung is not None and fits(np.array(self.lung)):
             self.lung_aside = None
             return True
+        # no model yet, or one this breath does not fit: two breaths in a row that fit
+        # themselves and each other (re)start it
         aside = self.lung_aside
         self.lung_aside = (m, r, own)
         if aside is None or not fits(aside[2]):

@@ -63,12 +63,17 @@ def _breaths(cycler, rng, n_breaths: int, effort_mbar: float = 0.0) -> None:
 
 
 def test_lung_fit_from_one_passive_breath_within_5_percent():
-    """One passive breath gives R and C within 5 % (the fit from 0.25 s after the cycle, as
-    before, was ill-conditioned: R = -19 to +6 on the adult's breaths, one at a time)."""
+    """One passive breath's own fit gives R and C within 5 % (the fit from 0.25 s after the
+    cycle, as before, was ill-conditioned: R = -19 to +6 on the adult's breaths, one at a
+    time); it is kept aside, and the model starts when a second breath agrees with it."""
     for seed in range(3):
         cycler, rng = _lung_cycler(seed)
         _breaths(cycler, rng, 1)
-        assert cycler.lung is not None
+        assert cycler.lung is None
+        a, c = cycler.lung_aside[2]
+        assert 1.0 / c == pytest.approx(R, rel=0.05), seed
+        assert -c / a == pytest.approx(C, rel=0.05), seed
+        _breaths(cycler, rng, 1)
         a, c = cycler.lung
         assert 1.0 / c == pytest.approx(R, rel=0.05), seed
         assert -c / a == pytest.approx(C, rel=0.05), seed
