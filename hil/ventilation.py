@@ -630,10 +630,13 @@ class BreathCycler:
         running estimate: the median over its 50 ms chunks, so that an effort inside the record
         (one that began in the lockout of an auto-triggered breath: its flow swings by tens of
         L/min) does not carry the threshold away (``adult-effort-10`` seed 1: the mean took it
-        to 70-90 L/min and the run to 95 % asynchrony). An expiration that ended in a backup
-        breath is not used: it may hold an effort that did not trigger, which would raise the
-        threshold that missed it (a weak patient then locks into backup breaths: measured on
-        ``pediatric-effort-5``, 21 of 22 breaths); it relaxes the estimate towards the floor
+        to 70-90 L/min and the run to 95 % asynchrony). The first record is blended with the
+        floor's square like every later one with the estimate (it used to replace it: one
+        record of a breath whose lung model was still poor put the threshold at 7 L/min on
+        ``baby-effort-5`` seed 19, above its efforts, for 3 breaths). An expiration that ended
+        in a backup breath is not used: it may hold an effort that did not trigger, which
+        would raise the threshold that missed it (a weak patient then locks into backup
+        breaths: measured on ``pediatric-effort-5``, 21 of 22 breaths); it relaxes the estimate towards the floor
         (by :data:`NOISE_FORGET`), so that a threshold raised by one noisy record comes down
         again when no breath triggers."""
         self.noise_breaths += 1
@@ -655,7 +658,10 @@ class BreathCycler:
             return
         m2 = squares[len(squares) // 2]
         old = self.noise_m2
-        self.noise_m2 = m2 if old != old else NOISE_FORGET * old + (1.0 - NOISE_FORGET) * m2
+        if old != old:  # the first record: blended with the floor, as every one after it
+            floor = self.noise_floor()
+            old = floor * floor if floor == floor else m2
+        self.noise_m2 = NOISE_FORGET * old + (1.0 - NOISE_FORGET) * m2
 
     def _stat_chunk_end(self) -> None:
         if self.stat_chunk[1]:
