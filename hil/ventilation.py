@@ -636,9 +636,9 @@ class BreathCycler:
         ``baby-effort-5`` seed 19, above its efforts, for 3 breaths). An expiration that ended
         in a backup breath is not used: it may hold an effort that did not trigger, which
         would raise the threshold that missed it (a weak patient then locks into backup
-        breaths: measured on ``pediatric-effort-5``, 21 of 22 breaths); it relaxes the estimate towards the floor
-        (by :data:`NOISE_FORGET`), so that a threshold raised by one noisy record comes down
-        again when no breath triggers."""
+        breaths: measured on ``pediatric-effort-5``, 21 of 22 breaths); it relaxes the
+        estimate towards the floor (by :data:`NOISE_FORGET`), so that a threshold raised by
+        one noisy record comes down again when no breath triggers."""
         self.noise_breaths += 1
         self._stat_chunk_end()
         chunks = self.stat_chunks
