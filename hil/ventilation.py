@@ -50,35 +50,42 @@ the cycle:
 - pressure: the measured airway pressure falls more than ``pressure_trigger_mbar`` below PEEP;
 - flow: the *effort flow* shows the onset of an effort. The patient flow q is the hose flow that
   :class:`hil.flow_estimate.FlowEstimator` estimates from the outlet pressure, the hose model and
-  the measured pressure, minus the leak, which :class:`LeakEstimate` learns from the volume
-  balance of each breath (what goes into the circuit and does not stay in the lung left through
-  the leak). The effort flow is q minus what a passive lung would exhale: a passive lung obeys
-  ``R q = p_aw - (V - V_rest)/C``, i.e. q is linear in the volume V (here the integral of q
-  since the breath's start) and the measured pressure y, ``q = a V + c y + b`` (``a = -1/(R
-  C)``, ``c = 1/R``); an effort adds Pmus/R to it. ``a`` and ``c`` are the patient's: fitted by
-  least squares, pooled over the last breaths (fixed effects: each breath its own mean), on the
-  expiratory samples from 0.25 s after the cycle to 0.4 s before the next trigger (the patient
-  passive). ``b`` holds the breath's start volume: fitted per breath on the last 0.1 s of the
-  lockout. The effort flow is ``q - (a V + c y + b)`` (the prediction held between the
-  lockout's mean flow and 0), about Pmus/R.
+  the measured pressure, minus the leak, which :class:`LeakEstimate` learns from the volume balance
+  of each breath (what goes into the circuit and does not stay in the lung left through the leak),
+  starting from the median of the start-up's samples. The effort flow is q minus what a passive lung
+  would exhale: a passive lung obeys ``R q = p_aw - (V - V_rest)/C``, i.e. q is linear in the volume
+  V (here the integral of q since the breath's start) and the measured pressure y, ``q = a V + c y +
+  b`` (``a = -1/(R C)``, ``c = 1/R``); an effort adds Pmus/R to it. ``a`` and ``c`` are the
+  patient's: fitted by least squares, pooled over the last breaths (fixed effects: each breath its
+  own mean), on the expiratory samples from the cycle (the fall moves y apart from V: the fit is
+  well conditioned) to 0.4 s before the next trigger, from the breaths in which the patient was
+  passive (the breath's residual, under its own fit and under the model so far, within twice the
+  estimate's white noise; the first model from two breaths that agree:
+  :meth:`BreathCycler._was_passive`). ``b`` holds the breath's start volume: fitted per breath on
+  the last 0.1 s of the lockout. The effort flow is ``q - (a V + c y + b)``
+  (the prediction held between the lockout's mean flow and 0), about Pmus/R.
 
 Two detectors of the effort on that flow (``trigger_detector``):
 
 ``ramp`` (default)
     :class:`RampDetector`: each sample, the least-squares amplitude of a ramp over the last 80
     ms against the mean of the 200 ms before it (the matched filter of an effort's onset on a
-    local baseline), from the lockout's end. It triggers when that exceeds ``trigger_sigmas``
-    (5) standard deviations of its noise, plus ``flow_trigger_fraction`` (5 %) of |q|, and at
-    least ``flow_trigger_lpm`` (1 L/min). The noise is measured, not set: the floor is the white
-    noise of the estimate (the start-up's sample-to-sample differences, 1 to 1.3 L/min per
-    sample on the shipped patients) times the detector's gain 0.31, raised 4-fold for the first
-    breaths (the lung fit of one or two breaths is poor; the factor decays by 0.7 per breath);
-    above it, the rms of the statistic over the quiet part of the last triggered expirations
-    (the median of its 50 ms chunks' mean squares, forgetting 0.7 per breath; an expiration that
-    ended in a backup breath is not used: an effort that did not trigger would raise the
-    threshold that missed it, and on ``pediatric-effort-5`` that locked 21 of 22 breaths into
-    backup breaths). One setting for every patient: the threshold is 1.5 to 1.8 L/min on the R =
-    50 patients and whatever the model error makes it on the adult.
+    local baseline), from the lockout's end (its template and baseline filled with the lockout's
+    last 280 ms, so that it can trigger at once). It triggers when that exceeds
+    ``trigger_sigmas`` (5) standard deviations of its noise, plus ``flow_trigger_fraction`` (5 %)
+    of |q|, and at least ``flow_trigger_lpm`` (1 L/min). The noise is measured, not set: the
+    floor is the white noise of the estimate (the start-up's sample-to-sample differences, 1 to
+    1.3 L/min per sample on the shipped patients) times the detector's gain 0.31 and by ``1 + c
+    R_h`` (the ``c y`` taken off carries the same sensor noise; R_h the hose's), doubled for
+    the first breaths (the factor decays by 0.7 per breath; it was 4 while the first breaths'
+    lung fits were poor, which held 5 mbar efforts on ``baby`` below the threshold); above it,
+    the rms of the statistic over the quiet part of the last triggered expirations (the median
+    of its 50 ms chunks' mean squares, forgetting 0.7 per breath; an expiration that ended in a
+    backup breath is not used: an effort that did not trigger would raise the threshold that
+    missed it, and on ``pediatric-effort-5`` that locked 21 of 22 breaths into backup breaths;
+    instead a backup breath relaxes the estimate towards the floor by 0.7). One setting for
+    every patient: the threshold settles at 1.4 to 1.6 L/min on the R = 50 patients and 1.8 on
+    the adult (seed 0, breath 30; the lung fitted within 1 % of R and C).
 ``level``
     The former rule: the effort flow, low-passed over ``flow_filter_s``, above
     ``flow_trigger_lpm`` plus 5 % of |q| for ``trigger_samples``, with the flow risen by half
@@ -92,8 +99,8 @@ sigma it cannot trigger a 5 mbar effort on ``pediatric`` (R = 50, rise 0.35 s) s
 ``baby`` 98 and 76 ms, ``adult`` 82 and 66 ms
 (:func:`hil.benchmarks.spontaneous.onset_delay_bound`, at the measured noise 1.1, 0.95 and
 1.28 L/min). So the issue's 100 ms cannot be met on ``pediatric-effort-5`` by any detector on
-this bench's measurements. The ramp fit gets within about 6 ms of the bound on a constructed
-effort (``tests/test_trigger_detector.py``: 126 vs 120 ms and 96 vs 90 ms without the lag;
+this bench's measurements. The ramp fit gets within 6 to 10 ms of the bound on a constructed
+effort (``tests/test_trigger_detector.py``: 130 vs 120 ms and 96 vs 90 ms without the lag;
 the level rule at 2 L/min 152 and 110 ms), where a level on a 20 ms low-pass loses the
 filter's lag and the persistence, and its fixed threshold has to sit above the worst patient's
 model error. Closed-loop figures: ``hil benchmark spontaneous``.
@@ -131,7 +138,16 @@ MAX_TI_FACTOR = 1.5
 # EFFORT_GUARD_S before a trigger are left out (the effort that triggered had begun); each
 # breath's evidence weighs LUNG_FORGET times the one before.
 CHUNK_S = 0.05
-FIT_FROM_S = 0.25
+FIT_FROM_S = 0.0
+# A breath's expiration joins the lung fit if its residual rms, under its own fit and under the
+# model so far, is at most PASSIVE_RMS times the white noise of the estimate
+# (BreathCycler._was_passive); the first model comes from two breaths that agree.
+PASSIVE_RMS = 2.0
+# An expiration shorter than this (after the guard) says too little to judge it passive or to
+# fit it: the fall alone fits anything (baby-effort-10 seed 9: breaths auto-triggered at the
+# lockout's end taught R C = 0.3 s, true 0.15).
+FIT_MIN_S = 0.2
+FIT_RMS_BREATHS = 5  # the own residuals kept (BreathCycler.fit_rms, for inspection)
 INTERCEPT_S = 0.1
 EFFORT_GUARD_S = 0.4
 LUNG_FORGET = 0.7
@@ -151,10 +167,14 @@ RISE_FRACTION = 0.5
 RAMP_S = 0.08
 BASELINE_S = 0.2
 NOISE_FORGET = 0.7
-NOISE_PRIOR = 4.0
+NOISE_PRIOR = 2.0
 # Before the first lung fit (the first breath) the ramp detector has no passive model to take
 # off the flow: the level rule on the patient flow triggers, at no less than this, L/min.
 FIRST_BREATH_LPM = 2.0
+# ... if the low-passed pressure has not risen by more than this over RISE_WINDOW_S and is not
+# this far above PEEP, mbar: a blower that drives 2 L/min into a lung of R >= 3 mbar s/L raises
+# it by 0.1 mbar or more, an effort lowers it.
+FIRST_BREATH_RISE_MBAR = 0.1
 DETECTORS = ("ramp", "level")
 
 # Pressure support cycles on flow only once the inspiratory flow has peaked above this, L/min.
@@ -313,6 +333,12 @@ class VentilationMode:
 SEDATED_MODE = VentilationMode()
 
 
+def _is_lung(a: float, c: float) -> bool:
+    """``q = a V + c y + b`` is a lung's: R = 1/c in 0.5 to 500 mbar s/L, R C = -1/a in 10 ms
+    to 10 s."""
+    return 0.002 < c < 2.0 and a < 0.0 and 0.01 < -1.0 / a < 10.0
+
+
 class LeakEstimate:
     """The leak of the circuit as an orifice, ``Q_leak = k p / sqrt(|p| + p_laminar)``, with
     ``k`` learned from the volume balance of each breath.
@@ -331,13 +357,14 @@ class LeakEstimate:
         Weight of the newest breath's estimate (0.3).
     """
 
-    __slots__ = ("_sum_g", "_sum_q", "alpha", "k", "p_laminar")
+    __slots__ = ("_ratios", "_sum_g", "_sum_q", "alpha", "k", "p_laminar")
 
     def __init__(self, p_laminar: float = 0.5, alpha: float = 0.3) -> None:
         self.p_laminar = p_laminar
         self.alpha = alpha
         self.k = math.nan
         self._sum_q = self._sum_g = 0.0
+        self._ratios: list[float] = []
 
     def g(self, p: float) -> float:
         return p / math.sqrt((p if p >= 0.0 else -p) + self.p_laminar)
@@ -348,8 +375,26 @@ class LeakEstimate:
             self._sum_q += q_hose
             self._sum_g += self.g(p)
 
+    def add_startup(self, q_hose: float, p: float) -> None:
+        """One sample of the start-up at PEEP (L/s, mbar), once the lung has filled: its
+        ``Q_hose / g(p)`` joins the start-up's estimate (:meth:`close_startup`)."""
+        if q_hose == q_hose and p > 0.0:
+            self._ratios.append(q_hose / self.g(p))
+
+    def close_startup(self) -> None:
+        """The start-up ends: ``k`` is the median of its samples' ``Q_hose / g(p)``. Not their
+        volume balance: a patient who breathes in the start-up leaves the lung exhaling (or
+        filling) at its end, and on ``adult-effort-10`` that balance put ``k`` at 0.05 to 0.15
+        (true 0.1) over seeds 0 to 9, the median at 0.090 to 0.098. A ``k`` 40 % low is a
+        patient-flow offset of 5 L/min and a volume drift that the lung model turns into a
+        rising effort flow (seeds 6 and 9: auto-trigger cascades)."""
+        if self._ratios:
+            self.k = max(0.0, float(np.median(self._ratios)))
+        self._ratios = []
+        self._sum_q = self._sum_g = 0.0
+
     def close(self) -> None:
-        """A balance period ends (a breath start, the end of the start-up): update ``k``."""
+        """A balance period ends (a breath start): update ``k``."""
         if self._sum_g > 0.0:
             k = max(0.0, self._sum_q / self._sum_g)
             self.k = k if self.k != self.k else (1.0 - self.alpha) * self.k + self.alpha * k
@@ -489,13 +534,16 @@ class BreathCycler:
         tau = mode.flow_filter_s
         self.alpha = 1.0 - math.exp(-profile.ts / tau) if tau > 0 else 1.0
         self.ts = profile.ts
-        # the lung fit from FIT_FROM_S after the cycle (the fall's transient left out), each
+        # the lung fit from FIT_FROM_S after the cycle (the fall included: it conditions it), each
         # breath's intercept over the last INTERCEPT_S of the lockout
-        self.fit_from = max(self.n_f, round(FIT_FROM_S / profile.ts))
+        self.fit_from = round(FIT_FROM_S / profile.ts)
+        self.fit_min_samples = round(FIT_MIN_S / profile.ts)
         self.intercept_from = max(self.fit_from, self.lockout - round(INTERCEPT_S / profile.ts))
         self.leak = LeakEstimate()
         self.ramp = mode.trigger_detector == "ramp"
         self.detector = RampDetector(round(RAMP_S / profile.ts), round(BASELINE_S / profile.ts))
+        self.replay_from = self.lockout - (self.detector.w + self.detector.b)
+        self.r_hose = float(scenario.hose.resistance)  # the hose law's slope at no flow
         self.sigmas = mode.trigger_sigmas
         # the white noise of the flow estimate, L/s per sample (from the start-up's first
         # differences; NaN until then) and the ramp statistic's mean square in quiet expirations
@@ -513,6 +561,8 @@ class BreathCycler:
         self.lung: tuple[float, float] | None = None  # (a, c) pooled over the breaths
         self.lung_m = np.zeros((2, 2))
         self.lung_r = np.zeros(2)
+        self.fit_rms: list[float] = []  # the last breaths' own residual rms, L/s
+        self.lung_aside = None  # a passive breath the model did not fit: (m, r, its own fit)
         self.chunk_samples = max(1, round(CHUNK_S / profile.ts))
         self.guard_chunks = math.ceil(EFFORT_GUARD_S / CHUNK_S)
         self.apnoea = False
@@ -539,8 +589,13 @@ class BreathCycler:
         # this breath's passive window (the lockout): samples, sums of (V, y) and of q
         self.win_n = 0
         self.win_v = self.win_y = self.win_q = 0.0
+        self.lockout_tail: list = []  # the lockout's last (q, V, y), for the ramp detector
+        # the first-breath rule: the low-passed pressure over the last RISE_WINDOW_S
+        self.y_ring: list = []
+        self.y_ring_i = 0
+        self.y_filtered = 0.0
         self.chunks: list = []
-        self.chunk = [0.0] * 9  # n, sums of V, y, q, VV, Vy, yy, Vq, yq
+        self.chunk = [0.0] * 10  # n, sums of V, y, q, VV, Vy, yy, Vq, yq, qq
         self.effort_q = math.nan
         # the ramp detector: this expiration's samples (from the lockout's end: the passive
         # model's intercept is fitted there), and its statistic's square in chunks (sum, n)
@@ -605,6 +660,15 @@ class BreathCycler:
             return
         self.a, self.c = self.lung
         self.b = (sq - self.a * sv - self.c * sy) / n
+        if self.ramp:
+            # the detector's template and baseline from the lockout's last samples: it can
+            # trigger from the lockout's first sample on (a ramp against a baseline does not
+            # see the intercept; the passive flow is not held to the band here, as the band is
+            # the lockout's own mean)
+            a, b, c, push = self.a, self.b, self.c, self.detector.push
+            for q, v, y in self.lockout_tail:
+                push(q - (a * v + c * y + b))
+        self.lockout_tail = []
 
     def _passive(self, volume: float, y: float) -> float:
         """The passive expiration's flow at this volume and pressure, L/s, held inside the band
@@ -619,8 +683,13 @@ class BreathCycler:
 
     def noise_floor(self) -> float:
         """The ramp statistic's noise from the white noise alone, L/s (NaN before the
-        start-up's estimate)."""
-        return self.detector.gain * self.noise_white
+        start-up's estimate). The white noise of the flow estimate is the pressure sensor's
+        over the hose resistance R_h (the estimate is the pressure drop over the hose); the
+        effort flow takes ``c y`` off it, whose noise is the same sensor's, so its white noise
+        is the estimate's times ``1 + c R_h`` (1.2 on ``adult``, where c = 1/R = 0.2 L/s/mbar:
+        a threshold of 5 times the estimate's noise was 4.2 of the effort flow's)."""
+        c = self.lung[1] if self.lung is not None else 0.0
+        return self.detector.gain * self.noise_white * (1.0 + c * self.r_hose)
 
     def ramp_threshold(self) -> float:
         """The ramp detector's threshold now (before the flow term), L/s: ``trigger_sigmas``
@@ -643,15 +712,27 @@ class BreathCycler:
         running estimate: the median over its 50 ms chunks, so that an effort inside the record
         (one that began in the lockout of an auto-triggered breath: its flow swings by tens of
         L/min) does not carry the threshold away (``adult-effort-10`` seed 1: the mean took it
-        to 70-90 L/min and the run to 95 % asynchrony). An expiration that ended in a backup
-        breath is not used: it may hold an effort that did not trigger, which would raise the
-        threshold that missed it (a weak patient then locks into backup breaths: measured on
-        ``pediatric-effort-5``, 21 of 22 breaths)."""
+        to 70-90 L/min and the run to 95 % asynchrony). The first record is blended with the
+        floor's square like every later one with the estimate (it used to replace it: one
+        record of a breath whose lung model was still poor put the threshold at 7 L/min on
+        ``baby-effort-5`` seed 19, above its efforts, for 3 breaths). An expiration that ended
+        in a backup breath is not used: it may hold an effort that did not trigger, which
+        would raise the threshold that missed it (a weak patient then locks into backup
+        breaths: measured on ``pediatric-effort-5``, 21 of 22 breaths); it relaxes the
+        estimate towards the floor (by :data:`NOISE_FORGET`), so that a threshold raised by
+        one noisy record comes down again when no breath triggers."""
         self.noise_breaths += 1
         self._stat_chunk_end()
         chunks = self.stat_chunks
         self.stat_chunks = []
         if not triggered:
+            # no evidence: the estimate relaxes towards the floor, so that one noisy record
+            # cannot hold the threshold above every effort (baby-effort-10 seed 9: 11.7 L/min
+            # from its second breath, then 32 ineffective efforts and backup breaths)
+            old = self.noise_m2
+            if old == old:
+                floor = self.noise_floor()
+                self.noise_m2 = NOISE_FORGET * old + (1.0 - NOISE_FORGET) * floor * floor
             return
         keep = chunks[: max(0, len(chunks) - self.guard_chunks)]
         squares = sorted(c[0] / c[1] for c in keep if c[1])
@@ -659,7 +740,10 @@ class BreathCycler:
             return
         m2 = squares[len(squares) // 2]
         old = self.noise_m2
-        self.noise_m2 = m2 if old != old else NOISE_FORGET * old + (1.0 - NOISE_FORGET) * m2
+        if old != old:  # the first record: blended with the floor, as every one after it
+            floor = self.noise_floor()
+            old = floor * floor if floor == floor else m2
+        self.noise_m2 = NOISE_FORGET * old + (1.0 - NOISE_FORGET) * m2
 
     def _stat_chunk_end(self) -> None:
         if self.stat_chunk[1]:
@@ -671,38 +755,111 @@ class BreathCycler:
         :meth:`_fit_lung`)."""
         if self.chunk[0]:
             self.chunks.append(self.chunk)
-        self.chunk = [0.0] * 9
+        self.chunk = [0.0] * 10
 
     def _fit_lung(self) -> None:
-        """A breath ends: its expiration's samples, but for the last :data:`EFFORT_GUARD_S`
-        before the trigger (the effort that triggered had begun), join the pooled fixed-effects
-        least squares of ``q - mean = a (V - mean) + c (y - mean)`` over the last breaths
-        (forgetting factor :data:`LUNG_FORGET`). ``a = -1/(R C)``, ``c = 1/R``: a result
-        that is no lung's (R outside 0.5 to 500 mbar s/L, R C outside 10 ms to 10 s) is not
-        used."""
+        """A breath ends: its expiration's samples, from the cycle but for the last
+        :data:`EFFORT_GUARD_S` before the trigger (the effort that triggered had begun), join
+        the pooled fixed-effects least squares of ``q - mean = a (V - mean) + c (y - mean)``
+        over the last breaths (forgetting factor :data:`LUNG_FORGET`) if the patient was
+        passive in them (:meth:`_was_passive`). ``a = -1/(R C)``, ``c = 1/R``: a result that is
+        no lung's (R outside 0.5 to 500 mbar s/L, R C outside 10 ms to 10 s) is not used.
+
+        Why from the cycle: the fall from IPAP to PEEP is what moves the pressure
+        independently of the volume. Without it (the fit from 0.25 s after the cycle, as
+        before) the blower sits at PEEP or at 0 and ``y`` follows the flow through the hose,
+        so ``V`` and ``y`` are nearly collinear: one breath's fit from 0.25 s gave R = -19 to
+        +6 mbar s/L on ``adult-effort-10`` (true 5; condition number 22 to 41), from the cycle
+        4.8 to 5.2 (condition 5 to 12), and 48 to 51 on ``pediatric`` and ``baby`` (R = 50).
+        """
         keep = self.chunks[: max(0, len(self.chunks) - self.guard_chunks)]
         self.chunks = []
         if not keep:
             return
-        n, sv, sy, sq, svv, svy, syy, svq, syq = np.sum(keep, axis=0)
-        if n < 20:
+        n, sv, sy, sq, svv, svy, syy, svq, syq, sqq = np.sum(keep, axis=0)
+        if n < self.fit_min_samples:
             return
         sx = np.array([sv, sy])
-        sxx = np.array([[svv, svy], [svy, syy]])
-        sxq = np.array([svq, syq])
-        self.lung_m = LUNG_FORGET * self.lung_m + (sxx - np.outer(sx, sx) / n)
-        self.lung_r = LUNG_FORGET * self.lung_r + (sxq - sx * sq / n)
+        m = np.array([[svv, svy], [svy, syy]]) - np.outer(sx, sx) / n
+        r = np.array([svq, syq]) - sx * sq / n
+        qq = sqq - sq * sq / n
+        if not self._was_passive(m, r, qq, n):
+            return
+        self.lung_m = LUNG_FORGET * self.lung_m + m
+        self.lung_r = LUNG_FORGET * self.lung_r + r
         try:
             a, c = (float(v) for v in np.linalg.solve(self.lung_m, self.lung_r))
         except np.linalg.LinAlgError:
             return
-        if 0.002 < c < 2.0 and a < 0.0 and 0.01 < -1.0 / a < 10.0:
+        if _is_lung(a, c):
             self.lung = (a, c)
+
+    def _was_passive(self, m: np.ndarray, r: np.ndarray, qq: float, n: float) -> bool:
+        """Whether a breath's expiration (its centred normal equations ``m = X'X``, ``r =
+        X'q``, ``qq = q'q``, ``n`` samples) was passive: its residual rms, under its own fit
+        and under the lung model so far (with the breath's own mean: the held-out test), is
+        at most :data:`PASSIVE_RMS` times the white noise of the flow estimate. With no
+        model yet, or one the breath does not fit, a breath that fits itself is kept aside;
+        when the next one does the same and fits the first, the two start the model (again:
+        it was learned from a breath that misled it). The first model thus comes from two
+        breaths that agree, not from one: a first breath whose effort its own fit absorbed
+        (``baby-effort-5`` seed 7: R = 96 against 50, at 1.6 L/min rms) would otherwise
+        hold the later, passive breaths out of it.
+
+        A reference that followed the breaths' residuals (their median, for lungs the
+        one-compartment model fits less well) let pressure support's expirations in, which
+        all begin while the effort still releases: on ``adult-effort-10`` the lung came out
+        at R = 3.9, C = 0.061 and the threshold at 5 L/min (seed 0: median trigger delay 106
+        ms, against 80 ms with this test; the triggered RC's asynchrony 42 and 40 %, 0 and 0
+        % with it, seeds 0 and 1). A lung that no breath fits within twice the noise keeps
+        the first-breath rule (:data:`FIRST_BREATH_LPM`).
+
+        Why: an effort in the expiration bends the fit. One that came in the inspiration and
+        did not trigger reaches into the expiration with its release; one that began in the
+        lockout runs through the short expiration of the breath it auto-triggers. On
+        ``adult-effort-10`` seed 3 the first breath's fit was R = 4.0, C = 0.30 L/mbar (true
+        0.05), whose effort flow then auto-triggered every breath at the detector's first
+        sample (a cascade, 77 % asynchrony). Such a breath's own residual is 6 to 22 L/min rms
+        against the estimate's white noise of 1.1 (1.0 to 1.7 on passive breaths); an effort
+        that rises through a short expiration is absorbed by its own fit (1.7 L/min), not by
+        the model's (15 L/min)."""
+        ref = self.noise_white
+        if ref != ref:
+            return True  # no start-up: nothing to judge by
+        try:
+            own = np.linalg.solve(m, r)
+        except np.linalg.LinAlgError:
+            return False
+        rms_own = math.sqrt(max(0.0, qq - float(r @ own)) / max(1.0, n - 3.0))
+        self.fit_rms.append(rms_own)
+        del self.fit_rms[:-FIT_RMS_BREATHS]
+        limit = PASSIVE_RMS * ref
+        if rms_own > limit:
+            return False
+
+        def fits(theta: np.ndarray) -> bool:
+            ss = qq - 2.0 * float(r @ theta) + float(theta @ m @ theta)
+            return math.sqrt(max(0.0, ss) / max(1.0, n - 1.0)) <= limit
+
+        if self.lung is not None and fits(np.array(self.lung)):
+            self.lung_aside = None
+            return True
+        # no model yet, or one this breath does not fit: two breaths in a row that fit
+        # themselves and each other (re)start it
+        aside = self.lung_aside
+        self.lung_aside = (m, r, own)
+        if aside is None or not fits(aside[2]):
+            return False
+        # two breaths agree with each other and not with the model: start it again from them
+        self.lung_aside = None
+        self.lung_m = LUNG_FORGET * aside[0]
+        self.lung_r = LUNG_FORGET * aside[1]
+        return True
 
     def observe_startup(self, y: float, q_hose: float) -> None:
         """A tick of the start-up at PEEP: its flow is leak (after the lung filled), and its
         sample-to-sample differences are the estimate's white noise."""
-        self.leak.add(q_hose, y)
+        self.leak.add_startup(q_hose, y)
         if q_hose == q_hose:
             last = self._startup_last
             if last == last:
@@ -714,7 +871,7 @@ class BreathCycler:
     def end_startup(self) -> None:
         """The start-up ends: the leak's first estimate and the noise floor (the rms of the
         first differences over sqrt 2, the white part; a slow leak transient does not count)."""
-        self.leak.close()
+        self.leak.close_startup()
         if self._startup_n >= 20:
             self.noise_white = math.sqrt(self._startup_d2 / (2.0 * self._startup_n))
 
@@ -730,12 +887,30 @@ class BreathCycler:
             else:
                 self.effort_q += self.alpha * (residual - self.effort_q)
         q_trigger = self.q_trigger
+        pushed = False
         if self.ramp:  # no lung model yet: the patient flow itself, not below FIRST_BREATH_LPM
             q_trigger = max(q_trigger, FIRST_BREATH_LPM / 60.0)
+            # and no c y to take off it: a flow that rises with the pressure, or comes while
+            # the pressure is above PEEP, is the blower's (adult-effort-10 seed 3: the
+            # triggered RC's memory of a first breath with an effort in it swung the second's
+            # expiration from 3.7 to 5.4 mbar, whose flow auto-triggered); an effort draws
+            # flow while the pressure falls or holds
+            ring, i = self.y_ring, self.y_ring_i
+            if not ring:
+                self.y_filtered = y
+                ring.extend([y] * len(self.q_ring))
+            self.y_filtered += self.alpha * (y - self.y_filtered)
+            pushed = (
+                self.y_filtered - ring[i] > FIRST_BREATH_RISE_MBAR
+                or self.y_filtered > self.peep + FIRST_BREATH_RISE_MBAR
+            )
+            ring[i] = self.y_filtered
+            self.y_ring_i = i + 1 if i + 1 < len(ring) else 0
         # an effort makes the flow rise: a model that drifts under a flat flow is none
         if (
             self.effort_q > q_trigger + self.trigger_fraction * (q if q >= 0.0 else -q)
             and q - q_before > RISE_FRACTION * q_trigger
+            and not pushed
         ):
             self.flow_count += 1
         else:
@@ -802,6 +977,8 @@ class BreathCycler:
                 self.win_v += self.volume
                 self.win_y += y
                 self.win_q += q_raw
+            if phase - self.cycle_phase >= self.replay_from and q_raw == q_raw:
+                self.lockout_tail.append((q_raw, self.volume, y))
             if phase - self.cycle_phase == self.lockout - 1:
                 self._fit_intercept()
         else:
@@ -825,6 +1002,7 @@ class BreathCycler:
             chunk[6] += y * y
             chunk[7] += v * q_raw
             chunk[8] += y * q_raw
+            chunk[9] += q_raw * q_raw
             if chunk[0] == self.chunk_samples:
                 self._chunk_end()
         if event == TRIGGER or event == BACKUP:
