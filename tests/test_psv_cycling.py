@@ -149,15 +149,19 @@ def test_compared_breaths_and_the_2x_rule():
 
 
 def test_faulted_fixed_rc_is_compared_on_the_breaths_it_completed(design):
-    """baby-effort-10 seed 0 (assist/control): the fixed RC trips the high-pressure limit in
-    breath 4; the comparison is over its learned breaths 2-3 against the triggered RC's, from
-    the per-breath figures both report."""
+    """baby-effort-10 seed 0 (assist/control): the fixed RC trips the high-pressure limit a few
+    breaths in; the comparison is over its last (at most 5) completed learned breaths, from
+    breath 2 on, against the triggered RC's same breaths, from the per-breath figures both
+    report."""
     case = run_case("baby", 10, 0, design, floor=False)
     rc, trc = case["rc"], case["triggered-rc"]
-    assert rc["fault"] and rc["fault_breath"] == rc["breaths"] + 1 == 4
-    assert case["rc_compared_breaths"] == [2, 3]
-    assert rc["compared_sensor"] == pytest.approx(np.mean(rc["e2_aligned_sensor"][1:3]))
-    assert trc["compared_sensor"] == pytest.approx(np.mean(trc["e2_aligned_sensor"][1:3]))
+    done = rc["breaths"]
+    assert rc["fault"] and rc["fault_breath"] == done + 1 and done >= 2
+    first = max(2, done - 4)
+    assert case["rc_compared_breaths"] == [first, done]
+    lo, hi = first - 1, done
+    assert rc["compared_sensor"] == pytest.approx(np.mean(rc["e2_aligned_sensor"][lo:hi]))
+    assert trc["compared_sensor"] == pytest.approx(np.mean(trc["e2_aligned_sensor"][lo:hi]))
     assert case["ratio_rc_trc_compared"] == pytest.approx(
         rc["compared_sensor"] / trc["compared_sensor"]
     )

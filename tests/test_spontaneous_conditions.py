@@ -139,11 +139,14 @@ def _same_breaths(rig_result, direct_result, *, truth: bool) -> None:
     a, b = rig_result.breaths, direct_result.breaths
     assert len(a) == len(b) >= 8
     for x, y in zip(a, b, strict=True):
-        assert x["length_s"] == y["length_s"] and x["triggered"] == y["triggered"]
+        # the set-point's 0.0001 mbar resolution on the wire moves a trigger whose statistic
+        # crosses its threshold within that much of a sample by one sample (2 ms), at most
+        assert abs(x["length_s"] - y["length_s"]) <= 0.002 + 1e-9
+        assert x["triggered"] == y["triggered"]
         # set-point (0.0001 mbar) and sensor (0.01 mbar) resolution on the wire
         assert x["e2_aligned_sensor"] == pytest.approx(y["e2_aligned_sensor"], rel=2e-3)
         if truth:
-            assert x["trigger_delay"] == y["trigger_delay"] or (
+            assert abs(x["trigger_delay"] - y["trigger_delay"]) <= 0.002 + 1e-9 or (
                 math.isnan(x["trigger_delay"]) and math.isnan(y["trigger_delay"])
             )
         else:  # no ground truth over the wire: no effort onsets to measure a delay from
