@@ -22,15 +22,16 @@ Three modes, chosen once per run (:class:`VentilationMode`, ``hil run --mode``):
     0.5 s after the patient's effort had ended (at 35 % still every one on
     ``pediatric-effort-5``; at 50 % the triggered RC then cycled before the effort's peak on
     ``adult-effort-5``), while the neural inspiration is 0.3 to 0.6 s on the shipped patients.
-    With the release rule (1 mbar for 20 ms), seeds 0 to 4, integral and triggered RC: median
-    cycle 22 to 80 ms after the effort's peak on all six ``*-effort-*`` scenarios; cycles after
-    the effort's end 0 or 1 in 40 (all of them on pediatric at 25 % alone), but 8 with the
-    integral loop on ``baby-effort-5`` seed 4; cycles before the effort's peak at most 1 in 40
-    on adult and pediatric, 0 to 6 in 41 with the triggered RC on baby. It uses the
-    trigger's passive-lung fit: where that fit is wrong (``adult-effort-*`` seed 3, R fitted 5
-    to 9 times too high, already in an auto-trigger cascade) 7 to 21 of its 30 breaths cycle
-    early. No trigger within the backup period is a backup breath (time-cycled, as ``pc-ac``), and
-    after an apnoea alarm every breath is one until the patient triggers again.
+    With the release rule (1 mbar for 20 ms), seeds 0 to 4, integral and triggered RC (``hil
+    benchmark spontaneous --mode psv --seeds 5 --rise-times 0.05 --no-floor``): median cycle 50
+    to 112 ms after the effort's peak on all six ``*-effort-*`` scenarios; no cycle before the
+    effort's peak (1,200 breaths integral, 1,202 triggered RC); cycles after the effort's end 19
+    and 12 of them, all on pediatric and ``baby-effort-5``. It uses the trigger's passive-lung
+    fit (:meth:`BreathCycler._fit_lung`): a wrong fit makes it cycle early (before that fit was
+    made robust, ``adult-effort-*`` seed 3, R fitted 5 to 9 times too high, cycled 7 to 21 of
+    its 30 breaths early). No trigger within the backup period is a backup breath (time-cycled,
+    as ``pc-ac``), and after an apnoea alarm every breath is one until the patient triggers
+    again.
     The cycle comes at a time no memory can know: at every cycle the loop ends the triggered
     RC's trial (:meth:`rc.TriggeredRepetitiveController.end_inspiration`: its memory silent to
     the next breath, learning only what came before the cycle). A memory that learned one

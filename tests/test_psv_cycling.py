@@ -169,6 +169,19 @@ def test_faulted_fixed_rc_is_compared_on_the_breaths_it_completed(design):
     assert trc["fault"] is None and trc["periods"] == N_PERIODS and trc["breaths"] >= 30
 
 
+def test_psv_benchmark_runs_no_fixed_rc_and_does_not_judge_the_2x_line(design):
+    """``hil run`` refuses the fixed-period RC in psv; the benchmark does not run it there either:
+    its row says so, the ratios against it are None and the 2x line is not judged."""
+    from hil.benchmarks.spontaneous import FIXED_RC_NOT_IN_PSV, _comparisons, _targets
+
+    case = run_case("baby", 10, 0, design, floor=False, mode="psv")
+    assert case["rc"] == {"not_run": FIXED_RC_NOT_IN_PSV}
+    assert case["ratio_rc_trc"] is None and case["ratio_rc_trc_compared"] is None
+    assert case["triggered-rc"]["fault"] is None and case["ratio_integral_trc"] > 1.0
+    assert _targets([case])["triggered_rc_2x_below_fixed_rc_b30"] is None
+    assert _comparisons([case])["cases"] == 0
+
+
 @pytest.mark.parametrize("release", [1.0, 0.0])
 def test_psv_cycles_when_the_muscle_relaxes(release):
     """A constructed pediatric breath (R = 50 mbar s/L, C = 10 mL/mbar, the passive fit exact):

@@ -36,7 +36,9 @@ its peak or the estimated muscle pressure has relaxed from its peak: :mod:`hil.v
 with the cycle timing of every synchronous breath against the effort truth
 (:func:`hil.metrics.cycle_timing`): the cycle delay from the effort's neural end (its last sample
 at peak muscle pressure), premature cycles (before it) and delayed ones (after the muscle
-pressure is back at 0), per controller.
+pressure is back at 0), per controller. The fixed-period RC is not run there (``hil run``
+refuses it in ``psv``: a breath cycled on the patient's flow has no period for its memory), so
+its columns read "not run" and the 2x line against it is not judged (null in the JSON).
 
 Reported per case (patient x effort x seed), per controller: the aligned error at the sensor and at
 the patient (:func:`hil.metrics.aligned_error`; "b30": the mean over breaths 26-30, one breath
@@ -58,8 +60,8 @@ trigger can remove, whatever the variability.
 Rise times (``--rise-times``): the scenarios' 50 ms and 100 ms. A triggered breath's rise cannot
 be anticipated (the breath starts when the patient triggers it): the loop's 12-sample delay
 leaves the causal floor on the rise, the largest part of the triggered RC's error, so the ratio
-to the integral controller depends on the rise time (3.1 to 4.6 at 50 ms, 4.1 to 5.9 at 100 ms,
-3 seeds).
+to the integral controller depends on the rise time (3.13 to 3.44 at 50 ms, 4.06 to 4.50 at 100
+ms, seeds 0 to 2).
 
 ``--safety-minutes M``: each patient with 5 and 10 mbar efforts, integral and triggered RC, M
 simulated minutes each: the alarms raised (a disconnection or occlusion here is a false alarm).
@@ -92,6 +94,7 @@ _MODE_TITLE = {"pc-ac": "assist/control PC", "psv": "pressure support"}
 TARGET_VS_INTEGRAL = 3.0
 TARGET_VS_RC = 2.0
 TARGET_DELAY_S = 0.1
+FIXED_RC_NOT_IN_PSV = "not run in psv: a breath cycled on the patient's flow has no period"
 
 
 def register(subparsers) -> None:
@@ -365,7 +368,9 @@ def run_case(
         ),
     }
     psv = mode == "psv"
-    for kind in CONTROLLERS:
+    if psv:
+        case["rc"] = {"not_run": FIXED_RC_NOT_IN_PSV}
+    for kind in CONTROLLERS if not psv else ("integral", "triggered-rc"):
         result, fault, periods = _run_until(
             scenario,
             patient,
@@ -431,8 +436,11 @@ def run_case(
         return a / b if a is not None and b else None
 
     case["ratio_integral_trc"] = ratio(i["b30_sensor"], trc["b30_sensor"])
-    case["ratio_rc_trc"] = ratio(rc["b30_sensor"], trc["b30_sensor"])
     case["ratio_integral_trc_patient"] = ratio(i["b30_patient"], trc["b30_patient"])
+    if psv:
+        case["ratio_rc_trc"] = case["rc_compared_breaths"] = case["ratio_rc_trc_compared"] = None
+        return case
+    case["ratio_rc_trc"] = ratio(rc["b30_sensor"], trc["b30_sensor"])
     # the fixed RC against the triggered RC on the same breaths: breaths 26-30, or, where the
     # fixed RC faulted, its last completed learned breaths (compared_breaths)
     window = compared_breaths(rc["breaths"], rc["fault"] is not None)
@@ -505,7 +513,9 @@ def _beats_fixed_rc(case: dict) -> bool:
 
 
 def _comparisons(cases: list[dict]) -> dict[str, int]:
-    """How many cases the fixed RC was compared with the triggered RC on each footing."""
+    """How many cases the fixed RC was compared with the triggered RC on each footing (the
+    cases where it ran: not in ``psv``)."""
+    cases = [c for c in cases if "not_run" not in c["rc"]]
     on_b30 = sum(c["rc"]["fault"] is None for c in cases)
     before_fault = sum(
         c["rc"]["fault"] is not None and c["rc_compared_breaths"] is not None for c in cases
@@ -530,7 +540,9 @@ def _targets(cases: list[dict]) -> dict:
         "triggered_rc_3x_below_integral_b30": all_of(
             lambda c: (c["ratio_integral_trc"] or 0) >= TARGET_VS_INTEGRAL
         ),
-        "triggered_rc_2x_below_fixed_rc_b30": all_of(_beats_fixed_rc),
+        "triggered_rc_2x_below_fixed_rc_b30": all_of(_beats_fixed_rc)
+        if all("not_run" not in c["rc"] for c in cases)
+        else None,
         "asynchrony_no_worse_than_integral": all_of(
             lambda c: (
                 (c["triggered-rc"]["asynchrony_index"] or 0)
@@ -657,6 +669,8 @@ def _rc_ratio_text(case: dict) -> str:
     """The fixed RC / triggered RC column: over breaths 26-30, or over the breaths a faulted
     fixed RC completed (named), or "-" where there were none."""
     window = case.get("rc_compared_breaths")
+    if "not_run" in case["rc"]:
+        return "-"
     if case["rc"]["fault"] is None:
         return _fmt(case["ratio_rc_trc"], 2)
     if window is None:
@@ -763,7 +777,9 @@ def _print(out: dict) -> None:
             f"{1000 * c['rise_time_s']:g}",
             str(c["seed"]),
             f"{_fmt(i['b30_sensor'])} [{_fmt(i['b30_patient'])}]",
-            f"fault in b{rc['fault_breath']}"
+            "not run"
+            if "not_run" in rc
+            else f"fault in b{rc['fault_breath']}"
             if rc["fault"]
             else f"{_fmt(rc['b30_sensor'])} [{_fmt(rc['b30_patient'])}]",
             f"{_fmt(trc['b30_sensor'])} [{_fmt(trc['b30_patient'])}]",
@@ -772,7 +788,7 @@ def _print(out: dict) -> None:
             f"{_fmt(fd['sensor'])} [{_fmt(fd['patient'])}]",
             f"{_fmt(c['floor_causal']['sensor'])} [{_fmt(c['floor_causal']['patient'])}]",
             f"{_fmt(fz.get('b30_sensor'))} [{_fmt(fz.get('b30_patient'))}]" if fz else "-",
-            " / ".join(_fmt(x["asynchrony_index"]) for x in (i, rc, trc)),
+            " / ".join(_fmt(x.get("asynchrony_index")) for x in (i, rc, trc)),
             " / ".join(
                 _fmt(
                     None if x["trigger_delay_median"] is None else 1000 * x["trigger_delay_median"],
@@ -790,7 +806,7 @@ def _print(out: dict) -> None:
             ", ".join(
                 f"{k}: {x['fault'].split(':')[0]}"
                 for k, x in (("RC", rc), ("I", i), ("TRC", trc))
-                if x["fault"]
+                if x.get("fault")
             )
             or "-",
         )
@@ -841,9 +857,14 @@ def _print(out: dict) -> None:
     for rise, targets in out["targets"].items():
         console.print(
             f"targets at {rise}: "
-            + ", ".join(f"{k} {'PASS' if v else 'FAIL'}" for k, v in targets.items())
+            + ", ".join(
+                f"{k} {'not judged' if v is None else 'PASS' if v else 'FAIL'}"
+                for k, v in targets.items()
+            )
         )
         how = out["fixed_rc_comparisons"][rise]
+        if not how["cases"]:  # psv: the fixed RC is not run
+            continue
         console.print(
             f"fixed RC at {rise}: compared on breaths 26-30 in {how['breaths_26_30']} cases, on "
             f"its completed learned breaths before a fault in "
