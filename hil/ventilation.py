@@ -298,7 +298,7 @@ class VentilationMode:
         check("fraction", self.flow_trigger_fraction, 0, 1, "", "flow_trigger_fraction")
         check("backup", self.backup_rate_per_min, 1, 150, "1/min", "--backup-rate")
         check("cycle", self.cycle_percent, 1, 90, "%", "--cycle-percent")
-        check("release", self.release_mbar, 0, 20, "mbar", "release_mbar")
+        check("release", self.release_mbar, 0, 20, "mbar", "--cycle-release")
         check("max ti", self.max_inspiratory_s, 0.1, 10, "s", "--max-inspiratory-time")
         check("apnoea", self.apnoea_s, 0, 120, "s", "--apnoea-time")
         if not isinstance(self.trigger_samples, int):

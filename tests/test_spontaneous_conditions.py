@@ -387,6 +387,8 @@ FAST = ["run", "--rig", "direct", "--no-record", "--breaths", "2"]
         (["--mode", "pc-ac", "--trigger-pressure", "25"], "--trigger-pressure: 25.0 mbar"),
         (["--mode", "pc-ac", "--backup-rate", "0.5"], "--backup-rate: 0.5 1/min"),
         (["--mode", "psv", "--cycle-percent", "95"], "--cycle-percent: 95.0 %"),
+        (["--mode", "psv", "--cycle-release", "25"], "--cycle-release: 25.0 mbar"),
+        (["--mode", "pc-ac", "--cycle-release", "1"], "--cycle-release: not used in mode pc-ac"),
         (["--mode", "pc-ac", "--apnoea-time", "-1"], "--apnoea-time: -1.0 s"),
         (["--mode", "pc-ac", "--trigger-sigmas", "0"], "--trigger-sigmas"),
         (["--mode", "pc-ac", "--set", "effort.amplitude_mbar=20"], "effort.amplitude_mbar"),
@@ -420,6 +422,21 @@ def test_a_triggered_mode_runs_the_integral_controller_and_the_triggered_rc_by_d
     assert list(json.loads(capsys.readouterr().out)["per_breath"]) == ["integral", "triggered-rc"]
     assert main(argv) == 0  # the sedated mode: as it always was
     assert list(json.loads(capsys.readouterr().out)["per_breath"]) == ["integral", "rc"]
+
+
+def test_cycle_release_reaches_pressure_support(capsys):
+    """``--cycle-release 0`` turns the muscle-relaxation cycle off: the flow percentage alone
+    ends inspiration, later (on pediatric, R C = 0.5 s, after the effort has ended)."""
+    argv = [*FAST, "--scenario", "pediatric-effort-10", "--json", "--mode", "psv"]
+    argv += ["--controller", "integral", "--breaths", "8"]
+    insp = {}
+    for release in ("1", "0"):
+        assert main([*argv, "--cycle-release", release]) == 0
+        out = json.loads(capsys.readouterr().out)
+        assert out["ventilation"]["release_mbar"] == float(release)
+        rows = out["per_breath"]["integral"][1:]
+        insp[release] = sorted(r["inspiratory_s"] for r in rows)[len(rows) // 2]
+    assert insp["0"] > insp["1"] + 0.1, insp
 
 
 # ---- backup breaths among triggered ones ---------------------------------------------------------

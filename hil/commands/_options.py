@@ -145,6 +145,13 @@ def add_ventilation_options(parser: argparse.ArgumentParser) -> None:
         help="psv: end inspiration when the flow falls below this %% of its peak (default 25)",
     )
     group.add_argument(
+        "--cycle-release",
+        type=float,
+        metavar="MBAR",
+        help="psv: also end inspiration when the muscle pressure estimated from flow, volume and "
+        "pressure has relaxed this far from its peak for 20 ms, mbar (default 1; 0: off)",
+    )
+    group.add_argument(
         "--max-inspiratory-time",
         type=float,
         metavar="S",
@@ -170,6 +177,7 @@ def resolve_ventilation(args: argparse.Namespace):
         ("lockout_s", "trigger_lockout"),
         ("backup_rate_per_min", "backup_rate"),
         ("cycle_percent", "cycle_percent"),
+        ("release_mbar", "cycle_release"),
         ("max_inspiratory_s", "max_inspiratory_time"),
         ("apnoea_s", "apnoea_time"),
     )
@@ -181,7 +189,7 @@ def resolve_ventilation(args: argparse.Namespace):
     mode = getattr(args, "mode", "pc")
     # a setting the mode never reads is refused, not silently ignored: none in the time-cycled
     # mode, the flow cycle's in assist/control (time-cycled too)
-    psv_only = ("cycle_percent", "max_inspiratory_time")
+    psv_only = ("cycle_percent", "cycle_release", "max_inspiratory_time")
     unused = [
         option
         for field, option in options

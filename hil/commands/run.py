@@ -293,6 +293,7 @@ def run_command(args: argparse.Namespace) -> int:
         "mode": spec.ventilation.mode,
     }
     if spec.ventilation.triggered:
+        summary["ventilation"] = dataclasses.asdict(spec.ventilation)  # the settings run
         from hil.metrics import asynchrony_summary
 
         summary["spontaneous"] = {k: asynchrony_summary(r.breaths) for k, r in results.items()}
