@@ -231,7 +231,7 @@ def test_benchmark_options_refused_by_name(capsys):
     from drivers.errors import ConfigError
     from hil.cli import main
 
-    with pytest.raises(ConfigError, match="release_mbar"):
+    with pytest.raises(ConfigError, match="--cycle-release"):
         VentilationMode(mode="psv", release_mbar=-1.0)
     argv = ["benchmark", "spontaneous", "--seeds", "1", "--patients", "baby", "--no-floor"]
     assert main([*argv, "--cycle-percent", "30"]) == 2  # only with --mode psv
