@@ -713,10 +713,15 @@ class BreathCycler:
         running estimate: the median over its 50 ms chunks, so that an effort inside the record
         (one that began in the lockout of an auto-triggered breath: its flow swings by tens of
         L/min) does not carry the threshold away (``adult-effort-10`` seed 1: the mean took it
-        to 70-90 L/min and the run to 95 % asynchrony). The first record is blended with the
-        floor's square like every later one with the estimate (it used to replace it: one
-        record of a breath whose lung model was still poor put the threshold at 7 L/min on
-        ``baby-effort-5`` seed 19, above its efforts, for 3 breaths). An expiration that ended
+        to 70-90 L/min and the run to 95 % asynchrony). The median is biased low: for white
+        noise it is about 0.64 of the mean square, so where this estimate sets the threshold
+        ``trigger_sigmas`` 5 is about 4 standard deviations; scaling it back raised the
+        pediatric-5 trigger delays to 150-159 ms, and the false-trigger rates measured at
+        this setting (``hil benchmark spontaneous --safety-minutes``) are the ones stated.
+        The first record is blended with the floor's square like every later one with the
+        estimate (it used to replace it: one record of a breath whose lung model was still
+        poor put the threshold at 7 L/min on ``baby-effort-5`` seed 19, above its efforts,
+        for 3 breaths). An expiration that ended
         in a backup breath is not used: it may hold an effort that did not trigger, which
         would raise the threshold that missed it (a weak patient then locks into backup
         breaths: measured on ``pediatric-effort-5``, 21 of 22 breaths); it relaxes the
