@@ -197,6 +197,14 @@ def _triggered_whole_breaths(recording, controller: str) -> list[int]:
     return list(range(min(ended, last + 1) if ended else last))
 
 
+def report_breaths(recording, controller: str) -> list[int]:
+    """The whole breaths of ``controller`` in ``recording``: every breath N long in a
+    time-cycled run (:func:`whole_breaths`), the breaths the run ended in a triggered one."""
+    if triggered_nominal_samples(recording) is None:
+        return whole_breaths(recording.samples[controller])
+    return _triggered_whole_breaths(recording, controller)
+
+
 def error_norms(recording, controller: str) -> dict[str, np.ndarray]:
     """Error 2-norm per whole breath, ``sqrt(sum e[k]^2)``, at the sensor and at the patient.
 
@@ -208,14 +216,13 @@ def error_norms(recording, controller: str) -> dict[str, np.ndarray]:
     from hil.metrics import aligned_error
 
     columns = recording.samples[controller]
+    breaths = report_breaths(recording, controller)
     n_nominal = triggered_nominal_samples(recording)
     if n_nominal is None:
-        breaths = whole_breaths(columns)
 
         def norm(e: np.ndarray) -> float:
             return math.sqrt(float(np.sum(e**2)))
     else:
-        breaths = _triggered_whole_breaths(recording, controller)
 
         def norm(e: np.ndarray) -> float:
             return aligned_error(e, n_nominal)
@@ -240,10 +247,7 @@ def figure_breath(recording, breath: int | None = None):
     shown = {}
     for controller in recording.controllers:
         columns = recording.samples[controller]
-        if triggered_nominal_samples(recording) is None:
-            breaths = whole_breaths(columns)
-        else:
-            breaths = _triggered_whole_breaths(recording, controller)
+        breaths = report_breaths(recording, controller)
         if not breaths:
             continue
         b = breath if breath is not None else min(REPORT_BREATH - 1, breaths[-1])

@@ -459,6 +459,7 @@ def _effort_hose_drop(scenario, q0: float, tau: float, leak: float):
     """
     import numpy as np
     from scipy.ndimage import minimum_filter1d
+    from scipy.signal import lfilter
 
     from virtual_bench.effort import effort_shape
 
@@ -477,9 +478,7 @@ def _effort_hose_drop(scenario, q0: float, tau: float, leak: float):
     )
     # the effort's own flow: exact discretisation of tau dq/dt = -q + tau/R dPmus/dt
     decay = math.exp(-ts / tau)
-    q_mus = np.zeros(n_effort)
-    for k in range(1, n_effort):
-        q_mus[k] = decay * q_mus[k - 1] + (p_mus[k] - p_mus[k - 1]) / r_total
+    q_mus = lfilter([1.0], [1.0, -decay], np.diff(p_mus, prepend=p_mus[0]) / r_total)
     n_insp = round(scenario.ventilation.inspiratory_time_s / ts)
     t = np.arange(n_insp + n_effort)
     passive = q0 * np.exp(-t * ts / tau) + leak

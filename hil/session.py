@@ -96,9 +96,6 @@ def make_controller(
                 memory_samples or profile.period_samples,
                 u_max=u_max,
                 first_period_gain=SOFT_START_GAIN,
-                # a backup breath after a triggered one: no rise anticipated on top of a start
-                # learned for none (the double push took pediatric 12 mbar above IPAP)
-                anticipate_after_trigger=False,
             )
         return RepetitiveController(
             design, profile.period_samples, u_max=u_max, first_period_gain=SOFT_START_GAIN

@@ -57,12 +57,11 @@ class TriggeredRepetitiveController:
         the design's preview P (= d + p, 13 samples for the shipped design). 0: the plain
         error.
     anticipate_after_trigger
-        True (default): a breath whose start was learned against the late target (a triggered
-        one, D > 0) plays, in its last ``P + p_q`` positions, what the memory holds there (the
-        plain per-position update of the Notes). False: it plays 0 there (and keeps 0), since
-        a scheduled breath after it would get that anticipated rise on top of a start learned
-        for no anticipation (see "Scheduled after triggered" in the Notes); what
-        :func:`hil.session.make_controller` builds.
+        False (default): a breath whose start was learned against the late target (a
+        triggered one, D > 0) plays 0 in its last ``P + p_q`` positions (and keeps 0), since a
+        scheduled breath after it would get the anticipated rise there on top of a start
+        learned for no anticipation (see "Scheduled after triggered" in the Notes). True: it
+        plays what the memory holds there (the plain per-position update of the Notes).
 
     Notes
     -----
@@ -193,7 +192,7 @@ class TriggeredRepetitiveController:
         first_period_gain: float = DEFAULT_FIRST_PERIOD_GAIN,
         min_trial_samples: int | None = None,
         dead_time_samples: int | None = None,
-        anticipate_after_trigger: bool = True,
+        anticipate_after_trigger: bool = False,
     ):
         _configure_memory_loop(
             self, design, gain, u_min, u_max, initial_command, windup_band, first_period_gain

@@ -289,7 +289,10 @@ def test_a_double_trigger_leaves_the_memory_as_it_was():
 def test_a_short_breath_keeps_the_memory_it_did_not_reach():
     rng = np.random.default_rng(4)
     m = 300
-    ctl = TriggeredRepetitiveController(DESIGN, m, u_min=-INF, u_max=INF)
+    # the plain per-position update (the anticipation kept after a late-learned start)
+    ctl = TriggeredRepetitiveController(
+        DESIGN, m, u_min=-INF, u_max=INF, anticipate_after_trigger=True
+    )
     drive(ctl, rng.normal(size=4 * m), [m, 2 * m, 3 * m])
     ctl.start_breath()
     _, w_full, _ = drive(ctl, rng.normal(size=m))  # a breath of M: learned everywhere
@@ -362,8 +365,12 @@ def test_start_breath_twice_is_one_start_and_reset_repeats_a_run():
 @pytest.mark.parametrize("policy", ["clear", "keep"])
 def test_set_period_changes_the_memory_length(policy):
     e = np.random.default_rng(6).normal(size=1800)
+    # the plain per-position update: after the change the breath before counts as not M long
     changed, unchanged = (
-        TriggeredRepetitiveController(DESIGN, 300, u_min=-INF, u_max=INF) for _ in "ab"
+        TriggeredRepetitiveController(
+            DESIGN, 300, u_min=-INF, u_max=INF, anticipate_after_trigger=True
+        )
+        for _ in "ab"
     )
     for ctl in (changed, unchanged):
         drive(ctl, e[:1500], [300, 600, 900, 1200])

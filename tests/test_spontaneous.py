@@ -260,10 +260,11 @@ def test_aligned_error_is_the_e2_of_a_nominal_breath():
 
 
 def test_cli_modes_are_the_ventilation_modes():
-    from hil.commands._options import VENTILATION_MODES
-    from hil.ventilation import MODES
+    from hil.commands._options import TRIGGER_DETECTORS, VENTILATION_MODES
+    from hil.ventilation import DETECTORS, MODES
 
     assert VENTILATION_MODES == MODES
+    assert TRIGGER_DETECTORS == DETECTORS
 
 
 def test_ventilation_settings_refused_by_name():

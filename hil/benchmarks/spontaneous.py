@@ -104,7 +104,7 @@ def register(subparsers) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    from hil.commands._options import seed_value
+    from hil.commands._options import TRIGGER_DETECTORS, seed_value
 
     parser.add_argument("--design", metavar="FILE", help="design file (default: the shipped one)")
     parser.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 per case (default 3)")
@@ -127,7 +127,7 @@ def register(subparsers) -> None:
     )
     parser.add_argument(
         "--trigger-detector",
-        choices=("ramp", "level"),
+        choices=TRIGGER_DETECTORS,
         default="ramp",
         help="flow trigger: ramp (default: the one default setting on every patient) or level "
         "(the former rule, at 5 L/min on the adult and 2 on the others)",

@@ -84,9 +84,10 @@ def add_plant_options(parser: argparse.ArgumentParser, default_scenario: str | N
     )
 
 
-# hil.ventilation.MODES, spelled here so that `--help` imports no numerics (a test checks they
-# are the same)
+# hil.ventilation.MODES and DETECTORS, spelled here so that `--help` imports no numerics (a test
+# checks they are the same)
 VENTILATION_MODES = ("pc", "pc-ac", "psv")
+TRIGGER_DETECTORS = ("ramp", "level")
 
 
 def add_ventilation_options(parser: argparse.ArgumentParser) -> None:
@@ -110,7 +111,7 @@ def add_ventilation_options(parser: argparse.ArgumentParser) -> None:
     )
     group.add_argument(
         "--trigger-detector",
-        choices=("ramp", "level"),
+        choices=TRIGGER_DETECTORS,
         help="flow trigger detector: ramp (default: a ramp fit on a local baseline with a "
         "noise-adaptive threshold) or level (the low-passed effort flow above --trigger-flow)",
     )
